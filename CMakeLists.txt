@@ -1,0 +1,42 @@
+cmake_minimum_required(VERSION 3.25)
+project(metaadapt VERSION 0.1.0 LANGUAGES CXX)
+
+# metaadapt: a gRPC training service for meta imitation learning with
+# importance-weighted demonstrations. Every dependency is a Debian package,
+# found here; nothing is vendored or downloaded (deploy/install_deps.sh).
+
+set(CMAKE_CXX_STANDARD 20)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_CXX_EXTENSIONS OFF)
+set(CMAKE_EXPORT_COMPILE_COMMANDS ON)
+if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
+  set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
+endif()
+
+option(METAADAPT_BUILD_TESTS "Build unit, integration tests and benchmarks" ON)
+
+find_package(Threads REQUIRED)
+# Debian ships no protobuf CMake config: module mode.
+find_package(Protobuf REQUIRED)
+find_package(gRPC CONFIG REQUIRED)
+find_package(absl CONFIG REQUIRED)
+find_package(Eigen3 3.4 CONFIG REQUIRED)
+find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs)
+find_package(SQLite3 REQUIRED)
+
+# Warnings for the project's own targets only (generated code is exempt).
+add_library(metaadapt_warnings INTERFACE)
+target_compile_options(metaadapt_warnings INTERFACE -Wall -Wextra -Wno-unused-parameter)
+add_library(metaadapt::warnings ALIAS metaadapt_warnings)
+
+add_subdirectory(proto)
+add_subdirectory(common)
+add_subdirectory(server)
+add_subdirectory(client)
+
+if(METAADAPT_BUILD_TESTS)
+  enable_testing()
+  find_package(GTest REQUIRED)
+  find_package(benchmark REQUIRED)
+  add_subdirectory(tests)
+endif()

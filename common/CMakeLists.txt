@@ -1,0 +1,13 @@
+# Code both server and clients link.
+add_library(metaadapt_common STATIC
+  hash.cc
+  log.cc
+  observation.cc
+  status.cc
+)
+add_library(metaadapt::common ALIAS metaadapt_common)
+target_include_directories(metaadapt_common PUBLIC ${PROJECT_SOURCE_DIR})
+target_link_libraries(metaadapt_common
+  PUBLIC metaadapt::proto gRPC::grpc++ absl::status absl::statusor absl::strings
+         opencv_core opencv_imgproc opencv_imgcodecs Eigen3::Eigen
+  PRIVATE metaadapt::warnings)

@@ -1,0 +1,205 @@
+#include "common/observation.h"
+
+#include <cmath>
+#include <cstring>
+
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include "absl/strings/str_cat.h"
+
+namespace metaadapt {
+namespace {
+
+constexpr unsigned char kPngMagic[8] = {0x89, 'P', 'N', 'G', '\r', '\n', 0x1a, '\n'};
+
+uint32_t ReadBigEndian32(const unsigned char* p) {
+  return (uint32_t{p[0]} << 24) | (uint32_t{p[1]} << 16) | (uint32_t{p[2]} << 8) | uint32_t{p[3]};
+}
+
+// Reads the size from a PNG's IHDR chunk without decoding, to refuse
+// oversized frames before OpenCV allocates them.
+absl::Status CheckPngHeader(absl::string_view data, const ImageLimits& limits) {
+  const auto* p = reinterpret_cast<const unsigned char*>(data.data());
+  if (data.size() < 24 || std::memcmp(p, kPngMagic, 8) != 0 || std::memcmp(p + 12, "IHDR", 4) != 0) {
+    return absl::InvalidArgumentError("observation.image.data: not a PNG file (bad signature)");
+  }
+  const uint32_t width = ReadBigEndian32(p + 16);
+  const uint32_t height = ReadBigEndian32(p + 20);
+  if (width == 0 || height == 0 || width > uint32_t(limits.max_side) ||
+      height > uint32_t(limits.max_side)) {
+    return absl::InvalidArgumentError(absl::StrCat("observation.image: PNG of ", width, "x", height,
+                                                   " pixels; each side must be 1 to ",
+                                                   limits.max_side));
+  }
+  return absl::OkStatus();
+}
+
+absl::Status CheckDeclared(const v1::EncodedImage& image, int width, int height) {
+  if ((image.width() != 0 && image.width() != width) ||
+      (image.height() != 0 && image.height() != height)) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "observation.image: declared ", image.width(), "x", image.height(), " but the ",
+        ImageEncodingName(image.encoding()), " decodes to ", width, "x", height));
+  }
+  return absl::OkStatus();
+}
+
+// Decodes PNG/JPEG as stored (IMREAD_UNCHANGED keeps the channel count).
+absl::StatusOr<cv::Mat> DecodeCompressed(const v1::EncodedImage& image, const ImageLimits& limits) {
+  const std::string& data = image.data();
+  if (data.empty()) return absl::InvalidArgumentError("observation.image.data: empty");
+  if (image.encoding() == v1::IMAGE_ENCODING_PNG) {
+    if (absl::Status s = CheckPngHeader(data, limits); !s.ok()) return s;
+  } else {
+    const auto* p = reinterpret_cast<const unsigned char*>(data.data());
+    if (data.size() < 4 || p[0] != 0xFF || p[1] != 0xD8) {
+      return absl::InvalidArgumentError("observation.image.data: not a JPEG file (bad signature)");
+    }
+  }
+  const cv::Mat buffer(1, static_cast<int>(data.size()), CV_8U, const_cast<char*>(data.data()));
+  cv::Mat decoded;
+  try {
+    decoded = cv::imdecode(buffer, cv::IMREAD_UNCHANGED);
+  } catch (const cv::Exception& e) {
+    decoded.release();
+  }
+  if (decoded.empty()) {
+    return absl::InvalidArgumentError(absl::StrCat("observation.image.data: does not decode as ",
+                                                   ImageEncodingName(image.encoding())));
+  }
+  if (decoded.depth() != CV_8U) {
+    return absl::InvalidArgumentError("observation.image.data: only 8-bit images are accepted");
+  }
+  if (decoded.cols > limits.max_side || decoded.rows > limits.max_side) {
+    return absl::InvalidArgumentError(absl::StrCat("observation.image: ", decoded.cols, "x",
+                                                   decoded.rows, " exceeds ", limits.max_side));
+  }
+  if (absl::Status s = CheckDeclared(image, decoded.cols, decoded.rows); !s.ok()) return s;
+  return decoded;
+}
+
+absl::Status CheckRaw(const v1::EncodedImage& image, const ImageLimits& limits) {
+  if (image.width() <= 0 || image.height() <= 0 || image.width() > limits.max_side ||
+      image.height() > limits.max_side) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "observation.image: RAW_RGB8 needs width and height in 1..", limits.max_side, ", got ",
+        image.width(), "x", image.height()));
+  }
+  const size_t expected = size_t(image.width()) * size_t(image.height()) * 3;
+  if (image.data().size() != expected) {
+    return absl::InvalidArgumentError(absl::StrCat("observation.image.data: RAW_RGB8 ", image.width(),
+                                                   "x", image.height(), " needs ", expected,
+                                                   " bytes, got ", image.data().size()));
+  }
+  return absl::OkStatus();
+}
+
+}  // namespace
+
+absl::string_view ImageEncodingName(v1::ImageEncoding encoding) {
+  switch (encoding) {
+    case v1::IMAGE_ENCODING_PNG: return "PNG";
+    case v1::IMAGE_ENCODING_JPEG: return "JPEG";
+    case v1::IMAGE_ENCODING_RAW_RGB8: return "RAW_RGB8";
+    default: return "UNSPECIFIED";
+  }
+}
+
+absl::StatusOr<ImageShape> ValidateImage(const v1::EncodedImage& image, const ImageLimits& limits) {
+  switch (image.encoding()) {
+    case v1::IMAGE_ENCODING_RAW_RGB8: {
+      if (absl::Status s = CheckRaw(image, limits); !s.ok()) return s;
+      return ImageShape{image.width(), image.height(), 3};
+    }
+    case v1::IMAGE_ENCODING_PNG:
+    case v1::IMAGE_ENCODING_JPEG: {
+      absl::StatusOr<cv::Mat> decoded = DecodeCompressed(image, limits);
+      if (!decoded.ok()) return decoded.status();
+      return ImageShape{decoded->cols, decoded->rows, decoded->channels()};
+    }
+    default:
+      return absl::InvalidArgumentError(
+          "observation.image.encoding: must be PNG, JPEG or RAW_RGB8");
+  }
+}
+
+absl::StatusOr<cv::Mat> DecodeImageRgb(const v1::EncodedImage& image, const ImageLimits& limits) {
+  if (image.encoding() == v1::IMAGE_ENCODING_RAW_RGB8) {
+    if (absl::Status s = CheckRaw(image, limits); !s.ok()) return s;
+    cv::Mat rgb(image.height(), image.width(), CV_8UC3);
+    std::memcpy(rgb.data, image.data().data(), image.data().size());
+    return rgb;
+  }
+  if (image.encoding() != v1::IMAGE_ENCODING_PNG && image.encoding() != v1::IMAGE_ENCODING_JPEG) {
+    return absl::InvalidArgumentError("observation.image.encoding: must be PNG, JPEG or RAW_RGB8");
+  }
+  absl::StatusOr<cv::Mat> decoded = DecodeCompressed(image, limits);
+  if (!decoded.ok()) return decoded.status();
+  // OpenCV decodes to BGR(A); the project's convention is RGB.
+  cv::Mat rgb;
+  switch (decoded->channels()) {
+    case 1: cv::cvtColor(*decoded, rgb, cv::COLOR_GRAY2RGB); break;
+    case 3: cv::cvtColor(*decoded, rgb, cv::COLOR_BGR2RGB); break;
+    case 4: cv::cvtColor(*decoded, rgb, cv::COLOR_BGRA2RGB); break;
+    default:
+      return absl::InvalidArgumentError(
+          absl::StrCat("observation.image: ", decoded->channels(), " channels are not supported"));
+  }
+  return rgb;
+}
+
+absl::StatusOr<std::string> EncodePngRgb(const cv::Mat& rgb, int compression) {
+  if (rgb.empty() || rgb.type() != CV_8UC3) {
+    return absl::InvalidArgumentError("EncodePngRgb: needs a non-empty CV_8UC3 image");
+  }
+  cv::Mat bgr;
+  cv::cvtColor(rgb, bgr, cv::COLOR_RGB2BGR);
+  std::vector<unsigned char> out;
+  if (!cv::imencode(".png", bgr, out, {cv::IMWRITE_PNG_COMPRESSION, compression})) {
+    return absl::InternalError("EncodePngRgb: OpenCV failed to encode");
+  }
+  return std::string(out.begin(), out.end());
+}
+
+v1::EncodedImage MakeRawRgb8(const cv::Mat& rgb) {
+  v1::EncodedImage image;
+  image.set_encoding(v1::IMAGE_ENCODING_RAW_RGB8);
+  image.set_width(rgb.cols);
+  image.set_height(rgb.rows);
+  cv::Mat contiguous = rgb.isContinuous() ? rgb : rgb.clone();
+  image.set_data(reinterpret_cast<const char*>(contiguous.data), contiguous.total() * 3);
+  return image;
+}
+
+absl::Status ValidateFeatures(const v1::FeatureVector& features) {
+  if (features.values_size() == 0) {
+    return absl::InvalidArgumentError("observation.features.values: empty");
+  }
+  for (int i = 0; i < features.values_size(); ++i) {
+    if (!std::isfinite(features.values(i))) {
+      return absl::InvalidArgumentError(absl::StrCat("observation.features.values[", i, "]: ",
+                                                     features.values(i), " is not finite"));
+    }
+  }
+  return absl::OkStatus();
+}
+
+std::string PackFeatures(std::span<const float> values) {
+  static_assert(sizeof(float) == 4);
+  std::string blob(values.size() * 4, '\0');
+  std::memcpy(blob.data(), values.data(), blob.size());  // little-endian hosts only
+  return blob;
+}
+
+absl::StatusOr<std::vector<float>> UnpackFeatures(absl::string_view blob) {
+  if (blob.size() % 4 != 0) {
+    return absl::DataLossError(
+        absl::StrCat("feature blob of ", blob.size(), " bytes is not a whole number of floats"));
+  }
+  std::vector<float> values(blob.size() / 4);
+  std::memcpy(values.data(), blob.data(), blob.size());
+  return values;
+}
+
+}  // namespace metaadapt

@@ -1,0 +1,20 @@
+add_library(metaadapt_server_lib STATIC
+  server.cc
+  service/demonstration_service.cc
+  service/episode_registry.cc
+  service/record_session.cc
+  storage/schema.cc
+  storage/sqlite.cc
+  storage/store.cc
+)
+add_library(metaadapt::server_lib ALIAS metaadapt_server_lib)
+target_include_directories(metaadapt_server_lib PUBLIC ${PROJECT_SOURCE_DIR})
+target_link_libraries(metaadapt_server_lib
+  PUBLIC metaadapt::common metaadapt::proto metaadapt::health_proto gRPC::grpc++
+         gRPC::grpc++_reflection SQLite::SQLite3 absl::synchronization absl::flat_hash_map
+         absl::flat_hash_set absl::time Threads::Threads
+  PRIVATE metaadapt::warnings)
+
+add_executable(metaadapt-server main.cc)
+target_link_libraries(metaadapt-server PRIVATE metaadapt::server_lib absl::flags absl::flags_parse
+                      absl::flags_usage metaadapt::warnings)

@@ -1,0 +1,83 @@
+// metaadapt-server: flags -> ServerOptions -> Server::Start, then wait for
+// SIGINT or SIGTERM. The first signal shuts down gracefully; a second one
+// exits at once.
+#include <csignal>
+#include <cstdio>
+#include <thread>
+
+#include "absl/flags/flag.h"
+#include "absl/flags/parse.h"
+#include "absl/flags/usage.h"
+#include "common/log.h"
+#include "server/server.h"
+
+ABSL_FLAG(std::string, listen, "127.0.0.1:50051", "host:port to serve on (port 0: any free port)");
+ABSL_FLAG(std::string, db, "./var/metaadapt.db", "SQLite database file");
+ABSL_FLAG(std::string, sync, "normal",
+          "SQLite synchronous level: normal (survives crashes) or full (also power loss)");
+ABSL_FLAG(int, max_message_bytes, 16 << 20, "largest accepted request, bytes");
+ABSL_FLAG(std::string, log_level, "info", "debug, info, warning or error");
+ABSL_FLAG(std::string, port_file, "", "write the bound port to this file once serving");
+
+int main(int argc, char** argv) {
+  absl::SetProgramUsageMessage("metaadapt training service: stores demonstrations and serves them");
+  absl::ParseCommandLine(argc, argv);
+
+  metaadapt::ServerOptions options;
+  options.listen = absl::GetFlag(FLAGS_listen);
+  options.db_path = absl::GetFlag(FLAGS_db);
+  options.max_message_bytes = absl::GetFlag(FLAGS_max_message_bytes);
+  options.port_file = absl::GetFlag(FLAGS_port_file);
+  const std::string sync = absl::GetFlag(FLAGS_sync);
+  if (sync == "normal") {
+    options.sync = metaadapt::storage::Synchronous::kNormal;
+  } else if (sync == "full") {
+    options.sync = metaadapt::storage::Synchronous::kFull;
+  } else {
+    std::fprintf(stderr, "metaadapt-server: --sync: '%s' is not normal or full\n", sync.c_str());
+    return 2;
+  }
+  if (options.max_message_bytes < 1024) {
+    std::fprintf(stderr, "metaadapt-server: --max_message_bytes: at least 1024\n");
+    return 2;
+  }
+  absl::StatusOr<metaadapt::LogLevel> level = metaadapt::ParseLogLevel(absl::GetFlag(FLAGS_log_level));
+  if (!level.ok()) {
+    std::fprintf(stderr, "metaadapt-server: --%s\n", std::string(level.status().message()).c_str());
+    return 2;
+  }
+  metaadapt::SetLogLevel(*level);
+
+  // Block the signals in every thread (gRPC's and SQLite's inherit the
+  // mask); one thread takes them with sigwait.
+  sigset_t signals;
+  sigemptyset(&signals);
+  sigaddset(&signals, SIGINT);
+  sigaddset(&signals, SIGTERM);
+  pthread_sigmask(SIG_BLOCK, &signals, nullptr);
+
+  absl::StatusOr<std::unique_ptr<metaadapt::Server>> server = metaadapt::Server::Start(options);
+  if (!server.ok()) {
+    std::fprintf(stderr, "metaadapt-server: %s\n", std::string(server.status().message()).c_str());
+    return 1;
+  }
+  std::printf("metaadapt-server listening on port %d (db %s)\n", (*server)->port(),
+              options.db_path.c_str());
+  std::fflush(stdout);
+
+  int signal_number = 0;
+  sigwait(&signals, &signal_number);
+  METAADAPT_LOG(INFO) << "signal " << signal_number << ": graceful shutdown (again to exit now)";
+  std::thread second([signals]() mutable {
+    int again = 0;
+    sigwait(&signals, &again);
+    std::fprintf(stderr, "metaadapt-server: second signal, exiting now\n");
+    std::_Exit(130);
+  });
+  second.detach();
+  (*server)->Shutdown();
+  server->reset();
+  std::printf("metaadapt-server stopped cleanly\n");
+  std::fflush(stdout);
+  return 0;
+}

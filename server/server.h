@@ -1,0 +1,63 @@
+// metaadapt-server as a library: Options (every flag, with its default), and
+// a Server that builds, starts and stops the gRPC server and its store.
+// main.cc only parses flags into Options and waits for a signal.
+#ifndef METAADAPT_SERVER_SERVER_H_
+#define METAADAPT_SERVER_SERVER_H_
+
+#include <memory>
+#include <string>
+
+#include <grpcpp/server.h>
+
+#include "absl/status/statusor.h"
+#include "absl/time/time.h"
+#include "server/service/demonstration_service.h"
+#include "server/storage/store.h"
+
+namespace metaadapt {
+
+struct ServerOptions {
+  // host:port to listen on; port 0 picks a free port (see Server::port()).
+  std::string listen = "127.0.0.1:50051";
+  // The SQLite database file (created with its directory if absent).
+  std::string db_path = "./var/metaadapt.db";
+  // NORMAL survives process crashes; FULL also power loss, at some cost.
+  storage::Synchronous sync = storage::Synchronous::kNormal;
+  // Largest request accepted; larger ones fail with RESOURCE_EXHAUSTED.
+  int max_message_bytes = 16 << 20;
+  // If set, the bound port is written here once serving (for scripts and
+  // tests that start the server on port 0).
+  std::string port_file;
+  // How long shutdown waits for open streams to commit and close.
+  absl::Duration shutdown_grace = absl::Seconds(10);
+  service::DemonstrationServiceOptions demonstrations;
+  int max_batch_ops = 512;
+};
+
+class Server {
+ public:
+  // Opens the store, registers the services (with health and reflection),
+  // binds and starts serving.
+  static absl::StatusOr<std::unique_ptr<Server>> Start(const ServerOptions& options);
+  ~Server();
+
+  int port() const { return port_; }
+  // Graceful stop: refuse new streams, end open Record streams with
+  // UNAVAILABLE after their queued writes commit, stop gRPC, close the store.
+  // Idempotent; thread safe.
+  void Shutdown();
+
+ private:
+  Server() = default;
+  ServerOptions options_;
+  int port_ = 0;
+  std::unique_ptr<storage::Store> store_;
+  std::unique_ptr<service::DemonstrationServiceImpl> demonstrations_;
+  std::unique_ptr<grpc::Server> grpc_server_;
+  absl::Mutex mu_;
+  bool shut_down_ ABSL_GUARDED_BY(mu_) = false;
+};
+
+}  // namespace metaadapt
+
+#endif  // METAADAPT_SERVER_SERVER_H_

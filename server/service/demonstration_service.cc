@@ -1,0 +1,410 @@
+#include "server/service/demonstration_service.h"
+
+#include <deque>
+#include <vector>
+
+#include "absl/strings/str_cat.h"
+#include "common/log.h"
+#include "common/status.h"
+
+namespace metaadapt::service {
+
+// One Record stream: reads requests one at a time into the session, and
+// writes the session's acks one at a time, coalescing acks of the same
+// episode that queue up behind a write in flight.
+class RecordReactor final : public grpc::ServerBidiReactor<v1::RecordRequest, v1::RecordAck>,
+                            public RecordSession::Sink {
+ public:
+  RecordReactor(DemonstrationServiceImpl* service, grpc::CallbackServerContext* context)
+      : service_(service),
+        peer_(context->peer()),
+        session_(std::make_shared<RecordSession>(service->store_, &service->registry_,
+                                                 service->options_.limits)) {
+    session_->SetSink(this);
+  }
+
+  void Begin(bool refuse) {
+    if (refuse) {
+      absl::MutexLock lock(&mu_);
+      finish_status_ = absl::UnavailableError("server is shutting down; reconnect and resume");
+      stop_reading_ = true;
+      MaybeFinishLocked();
+      return;
+    }
+    StartRead(&request_);
+  }
+
+  void OnReadDone(bool ok) override {
+    if (!ok) {
+      absl::MutexLock lock(&mu_);
+      read_outstanding_ = false;
+      stop_reading_ = true;
+      MaybeFinishLocked();
+      return;
+    }
+    {
+      // After a shutdown or an error, requests still in flight are dropped:
+      // the client resends them after reconnecting.
+      absl::MutexLock lock(&mu_);
+      if (stop_reading_) {
+        read_outstanding_ = false;
+        return MaybeFinishLocked();
+      }
+    }
+    absl::Status status = session_->Handle(request_);
+    absl::MutexLock lock(&mu_);
+    read_outstanding_ = false;
+    if (!status.ok()) {
+      METAADAPT_LOG(INFO) << "Record stream from " << peer_ << " rejected a request: " << status;
+      if (finish_status_.ok()) finish_status_ = status;
+      stop_reading_ = true;
+    }
+    if (stop_reading_) return MaybeFinishLocked();
+    if (session_->pending() >= service_->options_.max_pending_writes_per_stream) {
+      read_paused_ = true;  // resumed by OnAck when the writer catches up
+      return;
+    }
+    read_outstanding_ = true;
+    StartRead(&request_);
+  }
+
+  void OnWriteDone(bool ok) override {
+    absl::MutexLock lock(&mu_);
+    writing_ = false;
+    if (!ok) client_gone_ = true;
+    StartNextWriteLocked();
+    MaybeFinishLocked();
+  }
+
+  void OnCancel() override {
+    absl::MutexLock lock(&mu_);
+    client_gone_ = true;
+    stop_reading_ = true;
+    MaybeFinishLocked();
+  }
+
+  void OnDone() override {
+    session_->SetSink(nullptr);
+    session_->Close();
+    service_->Unregister(this);
+    delete this;
+  }
+
+  // --- RecordSession::Sink (writer thread) ---
+  void OnAck(const v1::RecordAck& ack) override {
+    absl::MutexLock lock(&mu_);
+    if (client_gone_ || finished_) return;
+    // A newer ack of the same episode supersedes one still waiting.
+    if (!acks_.empty() && acks_.back().episode_id() == ack.episode_id()) {
+      acks_.back() = ack;
+    } else {
+      acks_.push_back(ack);
+    }
+    StartNextWriteLocked();
+    if (read_paused_ && !stop_reading_ &&
+        session_->pending() <= service_->options_.max_pending_writes_per_stream / 2) {
+      read_paused_ = false;
+      read_outstanding_ = true;
+      StartRead(&request_);
+    }
+  }
+
+  void OnWriteFailed(const absl::Status& status) override {
+    absl::MutexLock lock(&mu_);
+    METAADAPT_LOG(ERROR) << "Record stream from " << peer_ << ": " << status;
+    if (finish_status_.ok()) finish_status_ = absl::UnavailableError(status.message());
+    stop_reading_ = true;
+    MaybeFinishLocked();
+  }
+
+  void OnIdle() override {
+    absl::MutexLock lock(&mu_);
+    MaybeFinishLocked();
+  }
+
+  // From the service: finish once the queued writes are acked.
+  void Shutdown() {
+    absl::MutexLock lock(&mu_);
+    if (finish_status_.ok()) {
+      finish_status_ = absl::UnavailableError("server is shutting down; reconnect and resume");
+    }
+    stop_reading_ = true;
+    MaybeFinishLocked();
+  }
+
+ private:
+  void StartNextWriteLocked() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_) {
+    if (writing_ || finished_ || client_gone_ || acks_.empty()) return;
+    writing_ = true;
+    current_ = std::move(acks_.front());
+    acks_.pop_front();
+    StartWrite(&current_);
+  }
+
+  // Finishes when no more requests will be handled and everything the
+  // session queued is committed and acked (or the client is gone).
+  void MaybeFinishLocked() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_) {
+    if (finished_ || !stop_reading_ || writing_) return;
+    if (!client_gone_ && (session_->pending() > 0 || !acks_.empty())) return;
+    finished_ = true;
+    Finish(ToGrpcStatus(finish_status_));
+  }
+
+  DemonstrationServiceImpl* const service_;
+  const std::string peer_;
+  const std::shared_ptr<RecordSession> session_;
+  v1::RecordRequest request_;  // the read buffer; one read at a time
+
+  absl::Mutex mu_;  // guards everything below
+  std::deque<v1::RecordAck> acks_ ABSL_GUARDED_BY(mu_);
+  v1::RecordAck current_ ABSL_GUARDED_BY(mu_);  // the ack being written
+  bool writing_ ABSL_GUARDED_BY(mu_) = false;
+  bool read_outstanding_ ABSL_GUARDED_BY(mu_) = true;
+  bool read_paused_ ABSL_GUARDED_BY(mu_) = false;
+  bool stop_reading_ ABSL_GUARDED_BY(mu_) = false;
+  bool client_gone_ ABSL_GUARDED_BY(mu_) = false;
+  bool finished_ ABSL_GUARDED_BY(mu_) = false;
+  absl::Status finish_status_ ABSL_GUARDED_BY(mu_);
+};
+
+namespace {
+
+// Streams an episode's steps, reading them from SQLite a chunk at a time so
+// that a long episode never sits in memory whole.
+class ReadStepsReactor final : public grpc::ServerWriteReactor<v1::Step> {
+ public:
+  static constexpr int64_t kChunk = 64;
+
+  ReadStepsReactor(storage::Store* store, const v1::ReadStepsRequest& request)
+      : store_(store), request_(request), next_(request.start_index()) {
+    if (request.start_index() < 0) {
+      Finish(ToGrpcStatus(absl::InvalidArgumentError(
+          absl::StrCat("start_index: ", request.start_index(), " is negative"))));
+      return;
+    }
+    if (request.limit() < 0) {
+      Finish(ToGrpcStatus(
+          absl::InvalidArgumentError(absl::StrCat("limit: ", request.limit(), " is negative"))));
+      return;
+    }
+    absl::StatusOr<v1::Episode> episode = store_->GetEpisode(request.episode_id());
+    if (!episode.ok()) {
+      Finish(ToGrpcStatus(episode.status()));
+      return;
+    }
+    remaining_ = request.limit() == 0 ? INT64_MAX : request.limit();
+    NextWrite();
+  }
+
+  void OnWriteDone(bool ok) override {
+    if (!ok) return Finish(grpc::Status(grpc::StatusCode::CANCELLED, "client went away"));
+    NextWrite();
+  }
+  void OnDone() override { delete this; }
+
+ private:
+  void NextWrite() {
+    if (position_ == chunk_.size()) {
+      chunk_.clear();
+      position_ = 0;
+      if (remaining_ > 0 && !exhausted_) {
+        absl::StatusOr<std::vector<v1::Step>> chunk = store_->ReadSteps(
+            request_.episode_id(), next_, std::min(kChunk, remaining_), request_.skip_observations());
+        if (!chunk.ok()) return Finish(ToGrpcStatus(chunk.status()));
+        chunk_ = *std::move(chunk);
+        exhausted_ = static_cast<int64_t>(chunk_.size()) < std::min(kChunk, remaining_);
+      }
+      if (chunk_.empty()) return Finish(grpc::Status::OK);
+    }
+    const v1::Step& step = chunk_[position_++];
+    next_ = step.index() + 1;
+    --remaining_;
+    StartWrite(&step);
+  }
+
+  storage::Store* const store_;
+  const v1::ReadStepsRequest request_;
+  int64_t next_;
+  int64_t remaining_ = 0;
+  bool exhausted_ = false;
+  std::vector<v1::Step> chunk_;
+  size_t position_ = 0;
+};
+
+grpc::ServerUnaryReactor* FinishNow(grpc::CallbackServerContext* context, const absl::Status& status) {
+  grpc::ServerUnaryReactor* reactor = context->DefaultReactor();
+  reactor->Finish(ToGrpcStatus(status));
+  return reactor;
+}
+
+absl::Status ValidateNewTask(const v1::Task& task, const RecordLimits& limits) {
+  RETURN_IF_ERROR(ValidateTaskName("task.name", task.name()));
+  if (task.split() != v1::SPLIT_TRAIN && task.split() != v1::SPLIT_TEST) {
+    return absl::InvalidArgumentError("task.split: must be SPLIT_TRAIN or SPLIT_TEST");
+  }
+  if (task.action_count() < 2 || task.action_count() > 256) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("task.action_count: ", task.action_count(), " is outside 2..256"));
+  }
+  if (static_cast<int>(task.labels_size()) > limits.max_labels) {
+    return absl::InvalidArgumentError(absl::StrCat("task.labels: ", task.labels_size(),
+                                                   " labels; at most ", limits.max_labels));
+  }
+  for (const auto& [key, value] : task.labels()) {
+    if (key.empty() || static_cast<int>(key.size() + value.size()) > limits.max_label_bytes) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "task.labels: keys must be non-empty and key plus value at most ", limits.max_label_bytes,
+          " bytes"));
+    }
+  }
+  return absl::OkStatus();
+}
+
+}  // namespace
+
+DemonstrationServiceImpl::DemonstrationServiceImpl(storage::Store* store,
+                                                   DemonstrationServiceOptions options)
+    : store_(store), options_(options), registry_(store) {}
+
+DemonstrationServiceImpl::~DemonstrationServiceImpl() = default;
+
+grpc::ServerUnaryReactor* DemonstrationServiceImpl::CreateTask(grpc::CallbackServerContext* context,
+                                                               const v1::CreateTaskRequest* request,
+                                                               v1::Task* response) {
+  if (absl::Status s = ValidateNewTask(request->task(), options_.limits); !s.ok()) {
+    return FinishNow(context, s);
+  }
+  if (store_->FindTask(request->task().name()).ok()) {
+    return FinishNow(context, absl::AlreadyExistsError(absl::StrCat(
+                                  "task.name: a task named '", request->task().name(),
+                                  "' already exists")));
+  }
+  grpc::ServerUnaryReactor* reactor = context->DefaultReactor();
+  store_->CreateTask(request->task(), [reactor, response](absl::StatusOr<v1::Task> task) {
+    if (task.ok()) *response = *std::move(task);
+    reactor->Finish(ToGrpcStatus(task.status()));
+  });
+  return reactor;
+}
+
+grpc::ServerUnaryReactor* DemonstrationServiceImpl::GetTask(grpc::CallbackServerContext* context,
+                                                            const v1::GetTaskRequest* request,
+                                                            v1::Task* response) {
+  if (absl::Status s = ValidateTaskName("name", request->name()); !s.ok()) return FinishNow(context, s);
+  absl::StatusOr<storage::TaskRecord> record = store_->FindTask(request->name());
+  if (record.ok()) *response = record->task;
+  return FinishNow(context, record.status());
+}
+
+grpc::ServerUnaryReactor* DemonstrationServiceImpl::ListTasks(grpc::CallbackServerContext* context,
+                                                              const v1::ListTasksRequest* request,
+                                                              v1::ListTasksResponse* response) {
+  for (v1::Task& task : store_->ListTasks(request->split())) *response->add_tasks() = std::move(task);
+  return FinishNow(context, absl::OkStatus());
+}
+
+grpc::ServerBidiReactor<v1::RecordRequest, v1::RecordAck>* DemonstrationServiceImpl::Record(
+    grpc::CallbackServerContext* context) {
+  auto* reactor = new RecordReactor(this, context);
+  bool refuse;
+  {
+    absl::MutexLock lock(&mu_);
+    refuse = shutting_down_;
+    streams_.insert(reactor);
+  }
+  reactor->Begin(refuse);
+  return reactor;
+}
+
+void DemonstrationServiceImpl::Unregister(RecordReactor* reactor) {
+  absl::MutexLock lock(&mu_);
+  streams_.erase(reactor);
+}
+
+void DemonstrationServiceImpl::BeginShutdown(absl::Duration timeout) {
+  std::vector<RecordReactor*> streams;
+  {
+    absl::MutexLock lock(&mu_);
+    shutting_down_ = true;
+    streams.assign(streams_.begin(), streams_.end());
+    // Shutdown() only takes the reactor's own lock and never deletes it
+    // synchronously (OnDone runs later, on a gRPC thread, and needs mu_).
+    for (RecordReactor* reactor : streams) reactor->Shutdown();
+    auto all_done = [this]() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_) { return streams_.empty(); };
+    mu_.AwaitWithTimeout(absl::Condition(&all_done), timeout);
+    if (!streams_.empty()) {
+      METAADAPT_LOG(WARNING) << streams_.size() << " Record streams still open after "
+                             << absl::FormatDuration(timeout);
+    }
+  }
+}
+
+grpc::ServerUnaryReactor* DemonstrationServiceImpl::ListEpisodes(
+    grpc::CallbackServerContext* context, const v1::ListEpisodesRequest* request,
+    v1::ListEpisodesResponse* response) {
+  if (!request->task().empty()) {
+    if (absl::Status s = ValidateTaskName("task", request->task()); !s.ok()) {
+      return FinishNow(context, s);
+    }
+  }
+  absl::StatusOr<std::vector<v1::Episode>> episodes = store_->ListEpisodes(request->task());
+  if (episodes.ok()) {
+    for (v1::Episode& e : *episodes) *response->add_episodes() = std::move(e);
+  }
+  return FinishNow(context, episodes.status());
+}
+
+grpc::ServerUnaryReactor* DemonstrationServiceImpl::GetEpisode(grpc::CallbackServerContext* context,
+                                                               const v1::GetEpisodeRequest* request,
+                                                               v1::GetEpisodeResponse* response) {
+  if (absl::Status s = ValidateEpisodeId("episode_id", request->episode_id()); !s.ok()) {
+    return FinishNow(context, s);
+  }
+  absl::StatusOr<v1::Episode> episode = store_->GetEpisode(request->episode_id());
+  if (!episode.ok()) return FinishNow(context, episode.status());
+  *response->mutable_episode() = *std::move(episode);
+  if (request->include_overrides()) {
+    absl::StatusOr<std::vector<v1::OverrideEvent>> events = store_->GetOverrides(request->episode_id());
+    if (!events.ok()) return FinishNow(context, events.status());
+    for (v1::OverrideEvent& e : *events) *response->add_overrides() = std::move(e);
+  }
+  return FinishNow(context, absl::OkStatus());
+}
+
+grpc::ServerWriteReactor<v1::Step>* DemonstrationServiceImpl::ReadSteps(
+    grpc::CallbackServerContext* context, const v1::ReadStepsRequest* request) {
+  if (absl::Status s = ValidateEpisodeId("episode_id", request->episode_id()); !s.ok()) {
+    class Refuse final : public grpc::ServerWriteReactor<v1::Step> {
+     public:
+      explicit Refuse(const absl::Status& s) { Finish(ToGrpcStatus(s)); }
+      void OnDone() override { delete this; }
+    };
+    return new Refuse(s);
+  }
+  return new ReadStepsReactor(store_, *request);
+}
+
+grpc::ServerUnaryReactor* DemonstrationServiceImpl::DeleteEpisode(
+    grpc::CallbackServerContext* context, const v1::DeleteEpisodeRequest* request,
+    v1::DeleteEpisodeResponse* response) {
+  if (absl::Status s = ValidateEpisodeId("episode_id", request->episode_id()); !s.ok()) {
+    return FinishNow(context, s);
+  }
+  grpc::ServerUnaryReactor* reactor = context->DefaultReactor();
+  registry_.Delete(request->episode_id(),
+                   [reactor, response](absl::StatusOr<v1::DeleteEpisodeResponse> result) {
+                     if (result.ok()) *response = *std::move(result);
+                     reactor->Finish(ToGrpcStatus(result.status()));
+                   });
+  return reactor;
+}
+
+grpc::ServerUnaryReactor* DemonstrationServiceImpl::GetStats(grpc::CallbackServerContext* context,
+                                                             const v1::GetStatsRequest* request,
+                                                             v1::GetStatsResponse* response) {
+  absl::StatusOr<v1::GetStatsResponse> stats = store_->Stats();
+  if (stats.ok()) *response = *std::move(stats);
+  return FinishNow(context, stats.status());
+}
+
+}  // namespace metaadapt::service

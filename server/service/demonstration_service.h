@@ -1,0 +1,84 @@
+// DemonstrationService over gRPC's callback API. Handlers are thin: they
+// check fields, call the store or a RecordSession, and finish with the
+// status converted by ToGrpcStatus. Reads run on the calling gRPC thread
+// (short SQLite queries); writes are queued to the store's writer thread and
+// the RPC finishes from its callback, so no handler waits on a commit.
+//
+// Thread safety: all methods are called by gRPC from many threads; the
+// service's own state (the set of open Record streams) is guarded by mu_.
+#ifndef METAADAPT_SERVER_SERVICE_DEMONSTRATION_SERVICE_H_
+#define METAADAPT_SERVER_SERVICE_DEMONSTRATION_SERVICE_H_
+
+#include <memory>
+
+#include "absl/base/thread_annotations.h"
+#include "absl/container/flat_hash_set.h"
+#include "absl/synchronization/mutex.h"
+#include "absl/time/time.h"
+#include "metaadapt/v1/demonstration.grpc.pb.h"
+#include "server/service/episode_registry.h"
+#include "server/service/record_session.h"
+#include "server/storage/store.h"
+
+namespace metaadapt::service {
+
+class RecordReactor;
+
+struct DemonstrationServiceOptions {
+  RecordLimits limits;
+  // A Record stream stops reading once this many of its writes are queued
+  // and resumes at half: bounds the memory one fast client can pin.
+  int max_pending_writes_per_stream = 2048;
+};
+
+class DemonstrationServiceImpl final : public v1::DemonstrationService::CallbackService {
+ public:
+  DemonstrationServiceImpl(storage::Store* store, DemonstrationServiceOptions options);
+  ~DemonstrationServiceImpl() override;
+
+  grpc::ServerUnaryReactor* CreateTask(grpc::CallbackServerContext* context,
+                                       const v1::CreateTaskRequest* request,
+                                       v1::Task* response) override;
+  grpc::ServerUnaryReactor* GetTask(grpc::CallbackServerContext* context,
+                                    const v1::GetTaskRequest* request, v1::Task* response) override;
+  grpc::ServerUnaryReactor* ListTasks(grpc::CallbackServerContext* context,
+                                      const v1::ListTasksRequest* request,
+                                      v1::ListTasksResponse* response) override;
+  grpc::ServerBidiReactor<v1::RecordRequest, v1::RecordAck>* Record(
+      grpc::CallbackServerContext* context) override;
+  grpc::ServerUnaryReactor* ListEpisodes(grpc::CallbackServerContext* context,
+                                         const v1::ListEpisodesRequest* request,
+                                         v1::ListEpisodesResponse* response) override;
+  grpc::ServerUnaryReactor* GetEpisode(grpc::CallbackServerContext* context,
+                                       const v1::GetEpisodeRequest* request,
+                                       v1::GetEpisodeResponse* response) override;
+  grpc::ServerWriteReactor<v1::Step>* ReadSteps(grpc::CallbackServerContext* context,
+                                                const v1::ReadStepsRequest* request) override;
+  grpc::ServerUnaryReactor* DeleteEpisode(grpc::CallbackServerContext* context,
+                                          const v1::DeleteEpisodeRequest* request,
+                                          v1::DeleteEpisodeResponse* response) override;
+  grpc::ServerUnaryReactor* GetStats(grpc::CallbackServerContext* context,
+                                     const v1::GetStatsRequest* request,
+                                     v1::GetStatsResponse* response) override;
+
+  // Ends every open Record stream with UNAVAILABLE once its queued writes are
+  // committed and acked, refuses new ones, and waits (up to `timeout`) for
+  // them to finish.
+  void BeginShutdown(absl::Duration timeout) ABSL_LOCKS_EXCLUDED(mu_);
+
+ private:
+  friend class RecordReactor;
+  void Unregister(RecordReactor* reactor) ABSL_LOCKS_EXCLUDED(mu_);
+
+  storage::Store* const store_;
+  const DemonstrationServiceOptions options_;
+  EpisodeRegistry registry_;
+
+  absl::Mutex mu_;  // guards streams_ and shutting_down_
+  absl::flat_hash_set<RecordReactor*> streams_ ABSL_GUARDED_BY(mu_);
+  bool shutting_down_ ABSL_GUARDED_BY(mu_) = false;
+};
+
+}  // namespace metaadapt::service
+
+#endif  // METAADAPT_SERVER_SERVICE_DEMONSTRATION_SERVICE_H_

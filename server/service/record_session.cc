@@ -1,0 +1,454 @@
+#include "server/service/record_session.h"
+
+#include "absl/strings/ascii.h"
+#include "absl/strings/str_cat.h"
+#include "common/hash.h"
+#include "common/status.h"
+
+namespace metaadapt::service {
+namespace {
+
+bool IdChar(char c, bool allow_colon) {
+  return absl::ascii_isalnum(c) || c == '.' || c == '_' || c == '-' || (allow_colon && c == ':');
+}
+
+absl::Status ValidateName(absl::string_view field, absl::string_view what, absl::string_view value,
+                          bool allow_colon) {
+  if (value.empty()) return absl::InvalidArgumentError(absl::StrCat(field, ": empty"));
+  if (value.size() > 128) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(field, ": ", value.size(), " characters; at most 128"));
+  }
+  for (char c : value) {
+    if (!IdChar(c, allow_colon)) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          field, ": '", value.substr(0, 64), "' is not a valid ", what, " (use [A-Za-z0-9._",
+          allow_colon ? ":" : "", "-])"));
+    }
+  }
+  return absl::OkStatus();
+}
+
+// The content of a step, everything but its episode and index.
+uint64_t StepContentHash(const v1::Step& step) {
+  HashBuilder h;
+  h.Add(step.timestamp_ns());
+  const v1::Observation& obs = step.observation();
+  h.Add(int64_t{obs.kind_case()});
+  if (obs.has_image()) {
+    h.Add(int64_t{obs.image().encoding()}).Add(int64_t{obs.image().width()})
+        .Add(int64_t{obs.image().height()}).Add(obs.image().data());
+  } else if (obs.has_features()) {
+    const auto& values = obs.features().values();
+    h.Add(absl::string_view(reinterpret_cast<const char*>(values.data()),
+                           values.size() * sizeof(float)));
+  }
+  h.Add(step.has_expert_action() ? int64_t{step.expert_action()} : int64_t{-1} << 40);
+  h.Add(step.has_agent_action() ? int64_t{step.agent_action()} : int64_t{-1} << 40);
+  h.Add(int64_t{step.expert_in_control()});
+  return h.Finish();
+}
+
+absl::Status ValidateLabels(absl::string_view field,
+                            const google::protobuf::Map<std::string, std::string>& labels,
+                            const RecordLimits& limits) {
+  if (static_cast<int>(labels.size()) > limits.max_labels) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(field, ": ", labels.size(), " labels; at most ", limits.max_labels));
+  }
+  for (const auto& [key, value] : labels) {
+    if (key.empty() || static_cast<int>(key.size() + value.size()) > limits.max_label_bytes) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          field, "[\"", key.substr(0, 64), "\"]: keys must be non-empty and key plus value at most ",
+          limits.max_label_bytes, " bytes"));
+    }
+  }
+  return absl::OkStatus();
+}
+
+absl::Status ValidateAction(absl::string_view field, int32_t action, const EpisodeState& state,
+                            int64_t index) {
+  const int32_t count = state.task.task.action_count();
+  if (action < 0 || action >= count) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "step ", index, " of episode '", state.start.episode_id(), "': ", field, " ", action,
+        " is outside [0, ", count, ") of task '", state.task.task.name(), "'"));
+  }
+  return absl::OkStatus();
+}
+
+storage::ObsKind KindOf(v1::ImageEncoding encoding) {
+  switch (encoding) {
+    case v1::IMAGE_ENCODING_JPEG: return storage::ObsKind::kJpeg;
+    case v1::IMAGE_ENCODING_RAW_RGB8: return storage::ObsKind::kRawRgb8;
+    default: return storage::ObsKind::kPng;
+  }
+}
+
+std::string DescribeShape(const storage::EpisodeShape& shape) {
+  if (shape.kind == storage::ObsKind::kFeatures) {
+    return absl::StrCat("feature vectors of dimension ", shape.feature_dim);
+  }
+  return absl::StrCat(shape.width, "x", shape.height, "x", shape.channels, " images");
+}
+
+}  // namespace
+
+absl::Status ValidateEpisodeId(absl::string_view field, absl::string_view episode_id) {
+  return ValidateName(field, "episode id", episode_id, /*allow_colon=*/true);
+}
+
+absl::Status ValidateTaskName(absl::string_view field, absl::string_view name) {
+  return ValidateName(field, "task name", name, /*allow_colon=*/false);
+}
+
+RecordSession::~RecordSession() { Close(); }
+
+void RecordSession::SetSink(Sink* sink) {
+  absl::MutexLock lock(&mu_);
+  sink_ = sink;
+}
+
+void RecordSession::Close() {
+  if (closed_) return;
+  closed_ = true;
+  for (auto& [id, state] : open_) {
+    absl::MutexLock lock(&state->mu);
+    --state->open_streams;
+  }
+  open_.clear();
+}
+
+absl::Status RecordSession::Handle(const v1::RecordRequest& request) {
+  switch (request.kind_case()) {
+    case v1::RecordRequest::kStart: return HandleStart(request.start());
+    case v1::RecordRequest::kStep: return HandleStep(request.step());
+    case v1::RecordRequest::kOverrideEvent: return HandleOverride(request.override_event());
+    case v1::RecordRequest::kEnd: return HandleEnd(request.end());
+    case v1::RecordRequest::kQuery: return HandleQuery(request.query());
+    case v1::RecordRequest::KIND_NOT_SET: break;
+  }
+  return absl::InvalidArgumentError(
+      "request: empty RecordRequest; set one of start, step, override_event, end, query");
+}
+
+storage::Store::Done RecordSession::AfterWrite(std::shared_ptr<EpisodeState> state,
+                                               std::function<void(EpisodeState&)> commit) {
+  pending_.fetch_add(1);
+  return [self = shared_from_this(), state = std::move(state),
+          commit = std::move(commit)](const absl::Status& status) {
+    self->Completed(state, status, commit);
+  };
+}
+
+void RecordSession::Completed(const std::shared_ptr<EpisodeState>& state, const absl::Status& status,
+                              const std::function<void(EpisodeState&)>& commit) {
+  v1::RecordAck ack;
+  {
+    absl::MutexLock lock(&state->mu);
+    if (status.ok()) {
+      if (commit) commit(*state);
+    } else {
+      state->poisoned = true;
+    }
+    ack = state->Ack();
+  }
+  if (!status.ok()) registry_->Evict(state);
+  const bool idle = pending_.fetch_sub(1) == 1;
+  absl::MutexLock lock(&mu_);
+  if (sink_ == nullptr) return;
+  if (status.ok()) {
+    sink_->OnAck(ack);
+  } else {
+    sink_->OnWriteFailed(Annotate(status, absl::StrCat("episode '", state->start.episode_id(),
+                                                       "': write failed")));
+  }
+  if (idle) sink_->OnIdle();
+}
+
+void RecordSession::QueueUnknownAck(const std::string& episode_id) {
+  pending_.fetch_add(1);
+  store_->AfterQueuedWrites([self = shared_from_this(), episode_id](const absl::Status&) {
+    v1::RecordAck ack;
+    ack.set_episode_id(episode_id);
+    ack.set_known(false);
+    const bool idle = self->pending_.fetch_sub(1) == 1;
+    absl::MutexLock lock(&self->mu_);
+    if (self->sink_ == nullptr) return;
+    self->sink_->OnAck(ack);
+    if (idle) self->sink_->OnIdle();
+  });
+}
+
+absl::StatusOr<std::shared_ptr<EpisodeState>> RecordSession::OpenEpisode(
+    const std::string& field, const std::string& episode_id) {
+  RETURN_IF_ERROR(ValidateEpisodeId(field, episode_id));
+  auto it = open_.find(episode_id);
+  if (it == open_.end()) {
+    return absl::FailedPreconditionError(absl::StrCat(
+        field, ": episode '", episode_id,
+        "' was not started on this stream; send its EpisodeStart first"));
+  }
+  return it->second;
+}
+
+absl::Status RecordSession::HandleStart(const v1::EpisodeStart& start) {
+  RETURN_IF_ERROR(ValidateEpisodeId("start.episode_id", start.episode_id()));
+  RETURN_IF_ERROR(ValidateTaskName("start.task", start.task()));
+  if (start.source() != v1::SOURCE_EXPERT && start.source() != v1::SOURCE_AGENT &&
+      start.source() != v1::SOURCE_HUMAN) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("start.source: must be SOURCE_EXPERT, SOURCE_AGENT or SOURCE_HUMAN (episode '",
+                     start.episode_id(), "')"));
+  }
+  if (start.trial() < 0) {
+    return absl::InvalidArgumentError(absl::StrCat("start.trial: ", start.trial(), " is negative"));
+  }
+  if (start.policy_version() < 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("start.policy_version: ", start.policy_version(), " is negative"));
+  }
+  RETURN_IF_ERROR(ValidateLabels("start.labels", start.labels(), limits_));
+
+  if (auto it = open_.find(start.episode_id()); it != open_.end()) {
+    // Started again on the same stream: allowed if identical (a client that
+    // re-sends its start to learn the resume point).
+    if (it->second->start.task() != start.task()) {
+      return absl::AlreadyExistsError(absl::StrCat("start.episode_id: episode '", start.episode_id(),
+                                                   "' already exists on task '",
+                                                   it->second->start.task(), "'"));
+    }
+    store_->AfterQueuedWrites(AfterWrite(it->second, nullptr));
+    return absl::OkStatus();
+  }
+  absl::StatusOr<EpisodeRegistry::Opened> opened = registry_->Open(
+      start, [this](std::shared_ptr<EpisodeState> state) { return AfterWrite(std::move(state), nullptr); });
+  if (!opened.ok()) {
+    return Annotate(opened.status(), absl::StrCat("start of episode '", start.episode_id(), "'"));
+  }
+  if (!opened->created) store_->AfterQueuedWrites(AfterWrite(opened->state, nullptr));
+  open_[start.episode_id()] = opened->state;
+  return absl::OkStatus();
+}
+
+absl::Status RecordSession::HandleStep(const v1::Step& step) {
+  ASSIGN_OR_RETURN(std::shared_ptr<EpisodeState> state,
+                   OpenEpisode("step.episode_id", step.episode_id()));
+  const int64_t index = step.index();
+  const std::string& id = step.episode_id();
+  auto where = [&] { return absl::StrCat("step ", index, " of episode '", id, "'"); };
+  if (index < 0) {
+    return absl::InvalidArgumentError(absl::StrCat("step.index: ", index, " is negative (episode '",
+                                                   id, "')"));
+  }
+  const uint64_t hash = StepContentHash(step);
+  storage::StepRow row;
+  {
+    absl::MutexLock lock(&state->mu);
+    if (state->poisoned) {
+      return absl::UnavailableError(absl::StrCat(where(), ": the episode was deleted or a write "
+                                                          "failed; reconnect and resume"));
+    }
+    const int64_t accepted = static_cast<int64_t>(state->hashes.size());
+    if (index < accepted) {
+      if (state->hashes[index] != hash) {
+        return absl::AlreadyExistsError(absl::StrCat(
+            where(), ": index ", index, " is already stored with different content"));
+      }
+      // An identical resend: nothing to store, but the client gets an ack.
+    } else if (state->end_accepted) {
+      return absl::FailedPreconditionError(
+          absl::StrCat(where(), ": the episode has ended (", accepted, " steps)"));
+    } else if (index > accepted) {
+      return absl::InvalidArgumentError(absl::StrCat("step.index: episode '", id, "' expected step ",
+                                                     accepted, ", received ", index, " (a gap)"));
+    }
+    if (index == accepted) {
+      if (step.timestamp_ns() < 0) {
+        return absl::InvalidArgumentError(
+            absl::StrCat(where(), ": step.timestamp_ns ", step.timestamp_ns(), " is negative"));
+      }
+      if (step.has_expert_action()) {
+        RETURN_IF_ERROR(ValidateAction("step.expert_action", step.expert_action(), *state, index));
+      }
+      if (step.has_agent_action()) {
+        RETURN_IF_ERROR(ValidateAction("step.agent_action", step.agent_action(), *state, index));
+      }
+      storage::EpisodeShape shape;
+      const v1::Observation& obs = step.observation();
+      if (obs.has_image()) {
+        absl::StatusOr<ImageShape> image = ValidateImage(obs.image(), limits_.image);
+        if (!image.ok()) return Annotate(image.status(), where());
+        shape.kind = KindOf(obs.image().encoding());
+        shape.width = image->width;
+        shape.height = image->height;
+        shape.channels = image->channels;
+        row.obs = obs.image().data();
+        row.obs_width = obs.image().width();
+        row.obs_height = obs.image().height();
+      } else if (obs.has_features()) {
+        RETURN_IF_ERROR(Annotate(ValidateFeatures(obs.features()), where()));
+        if (obs.features().values_size() > limits_.max_feature_dim) {
+          return absl::InvalidArgumentError(absl::StrCat(
+              where(), ": observation.features has ", obs.features().values_size(),
+              " values; at most ", limits_.max_feature_dim));
+        }
+        shape.kind = storage::ObsKind::kFeatures;
+        shape.feature_dim = obs.features().values_size();
+        row.obs = PackFeatures(
+            std::span<const float>(obs.features().values().data(), obs.features().values_size()));
+      } else {
+        return absl::InvalidArgumentError(
+            absl::StrCat(where(), ": observation: empty; set image or features"));
+      }
+      if (state->shape.has_value()) {
+        const storage::EpisodeShape& have = *state->shape;
+        const bool both_images = have.kind != storage::ObsKind::kFeatures &&
+                                 shape.kind != storage::ObsKind::kFeatures;
+        const bool same = both_images ? (have.width == shape.width && have.height == shape.height &&
+                                         have.channels == shape.channels)
+                                      : (have.kind == shape.kind && have.feature_dim == shape.feature_dim);
+        if (!same) {
+          return absl::InvalidArgumentError(
+              absl::StrCat(where(), ": observation is ", DescribeShape(shape), " but the episode's "
+                           "first step fixed ", DescribeShape(have)));
+        }
+      } else {
+        state->shape = shape;
+        row.sets_shape = shape;
+      }
+      row.episode_id = state->id;
+      row.index = index;
+      row.timestamp_ns = step.timestamp_ns();
+      if (step.has_expert_action()) row.expert_action = step.expert_action();
+      if (step.has_agent_action()) row.agent_action = step.agent_action();
+      row.expert_in_control = step.expert_in_control();
+      row.content_hash = hash;
+      row.obs_kind = shape.kind;
+      state->hashes.push_back(hash);
+    }
+  }
+  if (row.episode_id == 0) {  // an identical resend
+    store_->AfterQueuedWrites(AfterWrite(state, nullptr));
+    return absl::OkStatus();
+  }
+  store_->InsertStep(std::move(row), AfterWrite(state, [index](EpisodeState& s) {
+                       s.committed_steps = std::max(s.committed_steps, index + 1);
+                     }));
+  return absl::OkStatus();
+}
+
+absl::Status RecordSession::HandleOverride(const v1::OverrideEvent& event) {
+  ASSIGN_OR_RETURN(std::shared_ptr<EpisodeState> state,
+                   OpenEpisode("override_event.episode_id", event.episode_id()));
+  const std::string& id = event.episode_id();
+  if (event.kind() != v1::OverrideEvent::KIND_START && event.kind() != v1::OverrideEvent::KIND_END) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "override_event.kind: must be KIND_START or KIND_END (episode '", id, "')"));
+  }
+  if (static_cast<int>(event.reason().size()) > limits_.max_reason_bytes) {
+    return absl::InvalidArgumentError(absl::StrCat("override_event.reason: ", event.reason().size(),
+                                                   " bytes; at most ", limits_.max_reason_bytes));
+  }
+  bool duplicate = false;
+  {
+    absl::MutexLock lock(&state->mu);
+    for (const v1::OverrideEvent& have : state->overrides) {
+      if (have.step_index() == event.step_index() && have.kind() == event.kind()) {
+        if (have.reason() != event.reason()) {
+          return absl::AlreadyExistsError(absl::StrCat(
+              "override_event: episode '", id, "' already has a ",
+              v1::OverrideEvent::Kind_Name(event.kind()), " at step ", event.step_index(),
+              " with reason '", have.reason(), "'"));
+        }
+        duplicate = true;
+      }
+    }
+    if (!duplicate) {
+      const int64_t accepted = static_cast<int64_t>(state->hashes.size());
+      if (state->end_accepted) {
+        return absl::FailedPreconditionError(
+            absl::StrCat("override_event: episode '", id, "' has ended"));
+      }
+      if (event.step_index() < 0 || event.step_index() > accepted) {
+        return absl::InvalidArgumentError(absl::StrCat(
+            "override_event.step_index: ", event.step_index(), " of episode '", id,
+            "' must be a step already sent or the next one (0..", accepted, ")"));
+      }
+      const bool open = !state->overrides.empty() &&
+                        state->overrides.back().kind() == v1::OverrideEvent::KIND_START;
+      if (event.kind() == v1::OverrideEvent::KIND_START && open) {
+        return absl::FailedPreconditionError(absl::StrCat(
+            "override_event: START at step ", event.step_index(), " of episode '", id,
+            "' while the override that started at step ", state->overrides.back().step_index(),
+            " has not ended"));
+      }
+      if (event.kind() == v1::OverrideEvent::KIND_END) {
+        if (!open) {
+          return absl::FailedPreconditionError(absl::StrCat(
+              "override_event: END at step ", event.step_index(), " of episode '", id,
+              "' without an open START"));
+        }
+        if (event.step_index() < state->overrides.back().step_index()) {
+          return absl::InvalidArgumentError(absl::StrCat(
+              "override_event.step_index: END at step ", event.step_index(), " of episode '", id,
+              "' precedes its START at step ", state->overrides.back().step_index()));
+        }
+      }
+      if (state->poisoned) {
+        return absl::UnavailableError(absl::StrCat("override_event: episode '", id,
+                                                   "' was deleted or a write failed"));
+      }
+      state->overrides.push_back(event);
+    }
+  }
+  if (duplicate) {
+    store_->AfterQueuedWrites(AfterWrite(state, nullptr));
+    return absl::OkStatus();
+  }
+  store_->InsertOverride(state->id, event, AfterWrite(state, [](EpisodeState& s) {
+                           ++s.committed_overrides;
+                         }));
+  return absl::OkStatus();
+}
+
+absl::Status RecordSession::HandleEnd(const v1::EpisodeEnd& end) {
+  ASSIGN_OR_RETURN(std::shared_ptr<EpisodeState> state,
+                   OpenEpisode("end.episode_id", end.episode_id()));
+  bool duplicate = false;
+  {
+    absl::MutexLock lock(&state->mu);
+    const int64_t accepted = static_cast<int64_t>(state->hashes.size());
+    if (end.step_count() != accepted) {
+      return absl::InvalidArgumentError(absl::StrCat("end.step_count: episode '", end.episode_id(),
+                                                     "' has ", accepted, " steps, the end says ",
+                                                     end.step_count()));
+    }
+    if (state->poisoned) {
+      return absl::UnavailableError(absl::StrCat("end: episode '", end.episode_id(),
+                                                 "' was deleted or a write failed"));
+    }
+    duplicate = state->end_accepted;
+    state->end_accepted = true;
+  }
+  if (duplicate) {
+    store_->AfterQueuedWrites(AfterWrite(state, nullptr));
+    return absl::OkStatus();
+  }
+  store_->EndEpisode(state->id, end.step_count(),
+                     AfterWrite(state, [](EpisodeState& s) { s.ended = true; }));
+  return absl::OkStatus();
+}
+
+absl::Status RecordSession::HandleQuery(const v1::ResumeQuery& query) {
+  RETURN_IF_ERROR(ValidateEpisodeId("query.episode_id", query.episode_id()));
+  ASSIGN_OR_RETURN(std::shared_ptr<EpisodeState> state, registry_->Find(query.episode_id()));
+  if (state == nullptr) {
+    QueueUnknownAck(query.episode_id());
+  } else {
+    store_->AfterQueuedWrites(AfterWrite(state, nullptr));
+  }
+  return absl::OkStatus();
+}
+
+}  // namespace metaadapt::service

@@ -1,0 +1,109 @@
+#include "server/storage/schema.h"
+
+#include <array>
+
+#include "absl/strings/str_cat.h"
+
+namespace metaadapt::storage {
+namespace {
+
+// Version 1: tasks, episodes, steps, overrides.
+//
+// steps keeps the observation last in the row so that scans of labels and
+// flags never touch the blob's overflow pages. episodes.id is assigned by the
+// server (not AUTOINCREMENT), so that steps can be validated and queued
+// before the episode's own row is committed.
+constexpr char kSchemaV1[] = R"sql(
+CREATE TABLE tasks(
+  id INTEGER PRIMARY KEY,
+  name TEXT NOT NULL UNIQUE,
+  split INTEGER NOT NULL,
+  action_count INTEGER NOT NULL,
+  labels BLOB NOT NULL,             -- serialized metaadapt.v1.Task (labels only)
+  create_time_ns INTEGER NOT NULL
+);
+CREATE TABLE episodes(
+  id INTEGER PRIMARY KEY,
+  episode_key TEXT NOT NULL UNIQUE, -- the client's episode_id
+  task_id INTEGER NOT NULL REFERENCES tasks(id),
+  trial INTEGER NOT NULL,
+  source INTEGER NOT NULL,
+  policy_version INTEGER NOT NULL,
+  labels BLOB NOT NULL,             -- serialized metaadapt.v1.EpisodeStart (labels only)
+  obs_kind INTEGER,                 -- NULL until the first step
+  obs_width INTEGER,
+  obs_height INTEGER,
+  obs_channels INTEGER,
+  feature_dim INTEGER,
+  ended INTEGER NOT NULL DEFAULT 0,
+  final_step_count INTEGER,
+  start_time_ns INTEGER NOT NULL,
+  end_time_ns INTEGER
+);
+CREATE INDEX episodes_by_task ON episodes(task_id);
+CREATE TABLE steps(
+  episode_id INTEGER NOT NULL REFERENCES episodes(id) ON DELETE CASCADE,
+  idx INTEGER NOT NULL,
+  timestamp_ns INTEGER NOT NULL,
+  expert_action INTEGER,            -- NULL: unlabeled
+  agent_action INTEGER,
+  expert_in_control INTEGER NOT NULL,
+  content_hash INTEGER NOT NULL,    -- Hash of the step's content, to recognise resends
+  obs_kind INTEGER NOT NULL,
+  obs_width INTEGER NOT NULL,
+  obs_height INTEGER NOT NULL,
+  obs BLOB NOT NULL,                -- encoded image as received, or float32 features
+  PRIMARY KEY(episode_id, idx)
+);
+CREATE TABLE overrides(
+  id INTEGER PRIMARY KEY,
+  episode_id INTEGER NOT NULL REFERENCES episodes(id) ON DELETE CASCADE,
+  step_index INTEGER NOT NULL,
+  kind INTEGER NOT NULL,            -- metaadapt.v1.OverrideEvent.Kind
+  reason TEXT NOT NULL,
+  UNIQUE(episode_id, step_index, kind)
+);
+)sql";
+
+constexpr std::array<const char*, 1> kMigrations = {kSchemaV1};
+
+}  // namespace
+
+int LatestSchemaVersion() { return static_cast<int>(kMigrations.size()); }
+
+absl::StatusOr<int> SchemaVersion(Database& db) {
+  absl::StatusOr<int64_t> version = db.QueryInt("PRAGMA user_version");
+  if (!version.ok()) return version.status();
+  return static_cast<int>(*version);
+}
+
+absl::Status Migrate(Database& db, int target_version) {
+  if (target_version < 0) target_version = LatestSchemaVersion();
+  if (target_version > LatestSchemaVersion()) {
+    return absl::InvalidArgumentError(absl::StrCat("schema version ", target_version,
+                                                   " is unknown to this build (latest ",
+                                                   LatestSchemaVersion(), ")"));
+  }
+  absl::StatusOr<int> current = SchemaVersion(db);
+  if (!current.ok()) return current.status();
+  if (*current > LatestSchemaVersion()) {
+    return absl::FailedPreconditionError(absl::StrCat(
+        "database '", db.path(), "' has schema version ", *current,
+        ", newer than this server's ", LatestSchemaVersion(), ": upgrade metaadapt-server"));
+  }
+  for (int version = *current; version < target_version; ++version) {
+    absl::StatusOr<Transaction> txn = Transaction::Begin(db);
+    if (!txn.ok()) return txn.status();
+    if (absl::Status s = db.Exec(kMigrations[version]); !s.ok()) {
+      return absl::Status(s.code(), absl::StrCat("migration to schema version ", version + 1,
+                                                 " failed: ", s.message()));
+    }
+    if (absl::Status s = db.Exec(absl::StrCat("PRAGMA user_version=", version + 1)); !s.ok()) {
+      return s;
+    }
+    if (absl::Status s = txn->Commit(); !s.ok()) return s;
+  }
+  return absl::OkStatus();
+}
+
+}  // namespace metaadapt::storage

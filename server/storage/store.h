@@ -1,0 +1,205 @@
+// The demonstration store: tasks, episodes, steps and overrides in one SQLite
+// file (schema.h).
+//
+// Ownership and threads:
+//   Store owns one writer connection, used only by its writer thread, and a
+//   pool of reader connections lent out to any thread. WAL lets readers run
+//   while the writer commits.
+//   Writes are queued (Submit*) and applied by the writer thread in batches,
+//   one transaction per batch ("group commit"): under load, the cost of a
+//   commit is shared by hundreds of steps. A write's callback runs on the
+//   writer thread once its transaction is durable (or has failed); callbacks
+//   must be quick and must not call back into the Store's blocking methods.
+//   If one op of a batch fails, the batch is rolled back and its ops are
+//   replayed one transaction each, so that a bad op cannot take others down.
+//
+// All public methods are thread safe.
+#ifndef METAADAPT_SERVER_STORAGE_STORE_H_
+#define METAADAPT_SERVER_STORAGE_STORE_H_
+
+#include <atomic>
+#include <cstdint>
+#include <deque>
+#include <functional>
+#include <memory>
+#include <optional>
+#include <string>
+#include <thread>
+#include <vector>
+
+#include "absl/base/thread_annotations.h"
+#include "absl/container/flat_hash_map.h"
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "absl/synchronization/mutex.h"
+#include "metaadapt/v1/demonstration.pb.h"
+#include "server/storage/schema.h"
+#include "server/storage/sqlite.h"
+
+namespace metaadapt::storage {
+
+struct StoreOptions {
+  // The SQLite file; created with its schema if absent.
+  std::string path = "./var/metaadapt.db";
+  Synchronous synchronous = Synchronous::kNormal;
+  // Upper bound on write ops per transaction.
+  int max_batch_ops = 512;
+};
+
+// A task as stored, with its row id.
+struct TaskRecord {
+  int64_t id = 0;
+  v1::Task task;
+};
+
+// The shape an episode's first step fixed.
+struct EpisodeShape {
+  ObsKind kind = ObsKind::kPng;
+  int width = 0;      // images: decoded pixels
+  int height = 0;
+  int channels = 0;
+  int feature_dim = 0;  // feature vectors
+};
+
+// What it takes to validate and resume an episode that exists in the file.
+struct EpisodeSnapshot {
+  int64_t id = 0;
+  TaskRecord task;
+  v1::EpisodeStart start;
+  std::optional<EpisodeShape> shape;
+  // step_hashes[i] is the content hash of committed step i; contiguous.
+  std::vector<uint64_t> step_hashes;
+  std::vector<v1::OverrideEvent> overrides;  // in the order received
+  bool ended = false;
+};
+
+// A validated step, ready to insert. obs holds the encoded image bytes as
+// received, or the packed float32 features.
+struct StepRow {
+  int64_t episode_id = 0;
+  int64_t index = 0;
+  int64_t timestamp_ns = 0;
+  std::optional<int32_t> expert_action;
+  std::optional<int32_t> agent_action;
+  bool expert_in_control = false;
+  uint64_t content_hash = 0;
+  ObsKind obs_kind = ObsKind::kPng;
+  int32_t obs_width = 0;   // as declared by the client (0: not declared)
+  int32_t obs_height = 0;
+  std::string obs;
+  // Set on an episode's first step: the shape to record on the episode.
+  std::optional<EpisodeShape> sets_shape;
+};
+
+struct EpisodeRow {
+  int64_t id = 0;
+  int64_t task_id = 0;
+  v1::EpisodeStart start;
+  int64_t start_time_ns = 0;
+};
+
+struct WriterStats {
+  int64_t committed_steps = 0;
+  int64_t transactions = 0;
+  double steps_per_second_10s = 0;
+  double steps_per_second_60s = 0;
+};
+
+class Store {
+ public:
+  using Done = std::function<void(const absl::Status&)>;
+
+  // Opens or creates the file, migrates it, loads the task table and starts
+  // the writer thread.
+  static absl::StatusOr<std::unique_ptr<Store>> Open(const StoreOptions& options);
+  // Commits everything queued, stops the writer, closes the connections.
+  ~Store();
+  Store(const Store&) = delete;
+  Store& operator=(const Store&) = delete;
+
+  // ---- writes (queued; `done` runs on the writer thread after commit) ----
+  void CreateTask(v1::Task task, std::function<void(absl::StatusOr<v1::Task>)> done);
+  void InsertEpisode(EpisodeRow row, Done done);
+  void InsertStep(StepRow row, Done done);
+  void InsertOverride(int64_t episode_id, v1::OverrideEvent event, Done done);
+  void EndEpisode(int64_t episode_id, int64_t step_count, Done done);
+  // Removes an episode with its steps and overrides; reports the counts.
+  void DeleteEpisode(int64_t episode_id,
+                     std::function<void(absl::StatusOr<std::pair<int64_t, int64_t>>)> done);
+  // Calls done once every write queued before it has committed (a barrier;
+  // writes commit in queue order).
+  void AfterQueuedWrites(Done done);
+  // Blocks until every write queued before the call is committed. Returns the
+  // first error of those writes, if any.
+  absl::Status Flush();
+
+  // An id for a new episode, unique in this file (the server is its only
+  // writer).
+  int64_t AllocateEpisodeId() { return next_episode_id_.fetch_add(1); }
+
+  // ---- reads (any thread) ----
+  absl::StatusOr<TaskRecord> FindTask(absl::string_view name) const;
+  std::vector<v1::Task> ListTasks(v1::Split split) const;
+  // nullopt if no such episode.
+  absl::StatusOr<std::optional<EpisodeSnapshot>> LoadEpisode(absl::string_view episode_key);
+  absl::StatusOr<v1::Episode> GetEpisode(absl::string_view episode_key);
+  absl::StatusOr<std::vector<v1::OverrideEvent>> GetOverrides(absl::string_view episode_key);
+  // All episodes, or those of one task (empty name), in id order.
+  absl::StatusOr<std::vector<v1::Episode>> ListEpisodes(absl::string_view task);
+  // Up to max_steps committed steps from index `from`, in index order.
+  absl::StatusOr<std::vector<v1::Step>> ReadSteps(absl::string_view episode_key, int64_t from,
+                                                  int64_t max_steps, bool skip_observations);
+  absl::StatusOr<v1::GetStatsResponse> Stats();
+  WriterStats writer_stats() const;
+  const std::string& path() const { return options_.path; }
+
+ private:
+  struct WriteOp {
+    std::function<absl::Status(Database&)> apply;
+    Done done;
+    int64_t steps = 0;  // steps this op commits, for the ingest counters
+  };
+
+  // Readers are pooled; a lease returns its connection on destruction.
+  class ReaderLease;
+  absl::StatusOr<ReaderLease> AcquireReader();
+  void ReleaseReader(std::unique_ptr<Database> db);
+
+  explicit Store(StoreOptions options) : options_(std::move(options)) {}
+  absl::Status Init();
+  void Enqueue(WriteOp op);
+  void WriterLoop();
+  // Applies ops in one transaction; on failure, one transaction per op.
+  void ApplyBatch(std::vector<WriteOp>& batch);
+  void RecordCommit(int64_t steps);
+  absl::StatusOr<v1::Episode> EpisodeFromRow(Statement& row);
+
+  const StoreOptions options_;
+  std::unique_ptr<Database> writer_db_;  // writer thread only
+  std::thread writer_thread_;
+  std::atomic<int64_t> next_episode_id_{1};
+
+  mutable absl::Mutex queue_mu_;  // guards the write queue and the stop flag
+  std::deque<WriteOp> queue_ ABSL_GUARDED_BY(queue_mu_);
+  bool stopping_ ABSL_GUARDED_BY(queue_mu_) = false;
+
+  mutable absl::Mutex tasks_mu_;  // guards the task cache (name -> record)
+  absl::flat_hash_map<std::string, TaskRecord> tasks_ ABSL_GUARDED_BY(tasks_mu_);
+  absl::flat_hash_map<int64_t, std::string> task_names_ ABSL_GUARDED_BY(tasks_mu_);
+
+  absl::Mutex readers_mu_;  // guards the idle reader connections
+  std::vector<std::unique_ptr<Database>> idle_readers_ ABSL_GUARDED_BY(readers_mu_);
+
+  mutable absl::Mutex stats_mu_;  // guards the ingest counters
+  int64_t committed_steps_ ABSL_GUARDED_BY(stats_mu_) = 0;
+  int64_t transactions_ ABSL_GUARDED_BY(stats_mu_) = 0;
+  // Steps committed per wall-clock second, for the last kRateSeconds seconds.
+  static constexpr int kRateSeconds = 64;
+  int64_t rate_second_[kRateSeconds] ABSL_GUARDED_BY(stats_mu_) = {};
+  int64_t rate_count_[kRateSeconds] ABSL_GUARDED_BY(stats_mu_) = {};
+  int64_t start_time_ns_ = 0;
+};
+
+}  // namespace metaadapt::storage
+
+#endif  // METAADAPT_SERVER_STORAGE_STORE_H_
