@@ -23,6 +23,7 @@
 #define METAADAPT_CLIENT_SIM_RENDER_H_
 
 #include <cstdint>
+#include <string>
 #include <vector>
 
 #include <opencv2/core.hpp>

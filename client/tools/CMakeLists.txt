@@ -1,1 +1,3 @@
-# populated below
+add_executable(metaadapt-ctl ctl_main.cc)
+target_link_libraries(metaadapt-ctl PRIVATE metaadapt::client_lib absl::flags absl::flags_parse
+                      absl::flags_usage metaadapt::warnings)

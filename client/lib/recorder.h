@@ -1,0 +1,139 @@
+// Recorder: the client side of DemonstrationService.Record. It streams an
+// episode's start, steps, override events and end; keeps every message
+// until the server acknowledges it as committed; and when the connection
+// drops (UNAVAILABLE), reconnects with exponential backoff, re-opens its
+// episodes, learns from the acks of those starts what is already stored,
+// and resends the rest. The server recognises a resent message that it
+// already committed, so nothing is lost and nothing is stored twice.
+//
+// Usage:
+//   ASSIGN_OR_RETURN(auto recorder, Recorder::Create({.target = "127.0.0.1:50051"}));
+//   RETURN_IF_ERROR(recorder->StartEpisode(start));
+//   for (...) RETURN_IF_ERROR(recorder->AddStep(step));   // index 0, 1, ...
+//   RETURN_IF_ERROR(recorder->EndEpisode(start.episode_id()));
+//   RETURN_IF_ERROR(recorder->Flush(absl::Seconds(30)));  // all committed
+//
+// Memory: at most max_unacked messages are held; AddStep blocks beyond that
+// until acks arrive (backpressure instead of unbounded buffering).
+//
+// Thread safety: all public methods are thread safe. One background thread
+// writes the stream, another reads its acks.
+#ifndef METAADAPT_CLIENT_LIB_RECORDER_H_
+#define METAADAPT_CLIENT_LIB_RECORDER_H_
+
+#include <cstdint>
+#include <deque>
+#include <memory>
+#include <string>
+#include <thread>
+
+#include <grpcpp/grpcpp.h>
+
+#include "absl/base/thread_annotations.h"
+#include "absl/container/flat_hash_map.h"
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "absl/synchronization/mutex.h"
+#include "absl/time/time.h"
+#include "metaadapt/v1/demonstration.grpc.pb.h"
+
+namespace metaadapt::client {
+
+struct RecorderOptions {
+  // host:port of metaadapt-server.
+  std::string target = "127.0.0.1:50051";
+  // Default: insecure (loopback). Remote robots pass TLS credentials.
+  std::shared_ptr<grpc::ChannelCredentials> credentials;
+  // Messages held until acked; AddStep blocks beyond this.
+  int max_unacked = 4096;
+  // Reconnect backoff: doubles from initial to max, with jitter.
+  absl::Duration initial_backoff = absl::Milliseconds(50);
+  absl::Duration max_backoff = absl::Seconds(2);
+  // Give up (fail with UNAVAILABLE) after this long without a working stream.
+  absl::Duration reconnect_deadline = absl::Seconds(60);
+};
+
+// Committed progress of one episode, as the server last acknowledged it.
+struct EpisodeProgress {
+  int64_t committed_steps = 0;
+  int64_t committed_overrides = 0;
+  bool ended = false;
+};
+
+class Recorder {
+ public:
+  static absl::StatusOr<std::unique_ptr<Recorder>> Create(RecorderOptions options);
+  // Closes (see Close) with a short timeout.
+  ~Recorder();
+  Recorder(const Recorder&) = delete;
+  Recorder& operator=(const Recorder&) = delete;
+
+  // Queues messages for sending. They fail only with the error that ended
+  // the recording (a rejected message, or the reconnect deadline passed),
+  // or FAILED_PRECONDITION for misuse (a step for an unknown episode).
+  absl::Status StartEpisode(const v1::EpisodeStart& start);
+  // step.episode_id names a started episode; step.index must be the next.
+  absl::Status AddStep(v1::Step step);
+  absl::Status AddOverride(v1::OverrideEvent event);
+  // Ends the episode with the number of steps added.
+  absl::Status EndEpisode(const std::string& episode_id);
+
+  // Waits until everything queued is committed. DEADLINE_EXCEEDED on
+  // timeout; the recording's error if it failed.
+  absl::Status Flush(absl::Duration timeout);
+  // Flush, then close the stream. Further calls fail.
+  absl::Status Close(absl::Duration timeout = absl::Seconds(30));
+
+  EpisodeProgress Progress(const std::string& episode_id) const;
+  // Times the stream was re-established after a failure.
+  int reconnects() const;
+  // The first error that ended the recording, or OK.
+  absl::Status status() const;
+
+ private:
+  enum class Kind { kStart, kStep, kOverride, kEnd };
+  struct Item {
+    Kind kind;
+    std::string episode_id;
+    int64_t ordinal;  // step index, or the override's position in its episode
+    v1::RecordRequest request;
+  };
+  struct Episode {
+    v1::EpisodeStart start;
+    int64_t steps_added = 0;
+    int64_t overrides_added = 0;
+    bool end_added = false;
+    EpisodeProgress progress;
+    bool start_acked = false;  // on the current stream
+  };
+
+  explicit Recorder(RecorderOptions options);
+  absl::Status Enqueue(Item item) ABSL_LOCKS_EXCLUDED(mu_);
+  bool Acked(const Item& item) const ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_);
+  void PruneLocked() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_);
+  void HandleAck(const v1::RecordAck& ack) ABSL_LOCKS_EXCLUDED(mu_);
+  void Run();
+  // One stream's life: returns its final status.
+  grpc::Status RunStream();
+
+  const RecorderOptions options_;
+  std::shared_ptr<grpc::Channel> channel_;
+  std::unique_ptr<v1::DemonstrationService::Stub> stub_;
+  std::thread worker_;
+
+  mutable absl::Mutex mu_;  // guards everything below
+  absl::flat_hash_map<std::string, Episode> episodes_ ABSL_GUARDED_BY(mu_);
+  // Unacked messages in the order they were queued; next_send_ is the first
+  // not yet written on the current stream.
+  std::deque<Item> outbox_ ABSL_GUARDED_BY(mu_);
+  size_t next_send_ ABSL_GUARDED_BY(mu_) = 0;
+  bool stream_broken_ ABSL_GUARDED_BY(mu_) = false;
+  bool closing_ ABSL_GUARDED_BY(mu_) = false;
+  bool stopped_ ABSL_GUARDED_BY(mu_) = false;
+  absl::Status error_ ABSL_GUARDED_BY(mu_);
+  int reconnects_ ABSL_GUARDED_BY(mu_) = 0;
+};
+
+}  // namespace metaadapt::client
+
+#endif  // METAADAPT_CLIENT_LIB_RECORDER_H_

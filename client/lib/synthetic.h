@@ -1,0 +1,30 @@
+// Synthetic demonstrations for the quickstart, tests and benchmarks: small
+// rendered scenes whose content changes every step (so frames compress
+// like camera frames do, not like flat colour), with an expert label that
+// is a fixed function of the scene. Deterministic in (seed, step).
+#ifndef METAADAPT_CLIENT_LIB_SYNTHETIC_H_
+#define METAADAPT_CLIENT_LIB_SYNTHETIC_H_
+
+#include <cstdint>
+#include <string>
+
+#include <opencv2/core.hpp>
+
+#include "metaadapt/v1/demonstration.pb.h"
+
+namespace metaadapt::client {
+
+struct SyntheticScene {
+  cv::Mat rgb;           // size x size CV_8UC3, RGB
+  int expert_action = 0;  // in [0, 5): steer towards the target
+};
+
+// Renders step `step` of synthetic episode `seed` at size x size pixels.
+SyntheticScene RenderSyntheticScene(uint64_t seed, int64_t step, int size = 64);
+
+// A ready-to-send step with a PNG observation of RenderSyntheticScene.
+v1::Step SyntheticPngStep(const std::string& episode_id, uint64_t seed, int64_t step, int size = 64);
+
+}  // namespace metaadapt::client
+
+#endif  // METAADAPT_CLIENT_LIB_SYNTHETIC_H_
