@@ -14,6 +14,7 @@ if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
 endif()
 
 option(METAADAPT_BUILD_TESTS "Build unit, integration tests and benchmarks" ON)
+option(METAADAPT_BUILD_SIM "Build the car-racing simulator and its client" ON)
 
 find_package(Threads REQUIRED)
 # Debian ships no protobuf CMake config: module mode.

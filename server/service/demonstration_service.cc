@@ -36,6 +36,9 @@ class RecordReactor final : public grpc::ServerBidiReactor<v1::RecordRequest, v1
 
   void OnReadDone(bool ok) override {
     if (!ok) {
+      // The client half-closed: release its episodes before the status goes
+      // out, so that a client that saw OK can delete them at once.
+      session_->Close();
       absl::MutexLock lock(&mu_);
       read_outstanding_ = false;
       stop_reading_ = true;
@@ -52,6 +55,7 @@ class RecordReactor final : public grpc::ServerBidiReactor<v1::RecordRequest, v1
       }
     }
     absl::Status status = session_->Handle(request_);
+    if (!status.ok()) session_->Close();
     absl::MutexLock lock(&mu_);
     read_outstanding_ = false;
     if (!status.ok()) {

@@ -154,16 +154,19 @@ void RecordSession::Completed(const std::shared_ptr<EpisodeState>& state, const 
     ack = state->Ack();
   }
   if (!status.ok()) registry_->Evict(state);
-  const bool idle = pending_.fetch_sub(1) == 1;
+  // The ack reaches the sink before pending_ drops, so that a sink deciding
+  // whether it may finish always sees either a pending write or the ack.
   absl::MutexLock lock(&mu_);
-  if (sink_ == nullptr) return;
-  if (status.ok()) {
-    sink_->OnAck(ack);
-  } else {
-    sink_->OnWriteFailed(Annotate(status, absl::StrCat("episode '", state->start.episode_id(),
-                                                       "': write failed")));
+  if (sink_ != nullptr) {
+    if (status.ok()) {
+      sink_->OnAck(ack);
+    } else {
+      sink_->OnWriteFailed(Annotate(status, absl::StrCat("episode '", state->start.episode_id(),
+                                                         "': write failed")));
+    }
   }
-  if (idle) sink_->OnIdle();
+  const bool idle = pending_.fetch_sub(1) == 1;
+  if (idle && sink_ != nullptr) sink_->OnIdle();
 }
 
 void RecordSession::QueueUnknownAck(const std::string& episode_id) {
@@ -172,11 +175,10 @@ void RecordSession::QueueUnknownAck(const std::string& episode_id) {
     v1::RecordAck ack;
     ack.set_episode_id(episode_id);
     ack.set_known(false);
-    const bool idle = self->pending_.fetch_sub(1) == 1;
     absl::MutexLock lock(&self->mu_);
-    if (self->sink_ == nullptr) return;
-    self->sink_->OnAck(ack);
-    if (idle) self->sink_->OnIdle();
+    if (self->sink_ != nullptr) self->sink_->OnAck(ack);
+    const bool idle = self->pending_.fetch_sub(1) == 1;
+    if (idle && self->sink_ != nullptr) self->sink_->OnIdle();
   });
 }
 

@@ -67,7 +67,8 @@ class RecordSession : public std::enable_shared_from_this<RecordSession> {
   int pending() const { return pending_.load(); }
 
   // Releases the episodes this stream had open (for DeleteEpisode). Called
-  // when the stream ends.
+  // when the stream stops reading, on the reading thread or after the last
+  // reaction; idempotent. Handle() must not be called after it.
   void Close();
 
  private:

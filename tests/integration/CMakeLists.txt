@@ -1,1 +1,8 @@
-# populated below
+# Integration tests: the real metaadapt-server binary on 127.0.0.1 (port 0)
+# with a temporary SQLite file, real clients.
+metaadapt_test(bad_input_test SOURCES bad_input_test.cc
+  LIBS metaadapt::client_lib metaadapt::proto)
+add_dependencies(bad_input_test metaadapt-server)
+metaadapt_test(record_test SOURCES record_test.cc
+  LIBS metaadapt::client_lib metaadapt::proto metaadapt::health_proto metaadapt::reflection_proto)
+add_dependencies(record_test metaadapt-server)

@@ -1,0 +1,118 @@
+// Helpers for integration tests against the real metaadapt-server process.
+#ifndef METAADAPT_TESTS_INTEGRATION_INTEGRATION_UTIL_H_
+#define METAADAPT_TESTS_INTEGRATION_INTEGRATION_UTIL_H_
+
+#include <memory>
+#include <string>
+#include <vector>
+
+#include <grpcpp/grpcpp.h>
+
+#include "metaadapt/v1/demonstration.grpc.pb.h"
+
+namespace metaadapt::testing {
+
+inline std::unique_ptr<v1::DemonstrationService::Stub> MakeStub(const std::string& address) {
+  return v1::DemonstrationService::NewStub(
+      grpc::CreateChannel(address, grpc::InsecureChannelCredentials()));
+}
+
+inline std::chrono::system_clock::time_point In(int seconds) {
+  return std::chrono::system_clock::now() + std::chrono::seconds(seconds);
+}
+
+inline grpc::Status CreateTask(v1::DemonstrationService::Stub& stub, const std::string& name,
+                               v1::Split split, int action_count = 5) {
+  grpc::ClientContext context;
+  context.set_deadline(In(10));
+  v1::CreateTaskRequest request;
+  request.mutable_task()->set_name(name);
+  request.mutable_task()->set_split(split);
+  request.mutable_task()->set_action_count(action_count);
+  v1::Task task;
+  return stub.CreateTask(&context, request, &task);
+}
+
+inline v1::RecordRequest StartRequest(const std::string& episode, const std::string& task,
+                                      int trial = 0) {
+  v1::RecordRequest r;
+  r.mutable_start()->set_episode_id(episode);
+  r.mutable_start()->set_task(task);
+  r.mutable_start()->set_trial(trial);
+  r.mutable_start()->set_source(v1::SOURCE_EXPERT);
+  return r;
+}
+
+inline v1::Step FeatureStep(const std::string& episode, int64_t index, int dim = 8) {
+  v1::Step step;
+  step.set_episode_id(episode);
+  step.set_index(index);
+  step.set_timestamp_ns(1000 + index);
+  for (int i = 0; i < dim; ++i) {
+    step.mutable_observation()->mutable_features()->add_values(0.25f * i + 0.001f * index);
+  }
+  step.set_expert_action(static_cast<int32_t>(index % 5));
+  return step;
+}
+
+inline v1::RecordRequest AsRequest(v1::Step step) {
+  v1::RecordRequest r;
+  *r.mutable_step() = std::move(step);
+  return r;
+}
+
+inline v1::RecordRequest EndRequest(const std::string& episode, int64_t steps) {
+  v1::RecordRequest r;
+  r.mutable_end()->set_episode_id(episode);
+  r.mutable_end()->set_step_count(steps);
+  return r;
+}
+
+// Sends `requests` on one Record stream, half-closes, reads every ack and
+// returns the final status.
+struct StreamResult {
+  grpc::Status status;
+  std::vector<v1::RecordAck> acks;
+};
+inline StreamResult RunStream(v1::DemonstrationService::Stub& stub,
+                              const std::vector<v1::RecordRequest>& requests, int deadline_s = 30) {
+  grpc::ClientContext context;
+  context.set_deadline(In(deadline_s));
+  auto stream = stub.Record(&context);
+  for (const v1::RecordRequest& r : requests) {
+    if (!stream->Write(r)) break;
+  }
+  stream->WritesDone();
+  StreamResult result;
+  v1::RecordAck ack;
+  while (stream->Read(&ack)) result.acks.push_back(ack);
+  result.status = stream->Finish();
+  return result;
+}
+
+inline std::vector<v1::Step> ReadAll(v1::DemonstrationService::Stub& stub, const std::string& episode,
+                                     grpc::Status* status = nullptr) {
+  grpc::ClientContext context;
+  context.set_deadline(In(30));
+  v1::ReadStepsRequest request;
+  request.set_episode_id(episode);
+  auto reader = stub.ReadSteps(&context, request);
+  std::vector<v1::Step> steps;
+  v1::Step step;
+  while (reader->Read(&step)) steps.push_back(step);
+  grpc::Status s = reader->Finish();
+  if (status != nullptr) *status = s;
+  return steps;
+}
+
+inline int64_t CommittedSteps(const std::vector<v1::RecordAck>& acks, const std::string& episode) {
+  int64_t n = 0;
+  for (const auto& a : acks) {
+    if (a.episode_id() == episode) n = std::max(n, a.committed_steps());
+  }
+  return n;
+}
+
+}  // namespace metaadapt::testing
+
+#endif  // METAADAPT_TESTS_INTEGRATION_INTEGRATION_UTIL_H_

@@ -1,0 +1,412 @@
+// The Record protocol end to end: the real server binary, the client
+// library's Recorder, a loopback proxy that cuts connections, restarts and
+// crashes of the server, and the read-back of everything, byte for byte.
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+
+#include <filesystem>
+#include <thread>
+
+#include <google/protobuf/util/message_differencer.h>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
+#include "client/lib/recorder.h"
+#include "client/lib/synthetic.h"
+#include "common/observation.h"
+#include "grpc/health/v1/health.grpc.pb.h"
+#include "grpc/reflection/v1alpha/reflection.grpc.pb.h"
+#include "tests/integration/integration_util.h"
+#include "tests/testing/server_process.h"
+#include "tests/testing/status_matchers.h"
+#include "tests/testing/tcp_proxy.h"
+
+namespace metaadapt::testing {
+namespace {
+
+using ::google::protobuf::util::MessageDifferencer;
+using ::testing::HasSubstr;
+
+class RecordTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    dir_ = MakeTempDir("metaadapt-record");
+    server_ = std::make_unique<ServerProcess>(METAADAPT_SERVER_BINARY, dir_ + "/db.sqlite");
+    ASSERT_OK(server_->Start());
+    stub_ = MakeStub(server_->address());
+    ASSERT_TRUE(CreateTask(*stub_, "train", v1::SPLIT_TRAIN).ok());
+    ASSERT_TRUE(CreateTask(*stub_, "test", v1::SPLIT_TEST).ok());
+  }
+  void TearDown() override {
+    server_.reset();
+    std::filesystem::remove_all(dir_);
+  }
+
+  void Restart() {
+    ASSERT_OK_AND_ASSIGN(int code, server_->Stop());
+    ASSERT_EQ(code, 0) << server_->ReadLog();
+    ASSERT_OK(server_->Start());
+    stub_ = MakeStub(server_->address());
+  }
+
+  static v1::EpisodeStart Start(const std::string& id, const std::string& task, int trial = 0) {
+    return StartRequest(id, task, trial).start();
+  }
+
+  void ExpectStored(const std::string& id, const std::vector<v1::Step>& sent) {
+    grpc::Status status;
+    std::vector<v1::Step> got = ReadAll(*stub_, id, &status);
+    ASSERT_TRUE(status.ok()) << status.error_message();
+    ASSERT_EQ(got.size(), sent.size()) << "episode " << id;
+    for (size_t i = 0; i < got.size(); ++i) {
+      ASSERT_TRUE(MessageDifferencer::Equals(got[i], sent[i]))
+          << "episode " << id << " step " << i << " differs:\n" << got[i].ShortDebugString().substr(0, 300);
+    }
+  }
+
+  v1::Episode GetEpisode(const std::string& id, std::vector<v1::OverrideEvent>* overrides = nullptr) {
+    grpc::ClientContext context;
+    v1::GetEpisodeRequest request;
+    request.set_episode_id(id);
+    request.set_include_overrides(true);
+    v1::GetEpisodeResponse response;
+    grpc::Status status = stub_->GetEpisode(&context, request, &response);
+    EXPECT_TRUE(status.ok()) << status.error_message();
+    if (overrides != nullptr) overrides->assign(response.overrides().begin(), response.overrides().end());
+    return response.episode();
+  }
+
+  std::string dir_;
+  std::unique_ptr<ServerProcess> server_;
+  std::unique_ptr<v1::DemonstrationService::Stub> stub_;
+};
+
+// Every observation kind, with and without labels, read back identical.
+TEST_F(RecordTest, RecorderEpisodesReadBackByteIdenticalAfterRestart) {
+  client::RecorderOptions options;
+  options.target = server_->address();
+  ASSERT_OK_AND_ASSIGN(auto recorder, client::Recorder::Create(options));
+  std::map<std::string, std::vector<v1::Step>> sent;
+  // PNG frames.
+  ASSERT_OK(recorder->StartEpisode(Start("png", "train")));
+  for (int i = 0; i < 50; ++i) {
+    v1::Step step = client::SyntheticPngStep("png", 3, i);
+    if (i % 7 == 0) step.clear_expert_action();  // unlabeled steps are allowed
+    if (i % 5 == 0) step.set_expert_in_control(true);
+    sent["png"].push_back(step);
+    ASSERT_OK(recorder->AddStep(step));
+  }
+  ASSERT_OK(recorder->EndEpisode("png"));
+  // JPEG and raw frames.
+  ASSERT_OK(recorder->StartEpisode(Start("jpeg", "test")));
+  ASSERT_OK(recorder->StartEpisode(Start("raw", "test", 1)));
+  for (int i = 0; i < 20; ++i) {
+    client::SyntheticScene scene = client::RenderSyntheticScene(4, i, 48);
+    cv::Mat bgr;
+    cv::cvtColor(scene.rgb, bgr, cv::COLOR_RGB2BGR);
+    std::vector<unsigned char> jpeg;
+    ASSERT_TRUE(cv::imencode(".jpg", bgr, jpeg));
+    v1::Step j;
+    j.set_episode_id("jpeg");
+    j.set_index(i);
+    j.set_timestamp_ns(i * 20'000'000);
+    j.mutable_observation()->mutable_image()->set_encoding(v1::IMAGE_ENCODING_JPEG);
+    j.mutable_observation()->mutable_image()->set_data(std::string(jpeg.begin(), jpeg.end()));
+    j.mutable_observation()->mutable_image()->set_width(48);
+    j.set_agent_action(i % 5);
+    v1::Step r;
+    r.set_episode_id("raw");
+    r.set_index(i);
+    *r.mutable_observation()->mutable_image() = MakeRawRgb8(scene.rgb);
+    r.set_expert_action(scene.expert_action);
+    sent["jpeg"].push_back(j);
+    sent["raw"].push_back(r);
+    ASSERT_OK(recorder->AddStep(j));  // two episodes interleaved on one stream
+    ASSERT_OK(recorder->AddStep(r));
+  }
+  ASSERT_OK(recorder->EndEpisode("jpeg"));
+  ASSERT_OK(recorder->EndEpisode("raw"));
+  // Feature vectors with overrides.
+  ASSERT_OK(recorder->StartEpisode(Start("features", "train", 2)));
+  for (int i = 0; i < 30; ++i) {
+    v1::Step step = FeatureStep("features", i, 16);
+    sent["features"].push_back(step);
+    ASSERT_OK(recorder->AddStep(step));
+    if (i == 10 || i == 20) {
+      v1::OverrideEvent event;
+      event.set_episode_id("features");
+      event.set_step_index(i);
+      event.set_kind(i == 10 ? v1::OverrideEvent::KIND_START : v1::OverrideEvent::KIND_END);
+      event.set_reason("off_centreline");
+      ASSERT_OK(recorder->AddOverride(event));
+    }
+  }
+  ASSERT_OK(recorder->EndEpisode("features"));
+  ASSERT_OK(recorder->Close(absl::Seconds(30)));
+  EXPECT_EQ(recorder->Progress("features").committed_steps, 30);
+  EXPECT_TRUE(recorder->Progress("features").ended);
+
+  for (const auto& [id, steps] : sent) ExpectStored(id, steps);
+  Restart();
+  for (const auto& [id, steps] : sent) ExpectStored(id, steps);
+
+  std::vector<v1::OverrideEvent> overrides;
+  v1::Episode features = GetEpisode("features", &overrides);
+  EXPECT_EQ(features.step_count(), 30);
+  EXPECT_EQ(features.override_count(), 2);
+  EXPECT_EQ(features.observation_kind(), "features");
+  EXPECT_EQ(features.feature_dim(), 16);
+  EXPECT_TRUE(features.ended());
+  ASSERT_EQ(overrides.size(), 2u);
+  EXPECT_EQ(overrides[0].kind(), v1::OverrideEvent::KIND_START);
+  EXPECT_EQ(overrides[1].step_index(), 20);
+  v1::Episode png = GetEpisode("png");
+  EXPECT_EQ(png.width(), 64);
+  EXPECT_EQ(png.channels(), 3);
+  EXPECT_EQ(png.labeled_step_count(), 50 - 8);  // indices 0, 7, ..., 49 unlabeled
+
+  grpc::ClientContext context;
+  v1::GetStatsResponse stats;
+  ASSERT_TRUE(stub_->GetStats(&context, v1::GetStatsRequest(), &stats).ok());
+  EXPECT_EQ(stats.train_steps(), 80);
+  EXPECT_EQ(stats.test_steps(), 40);
+  EXPECT_GT(stats.database_bytes(), 0);
+}
+
+TEST_F(RecordTest, ResentStepsAreAcceptedAndNotStoredTwice) {
+  std::vector<v1::RecordRequest> first = {StartRequest("e", "train")};
+  for (int i = 0; i < 10; ++i) first.push_back(AsRequest(FeatureStep("e", i)));
+  StreamResult r1 = RunStream(*stub_, first);
+  ASSERT_TRUE(r1.status.ok()) << r1.status.error_message();
+  ASSERT_EQ(CommittedSteps(r1.acks, "e"), 10);
+
+  // A reconnecting client: the ack of its start says where to resume; it
+  // resends an overlap anyway.
+  std::vector<v1::RecordRequest> second = {StartRequest("e", "train")};
+  for (int i = 5; i < 15; ++i) second.push_back(AsRequest(FeatureStep("e", i)));
+  second.push_back(EndRequest("e", 15));
+  StreamResult r2 = RunStream(*stub_, second);
+  ASSERT_TRUE(r2.status.ok()) << r2.status.error_message();
+  ASSERT_FALSE(r2.acks.empty());
+  EXPECT_EQ(r2.acks.front().committed_steps(), 10);  // the resume point
+  EXPECT_EQ(CommittedSteps(r2.acks, "e"), 15);
+  EXPECT_TRUE(r2.acks.back().ended());
+  std::vector<v1::Step> expected;
+  for (int i = 0; i < 15; ++i) expected.push_back(FeatureStep("e", i));
+  ExpectStored("e", expected);
+}
+
+TEST_F(RecordTest, ResumeQueryReportsProgressAndUnknownEpisodes) {
+  StreamResult r1 = RunStream(*stub_, {StartRequest("q", "train"), AsRequest(FeatureStep("q", 0)),
+                                       AsRequest(FeatureStep("q", 1))});
+  ASSERT_TRUE(r1.status.ok());
+  v1::RecordRequest known, unknown;
+  known.mutable_query()->set_episode_id("q");
+  unknown.mutable_query()->set_episode_id("never-seen");
+  StreamResult r2 = RunStream(*stub_, {known, unknown});
+  ASSERT_TRUE(r2.status.ok()) << r2.status.error_message();
+  ASSERT_EQ(r2.acks.size(), 2u);
+  EXPECT_TRUE(r2.acks[0].known());
+  EXPECT_EQ(r2.acks[0].committed_steps(), 2);
+  EXPECT_FALSE(r2.acks[1].known());
+  EXPECT_EQ(r2.acks[1].episode_id(), "never-seen");
+}
+
+TEST_F(RecordTest, RecorderResumesAcrossConnectionCutsWithoutLossOrDuplication) {
+  ASSERT_OK_AND_ASSIGN(auto proxy, TcpProxy::Start(server_->port()));
+  client::RecorderOptions options;
+  options.target = proxy->address();
+  options.max_unacked = 256;
+  ASSERT_OK_AND_ASSIGN(auto recorder, client::Recorder::Create(options));
+  std::vector<v1::Step> sent;
+  constexpr int kSteps = 1500;
+  ASSERT_OK(recorder->StartEpisode(Start("cut", "train")));
+  int cuts = 0;
+  for (int i = 0; i < kSteps; ++i) {
+    v1::Step step = client::SyntheticPngStep("cut", 9, i);
+    sent.push_back(step);
+    ASSERT_OK(recorder->AddStep(step));
+    if (i % 400 == 399) cuts += proxy->CutAll() > 0 ? 1 : 0;  // mid-stream
+  }
+  ASSERT_OK(recorder->EndEpisode("cut"));
+  ASSERT_OK(recorder->Flush(absl::Seconds(60)));
+  EXPECT_GE(cuts, 1);
+  EXPECT_GE(recorder->reconnects(), cuts);
+  EXPECT_GE(proxy->connections_accepted(), 2);
+  ExpectStored("cut", sent);
+  EXPECT_TRUE(GetEpisode("cut").ended());
+}
+
+TEST_F(RecordTest, RecorderRidesThroughAServerRestart) {
+  ASSERT_OK_AND_ASSIGN(auto proxy, TcpProxy::Start(server_->port()));
+  client::RecorderOptions options;
+  options.target = proxy->address();
+  ASSERT_OK_AND_ASSIGN(auto recorder, client::Recorder::Create(options));
+  std::vector<v1::Step> sent;
+  ASSERT_OK(recorder->StartEpisode(Start("restart", "train")));
+  for (int i = 0; i < 300; ++i) {
+    sent.push_back(FeatureStep("restart", i));
+    ASSERT_OK(recorder->AddStep(sent.back()));
+    if (i == 150) {
+      ASSERT_OK(recorder->Flush(absl::Seconds(30)));
+      Restart();  // graceful: open streams end with UNAVAILABLE
+      proxy->SetTarget(server_->port());
+    }
+  }
+  ASSERT_OK(recorder->EndEpisode("restart"));
+  ASSERT_OK(recorder->Flush(absl::Seconds(60)));
+  EXPECT_GE(recorder->reconnects(), 1);
+  ExpectStored("restart", sent);
+}
+
+TEST_F(RecordTest, GracefulShutdownEndsOpenStreamsWithUnavailableAndKeepsAckedSteps) {
+  grpc::ClientContext context;
+  auto stream = stub_->Record(&context);
+  ASSERT_TRUE(stream->Write(StartRequest("open", "train")));
+  for (int i = 0; i < 5; ++i) ASSERT_TRUE(stream->Write(AsRequest(FeatureStep("open", i))));
+  v1::RecordAck ack;
+  int64_t committed = 0;
+  for (int i = 0; i < 50 && committed < 5 && stream->Read(&ack); ++i) committed = ack.committed_steps();
+  ASSERT_EQ(committed, 5);
+  std::thread stopper([&] {
+    absl::StatusOr<int> code = server_->Stop();
+    EXPECT_TRUE(code.ok() && *code == 0) << server_->ReadLog();
+  });
+  while (stream->Read(&ack)) {
+  }
+  grpc::Status status = stream->Finish();
+  stopper.join();
+  EXPECT_EQ(status.error_code(), grpc::StatusCode::UNAVAILABLE) << status.error_message();
+  EXPECT_THAT(status.error_message(), HasSubstr("shutting down"));
+  EXPECT_THAT(server_->ReadLog(), HasSubstr("stopped cleanly"));
+  ASSERT_OK(server_->Start());
+  stub_ = MakeStub(server_->address());
+  EXPECT_EQ(ReadAll(*stub_, "open").size(), 5u);
+}
+
+TEST_F(RecordTest, AcknowledgedStepsSurviveACrash) {
+  grpc::ClientContext context;
+  auto stream = stub_->Record(&context);
+  ASSERT_TRUE(stream->Write(StartRequest("crash", "train")));
+  std::vector<v1::Step> sent;
+  for (int i = 0; i < 200; ++i) {
+    sent.push_back(client::SyntheticPngStep("crash", 5, i));
+    ASSERT_TRUE(stream->Write(AsRequest(sent.back())));
+  }
+  v1::RecordAck ack;
+  int64_t acked = 0;
+  for (int i = 0; i < 1000 && acked < 100 && stream->Read(&ack); ++i) acked = ack.committed_steps();
+  ASSERT_GE(acked, 100);
+  server_->Kill();  // SIGKILL: no shutdown, no checkpoint
+  context.TryCancel();
+  (void)stream->Finish();
+  ASSERT_OK(server_->Start());
+  stub_ = MakeStub(server_->address());
+  std::vector<v1::Step> stored = ReadAll(*stub_, "crash");
+  ASSERT_GE(static_cast<int64_t>(stored.size()), acked);
+  for (size_t i = 0; i < stored.size(); ++i) ASSERT_TRUE(MessageDifferencer::Equals(stored[i], sent[i]));
+  // The client resumes from what the server says it has.
+  v1::RecordRequest query;
+  query.mutable_query()->set_episode_id("crash");
+  StreamResult resumed = RunStream(*stub_, {query});
+  ASSERT_EQ(resumed.acks.size(), 1u);
+  EXPECT_EQ(resumed.acks[0].committed_steps(), static_cast<int64_t>(stored.size()));
+  std::vector<v1::RecordRequest> rest = {StartRequest("crash", "train")};
+  for (size_t i = stored.size(); i < sent.size(); ++i) rest.push_back(AsRequest(sent[i]));
+  rest.push_back(EndRequest("crash", 200));
+  ASSERT_TRUE(RunStream(*stub_, rest).status.ok());
+  ExpectStored("crash", sent);
+}
+
+TEST_F(RecordTest, DeleteEpisodeWaitsForItsEndAndRemovesEverything) {
+  grpc::ClientContext record_context;
+  auto stream = stub_->Record(&record_context);
+  ASSERT_TRUE(stream->Write(StartRequest("del", "train")));
+  ASSERT_TRUE(stream->Write(AsRequest(FeatureStep("del", 0))));
+  v1::RecordAck ack;
+  ASSERT_TRUE(stream->Read(&ack));
+  while (ack.committed_steps() < 1) ASSERT_TRUE(stream->Read(&ack));
+  {
+    grpc::ClientContext context;
+    v1::DeleteEpisodeRequest request;
+    request.set_episode_id("del");
+    v1::DeleteEpisodeResponse response;
+    EXPECT_THAT(stub_->DeleteEpisode(&context, request, &response),
+                StatusIs(absl::StatusCode::kFailedPrecondition, HasSubstr("open Record stream")));
+  }
+  stream->WritesDone();
+  while (stream->Read(&ack)) {
+  }
+  ASSERT_TRUE(stream->Finish().ok());
+  grpc::ClientContext context;
+  v1::DeleteEpisodeRequest request;
+  request.set_episode_id("del");
+  v1::DeleteEpisodeResponse response;
+  ASSERT_TRUE(stub_->DeleteEpisode(&context, request, &response).ok());
+  EXPECT_EQ(response.deleted_steps(), 1);
+  grpc::ClientContext get_context;
+  v1::GetEpisodeRequest get;
+  get.set_episode_id("del");
+  v1::GetEpisodeResponse got;
+  EXPECT_THAT(stub_->GetEpisode(&get_context, get, &got), StatusIs(absl::StatusCode::kNotFound, HasSubstr("del")));
+  // The id is free again.
+  ASSERT_TRUE(RunStream(*stub_, {StartRequest("del", "test")}).status.ok());
+}
+
+TEST_F(RecordTest, HealthServesAndReflectionDescribesEveryService) {
+  auto channel = grpc::CreateChannel(server_->address(), grpc::InsecureChannelCredentials());
+  {
+    auto health = grpc::health::v1::Health::NewStub(channel);
+    grpc::ClientContext context;
+    grpc::health::v1::HealthCheckRequest request;
+    grpc::health::v1::HealthCheckResponse response;
+    ASSERT_TRUE(health->Check(&context, request, &response).ok());
+    EXPECT_EQ(response.status(), grpc::health::v1::HealthCheckResponse::SERVING);
+  }
+  // What grpcurl does for `list` and `describe`.
+  auto reflection = grpc::reflection::v1alpha::ServerReflection::NewStub(channel);
+  grpc::ClientContext context;
+  auto stream = reflection->ServerReflectionInfo(&context);
+  grpc::reflection::v1alpha::ServerReflectionRequest list;
+  list.set_list_services("");
+  ASSERT_TRUE(stream->Write(list));
+  grpc::reflection::v1alpha::ServerReflectionResponse response;
+  ASSERT_TRUE(stream->Read(&response));
+  std::set<std::string> services;
+  for (const auto& s : response.list_services_response().service()) services.insert(s.name());
+  EXPECT_TRUE(services.contains("metaadapt.v1.DemonstrationService"));
+  EXPECT_TRUE(services.contains("grpc.health.v1.Health"));
+  for (const std::string symbol : {"grpc.health.v1.Health", "metaadapt.v1.DemonstrationService"}) {
+    grpc::reflection::v1alpha::ServerReflectionRequest describe;
+    describe.set_file_containing_symbol(symbol);
+    ASSERT_TRUE(stream->Write(describe));
+    ASSERT_TRUE(stream->Read(&response));
+    EXPECT_FALSE(response.has_error_response()) << symbol << ": " << response.error_response().error_message();
+    EXPECT_GT(response.file_descriptor_response().file_descriptor_proto_size(), 0) << symbol;
+  }
+  stream->WritesDone();
+  EXPECT_TRUE(stream->Finish().ok());
+}
+
+TEST_F(RecordTest, ListEpisodesFiltersByTaskAndCounts) {
+  ASSERT_TRUE(RunStream(*stub_, {StartRequest("a1", "train"), AsRequest(FeatureStep("a1", 0)),
+                                 AsRequest(FeatureStep("a1", 1)), EndRequest("a1", 2)})
+                  .status.ok());
+  ASSERT_TRUE(RunStream(*stub_, {StartRequest("b1", "test"), AsRequest(FeatureStep("b1", 0))}).status.ok());
+  grpc::ClientContext context;
+  v1::ListEpisodesRequest request;
+  request.set_task("train");
+  v1::ListEpisodesResponse response;
+  ASSERT_TRUE(stub_->ListEpisodes(&context, request, &response).ok());
+  ASSERT_EQ(response.episodes_size(), 1);
+  EXPECT_EQ(response.episodes(0).episode_id(), "a1");
+  EXPECT_EQ(response.episodes(0).step_count(), 2);
+  EXPECT_TRUE(response.episodes(0).ended());
+  grpc::ClientContext unknown_context;
+  request.set_task("nope");
+  EXPECT_THAT(stub_->ListEpisodes(&unknown_context, request, &response),
+              StatusIs(absl::StatusCode::kNotFound, HasSubstr("nope")));
+}
+
+}  // namespace
+}  // namespace metaadapt::testing

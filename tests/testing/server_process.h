@@ -1,0 +1,50 @@
+// Runs the real metaadapt-server binary for integration tests and
+// benchmarks: on 127.0.0.1, port 0 (the server writes the port it bound to
+// --port_file), with a database file the caller chooses.
+//
+// Thread safety: one thread drives a ServerProcess.
+#ifndef METAADAPT_TESTS_TESTING_SERVER_PROCESS_H_
+#define METAADAPT_TESTS_TESTING_SERVER_PROCESS_H_
+
+#include <sys/types.h>
+
+#include <string>
+#include <vector>
+
+#include "absl/status/statusor.h"
+
+namespace metaadapt::testing {
+
+// A fresh, empty directory under $TMPDIR (or /tmp), removed by the caller.
+std::string MakeTempDir(const std::string& prefix);
+
+class ServerProcess {
+ public:
+  // binary: path of metaadapt-server. extra_args are appended.
+  ServerProcess(std::string binary, std::string db_path, std::vector<std::string> extra_args = {});
+  ~ServerProcess();  // kills the process if still running
+
+  // Starts and waits (up to 20 s) until the port is known and the server
+  // answers.
+  absl::Status Start();
+  // SIGTERM and wait; returns the exit code (0 for a clean shutdown).
+  absl::StatusOr<int> Stop();
+  // SIGKILL and wait: a crash.
+  void Kill();
+  bool running() const { return pid_ > 0; }
+
+  int port() const { return port_; }
+  std::string address() const { return "127.0.0.1:" + std::to_string(port_); }
+  const std::string& log_path() const { return log_path_; }
+  std::string ReadLog() const;
+
+ private:
+  std::string binary_, db_path_, port_file_, log_path_;
+  std::vector<std::string> extra_args_;
+  pid_t pid_ = -1;
+  int port_ = 0;
+};
+
+}  // namespace metaadapt::testing
+
+#endif  // METAADAPT_TESTS_TESTING_SERVER_PROCESS_H_
