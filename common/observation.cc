@@ -35,6 +35,38 @@ absl::Status CheckPngHeader(absl::string_view data, const ImageLimits& limits) {
   return absl::OkStatus();
 }
 
+// Reads the size from a JPEG's start-of-frame marker without decoding.
+absl::Status CheckJpegHeader(absl::string_view data, const ImageLimits& limits) {
+  const auto* p = reinterpret_cast<const unsigned char*>(data.data());
+  const size_t n = data.size();
+  size_t i = 2;  // after SOI
+  while (i + 4 <= n) {
+    if (p[i] != 0xFF) break;
+    const unsigned char marker = p[i + 1];
+    if (marker == 0xFF) {  // fill byte
+      ++i;
+      continue;
+    }
+    const size_t length = (size_t{p[i + 2]} << 8) | p[i + 3];
+    const bool sof = marker >= 0xC0 && marker <= 0xCF && marker != 0xC4 && marker != 0xC8 &&
+                     marker != 0xCC;
+    if (sof) {
+      if (i + 9 > n) break;
+      const int height = (p[i + 5] << 8) | p[i + 6];
+      const int width = (p[i + 7] << 8) | p[i + 8];
+      if (width == 0 || height == 0 || width > limits.max_side || height > limits.max_side) {
+        return absl::InvalidArgumentError(absl::StrCat("observation.image: JPEG of ", width, "x",
+                                                       height, " pixels; each side must be 1 to ",
+                                                       limits.max_side));
+      }
+      return absl::OkStatus();
+    }
+    if (length < 2) break;
+    i += 2 + length;
+  }
+  return absl::InvalidArgumentError("observation.image.data: JPEG without a readable frame header");
+}
+
 absl::Status CheckDeclared(const v1::EncodedImage& image, int width, int height) {
   if ((image.width() != 0 && image.width() != width) ||
       (image.height() != 0 && image.height() != height)) {
@@ -56,11 +88,17 @@ absl::StatusOr<cv::Mat> DecodeCompressed(const v1::EncodedImage& image, const Im
     if (data.size() < 4 || p[0] != 0xFF || p[1] != 0xD8) {
       return absl::InvalidArgumentError("observation.image.data: not a JPEG file (bad signature)");
     }
+    if (absl::Status s = CheckJpegHeader(data, limits); !s.ok()) return s;
   }
   const cv::Mat buffer(1, static_cast<int>(data.size()), CV_8U, const_cast<char*>(data.data()));
+  // Validation decodes every frame an RPC thread receives: decode into a
+  // buffer kept per thread, so that a stream of same-sized frames reuses one
+  // allocation instead of touching fresh pages for each.
+  thread_local cv::Mat scratch;
   cv::Mat decoded;
   try {
-    decoded = cv::imdecode(buffer, cv::IMREAD_UNCHANGED);
+    cv::imdecode(buffer, cv::IMREAD_UNCHANGED, &scratch);
+    decoded = scratch;
   } catch (const cv::Exception& e) {
     decoded.release();
   }

@@ -8,6 +8,7 @@
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
 #include "absl/flags/usage.h"
+#include "absl/synchronization/mutex.h"
 #include "common/log.h"
 #include "server/server.h"
 
@@ -22,6 +23,9 @@ ABSL_FLAG(std::string, port_file, "", "write the bound port to this file once se
 int main(int argc, char** argv) {
   absl::SetProgramUsageMessage("metaadapt training service: stores demonstrations and serves them");
   absl::ParseCommandLine(argc, argv);
+  // Abseil's lock-cycle detection costs a graph update per lock on every
+  // ingested step; the tests run it, production does not.
+  absl::SetMutexDeadlockDetectionMode(absl::OnDeadlockCycle::kIgnore);
 
   metaadapt::ServerOptions options;
   options.listen = absl::GetFlag(FLAGS_listen);

@@ -70,7 +70,9 @@ void Server::Shutdown() {
   grpc_server_->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(2));
   grpc_server_->Wait();
   absl::Status flushed = store_->Flush();
-  if (!flushed.ok()) METAADAPT_LOG(ERROR) << "final flush: " << flushed;
+  if (!flushed.ok()) {
+    METAADAPT_LOG(ERROR) << "a write failed since the server started: " << flushed;
+  }
   demonstrations_.reset();
   store_.reset();  // joins the writer, checkpoints the WAL, closes the file
   METAADAPT_LOG(INFO) << "database closed";

@@ -223,7 +223,22 @@ grpc::Status Recorder::RunStream() {
       Item& item = outbox_[next_send_++];
       // A start already re-sent at the top of this stream is skipped.
       if (item.kind == Kind::kStart && episodes_.at(item.episode_id).start_acked) continue;
-      request = item.request;
+      if (item.kind != Kind::kStep) {
+        request = item.request;
+      } else {
+        // Consecutive steps go out as one StepBatch: whatever has queued up
+        // since the last write, so batching adds no latency.
+        v1::StepBatch* batch = request.mutable_steps();
+        size_t bytes = item.request.step().ByteSizeLong();
+        *batch->add_steps() = item.request.step();
+        while (next_send_ < outbox_.size() && outbox_[next_send_].kind == Kind::kStep &&
+               batch->steps_size() < options_.max_batch_steps &&
+               bytes < static_cast<size_t>(options_.max_batch_bytes)) {
+          const v1::Step& next = outbox_[next_send_++].request.step();
+          bytes += next.ByteSizeLong();
+          *batch->add_steps() = next;
+        }
+      }
       more = next_send_ < outbox_.size();
     }
     ok = stream->Write(request, more ? grpc::WriteOptions().set_buffer_hint() : grpc::WriteOptions());

@@ -46,6 +46,10 @@ struct RecorderOptions {
   std::shared_ptr<grpc::ChannelCredentials> credentials;
   // Messages held until acked; AddStep blocks beyond this.
   int max_unacked = 4096;
+  // Consecutive queued steps are sent as one StepBatch of at most this many
+  // steps or (about) this many bytes; 1 sends every step on its own.
+  int max_batch_steps = 64;
+  int max_batch_bytes = 1 << 20;
   // Reconnect backoff: doubles from initial to max, with jitter.
   absl::Duration initial_backoff = absl::Milliseconds(50);
   absl::Duration max_backoff = absl::Seconds(2);

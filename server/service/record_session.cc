@@ -126,10 +126,16 @@ absl::Status RecordSession::Handle(const v1::RecordRequest& request) {
     case v1::RecordRequest::kOverrideEvent: return HandleOverride(request.override_event());
     case v1::RecordRequest::kEnd: return HandleEnd(request.end());
     case v1::RecordRequest::kQuery: return HandleQuery(request.query());
+    case v1::RecordRequest::kSteps:
+      if (request.steps().steps_size() == 0) {
+        return absl::InvalidArgumentError("steps: empty StepBatch");
+      }
+      for (const v1::Step& step : request.steps().steps()) RETURN_IF_ERROR(HandleStep(step));
+      return absl::OkStatus();
     case v1::RecordRequest::KIND_NOT_SET: break;
   }
   return absl::InvalidArgumentError(
-      "request: empty RecordRequest; set one of start, step, override_event, end, query");
+      "request: empty RecordRequest; set one of start, step, steps, override_event, end, query");
 }
 
 storage::Store::Done RecordSession::AfterWrite(std::shared_ptr<EpisodeState> state,

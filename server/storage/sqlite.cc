@@ -10,6 +10,10 @@ absl::Status SqliteStatus(int code, sqlite3* db, absl::string_view context) {
   if (code == SQLITE_OK || code == SQLITE_DONE || code == SQLITE_ROW) return absl::OkStatus();
   const std::string message =
       absl::StrCat(context, ": sqlite: ", db != nullptr ? sqlite3_errmsg(db) : sqlite3_errstr(code));
+  if (code == SQLITE_CONSTRAINT_FOREIGNKEY) {
+    // A row that refers to a missing one (an episode deleted meanwhile).
+    return absl::FailedPreconditionError(message);
+  }
   switch (code & 0xff) {
     case SQLITE_CONSTRAINT: return absl::AlreadyExistsError(message);
     case SQLITE_BUSY:

@@ -193,7 +193,12 @@ void Store::ApplyBatch(std::vector<WriteOp>& batch) {
       RETURN_IF_ERROR(op.apply(*writer_db_));
       return txn.Commit();
     }();
-    if (one.ok()) RecordCommit(op.steps);
+    if (one.ok()) {
+      RecordCommit(op.steps);
+    } else {
+      absl::MutexLock lock(&stats_mu_);
+      if (first_write_error_.ok()) first_write_error_ = one;
+    }
     op.done(one);
   }
 }
@@ -239,7 +244,16 @@ void Store::AfterQueuedWrites(Done done) {
 absl::Status Store::Flush() {
   auto promise = std::make_shared<std::promise<absl::Status>>();
   std::future<absl::Status> future = promise->get_future();
-  AfterQueuedWrites([promise](const absl::Status& status) { promise->set_value(status); });
+  AfterQueuedWrites([this, promise](const absl::Status& status) {
+    // Writes apply in queue order, so any failure recorded by now is of a
+    // write queued before this barrier.
+    absl::Status first_error;
+    {
+      absl::MutexLock lock(&stats_mu_);
+      first_error = first_write_error_;
+    }
+    promise->set_value(status.ok() ? first_error : status);
+  });
   return future.get();
 }
 

@@ -130,7 +130,8 @@ class Store {
   // writes commit in queue order).
   void AfterQueuedWrites(Done done);
   // Blocks until every write queued before the call is committed. Returns the
-  // first error of those writes, if any.
+  // first error of those writes, if any (the first write that failed since the
+  // Store was opened; each write's own callback also reports its error).
   absl::Status Flush();
 
   // An id for a new episode, unique in this file (the server is its only
@@ -193,6 +194,7 @@ class Store {
   mutable absl::Mutex stats_mu_;  // guards the ingest counters
   int64_t committed_steps_ ABSL_GUARDED_BY(stats_mu_) = 0;
   int64_t transactions_ ABSL_GUARDED_BY(stats_mu_) = 0;
+  absl::Status first_write_error_ ABSL_GUARDED_BY(stats_mu_);  // for Flush
   // Steps committed per wall-clock second, for the last kRateSeconds seconds.
   static constexpr int kRateSeconds = 64;
   int64_t rate_second_[kRateSeconds] ABSL_GUARDED_BY(stats_mu_) = {};

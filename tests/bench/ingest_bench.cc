@@ -24,6 +24,8 @@
 
 #include <grpcpp/grpcpp.h>
 
+#include "absl/synchronization/mutex.h"
+
 #include "client/lib/recorder.h"
 #include "client/lib/synthetic.h"
 #include "metaadapt/v1/demonstration.grpc.pb.h"
@@ -180,6 +182,7 @@ EndToEnd EndToEndRate(const std::string& dir, const Frames& frames, int total, i
 
 int main(int argc, char** argv) {
   using namespace metaadapt::bench;
+  absl::SetMutexDeadlockDetectionMode(absl::OnDeadlockCycle::kIgnore);  // as the server does
   int reps = 5, total = 8000;
   for (int i = 1; i < argc; ++i) {
     if (std::strncmp(argv[i], "--reps=", 7) == 0) reps = std::atoi(argv[i] + 7);

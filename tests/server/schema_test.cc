@@ -1,0 +1,271 @@
+// Migrations by PRAGMA user_version: a fresh file reaches the latest version,
+// every older version migrates with its data, a newer file is refused.
+#include "server/storage/schema.h"
+
+#include <filesystem>
+#include <functional>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+
+#include "absl/strings/str_cat.h"
+#include "server/storage/sqlite.h"
+#include "tests/testing/server_process.h"
+#include "tests/testing/status_matchers.h"
+
+namespace metaadapt::storage {
+namespace {
+
+using ::metaadapt::testing::StatusIs;
+using ::testing::ElementsAre;
+using ::testing::HasSubstr;
+using ::testing::IsSupersetOf;
+
+std::vector<std::string> Names(Database& db, const std::string& type) {
+  std::vector<std::string> names;
+  absl::StatusOr<Statement> q = db.PrepareUncached(absl::StrCat(
+      "SELECT name FROM sqlite_master WHERE type = '", type, "' AND name NOT LIKE 'sqlite_%' "
+      "ORDER BY name"));
+  EXPECT_TRUE(q.ok()) << q.status();
+  if (!q.ok()) return names;
+  while (true) {
+    absl::StatusOr<bool> row = q->Step();
+    EXPECT_TRUE(row.ok()) << row.status();
+    if (!row.ok() || !*row) break;
+    names.emplace_back(q->ColumnText(0));
+  }
+  return names;
+}
+
+// The whole schema as SQL text, to tell whether a file was touched.
+std::string SchemaSql(Database& db) {
+  std::string sql;
+  absl::StatusOr<Statement> q = db.PrepareUncached("SELECT sql FROM sqlite_master ORDER BY name");
+  EXPECT_TRUE(q.ok()) << q.status();
+  while (q.ok()) {
+    absl::StatusOr<bool> row = q->Step();
+    if (!row.ok() || !*row) break;
+    absl::StrAppend(&sql, q->ColumnText(0), ";\n");
+  }
+  return sql;
+}
+
+class SchemaTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    dir_ = metaadapt::testing::MakeTempDir("schema_test");
+    ASSERT_FALSE(dir_.empty());
+    path_ = dir_ + "/test.db";
+  }
+  void TearDown() override { std::filesystem::remove_all(dir_); }
+  std::unique_ptr<Database> Open() {
+    absl::StatusOr<std::unique_ptr<Database>> db = Database::Open(path_, OpenOptions());
+    EXPECT_TRUE(db.ok()) << db.status();
+    return db.ok() ? *std::move(db) : nullptr;
+  }
+
+  std::string dir_, path_;
+};
+
+TEST_F(SchemaTest, FreshFileMigratesToTheLatestVersionWithAllTables) {
+  std::unique_ptr<Database> db = Open();
+  ASSERT_NE(db, nullptr);
+  ASSERT_OK_AND_ASSIGN(int before, SchemaVersion(*db));
+  EXPECT_EQ(before, 0);
+  ASSERT_OK(Migrate(*db));
+  ASSERT_OK_AND_ASSIGN(int after, SchemaVersion(*db));
+  EXPECT_EQ(after, LatestSchemaVersion());
+  EXPECT_THAT(Names(*db, "table"), IsSupersetOf({"episodes", "overrides", "steps", "tasks"}));
+  EXPECT_THAT(Names(*db, "index"), IsSupersetOf({"episodes_by_task"}));
+}
+
+TEST_F(SchemaTest, LatestVersionIsAtLeastOne) { EXPECT_GE(LatestSchemaVersion(), 1); }
+
+TEST_F(SchemaTest, MigratingTwiceChangesNothing) {
+  std::unique_ptr<Database> db = Open();
+  ASSERT_NE(db, nullptr);
+  ASSERT_OK(Migrate(*db));
+  const std::string schema = SchemaSql(*db);
+  ASSERT_OK(Migrate(*db));
+  EXPECT_EQ(SchemaSql(*db), schema);
+  ASSERT_OK_AND_ASSIGN(int version, SchemaVersion(*db));
+  EXPECT_EQ(version, LatestSchemaVersion());
+}
+
+TEST_F(SchemaTest, MigrateToVersionZeroLeavesAnEmptyFile) {
+  std::unique_ptr<Database> db = Open();
+  ASSERT_NE(db, nullptr);
+  ASSERT_OK(Migrate(*db, 0));
+  ASSERT_OK_AND_ASSIGN(int version, SchemaVersion(*db));
+  EXPECT_EQ(version, 0);
+  EXPECT_THAT(Names(*db, "table"), ::testing::IsEmpty());
+}
+
+TEST_F(SchemaTest, TargetVersionUnknownToThisBuildIsInvalidArgument) {
+  std::unique_ptr<Database> db = Open();
+  ASSERT_NE(db, nullptr);
+  EXPECT_THAT(Migrate(*db, LatestSchemaVersion() + 1),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("unknown to this build")));
+  ASSERT_OK_AND_ASSIGN(int version, SchemaVersion(*db));
+  EXPECT_EQ(version, 0);
+}
+
+TEST_F(SchemaTest, FileFromANewerServerIsRefusedAndNotModified) {
+  const int newer = LatestSchemaVersion() + 1;
+  std::string schema;
+  {
+    std::unique_ptr<Database> db = Open();
+    ASSERT_NE(db, nullptr);
+    ASSERT_OK(db->Exec("CREATE TABLE future_table(x INTEGER); INSERT INTO future_table VALUES(9)"));
+    ASSERT_OK(db->Exec(absl::StrCat("PRAGMA user_version=", newer)));
+    schema = SchemaSql(*db);
+  }
+  {
+    std::unique_ptr<Database> db = Open();
+    ASSERT_NE(db, nullptr);
+    EXPECT_THAT(Migrate(*db), StatusIs(absl::StatusCode::kFailedPrecondition,
+                                       HasSubstr(absl::StrCat("schema version ", newer))));
+    EXPECT_THAT(Migrate(*db, 0), StatusIs(absl::StatusCode::kFailedPrecondition, HasSubstr("newer")));
+  }
+  std::unique_ptr<Database> db = Open();
+  ASSERT_NE(db, nullptr);
+  ASSERT_OK_AND_ASSIGN(int version, SchemaVersion(*db));
+  EXPECT_EQ(version, newer);
+  EXPECT_EQ(SchemaSql(*db), schema);
+  ASSERT_OK_AND_ASSIGN(int64_t x, db->QueryInt("SELECT x FROM future_table"));
+  EXPECT_EQ(x, 9);
+}
+
+TEST_F(SchemaTest, FailedMigrationLeavesTheFileAtTheOldVersion) {
+  // A table that the last CREATE of version 1 collides with: the tables
+  // created before it in the same step must be rolled back too.
+  std::unique_ptr<Database> db = Open();
+  ASSERT_NE(db, nullptr);
+  ASSERT_OK(db->Exec("CREATE TABLE overrides(x INTEGER)"));
+  EXPECT_THAT(Migrate(*db), StatusIs(absl::StatusCode::kUnknown,
+                                     HasSubstr("migration to schema version 1 failed")));
+  ASSERT_OK_AND_ASSIGN(int version, SchemaVersion(*db));
+  EXPECT_EQ(version, 0);
+  EXPECT_THAT(Names(*db, "table"), ElementsAre("overrides"));
+  // The connection is not left inside a transaction.
+  ASSERT_OK_AND_ASSIGN(Transaction txn, Transaction::Begin(*db));
+  ASSERT_OK(txn.Commit());
+}
+
+TEST_F(SchemaTest, LatestSchemaEnforcesForeignKeysAndCascades) {
+  std::unique_ptr<Database> db = Open();
+  ASSERT_NE(db, nullptr);
+  ASSERT_OK(Migrate(*db));
+  EXPECT_FALSE(db->Exec("INSERT INTO episodes(id, episode_key, task_id, trial, source, "
+                        "policy_version, labels, start_time_ns) VALUES(1, 'e', 99, 0, 1, 0, x'', 0)")
+                   .ok())
+      << "an episode of a missing task was accepted";
+  ASSERT_OK(db->Exec(
+      "INSERT INTO tasks(id, name, split, action_count, labels, create_time_ns) "
+      "VALUES(1, 't', 1, 5, x'', 0);"
+      "INSERT INTO episodes(id, episode_key, task_id, trial, source, policy_version, labels, "
+      "start_time_ns) VALUES(1, 'e', 1, 0, 1, 0, x'', 0);"
+      "INSERT INTO steps(episode_id, idx, timestamp_ns, expert_in_control, content_hash, obs_kind, "
+      "obs_width, obs_height, obs) VALUES(1, 0, 0, 0, 0, 4, 0, 0, x'0000803f');"
+      "INSERT INTO overrides(episode_id, step_index, kind, reason) VALUES(1, 0, 1, 'r');"
+      "DELETE FROM episodes WHERE id = 1;"));
+  ASSERT_OK_AND_ASSIGN(int64_t steps, db->QueryInt("SELECT COUNT(*) FROM steps"));
+  ASSERT_OK_AND_ASSIGN(int64_t overrides, db->QueryInt("SELECT COUNT(*) FROM overrides"));
+  EXPECT_EQ(steps, 0);
+  EXPECT_EQ(overrides, 0);
+}
+
+// ---- every earlier version migrates to the latest, keeping its data ----
+//
+// kSeeds[v] writes rows valid at schema version v and returns a check that
+// they survived migration to the latest version. When a migration is added,
+// add the seed of the version it migrates from; the test below fails until
+// then.
+struct Seed {
+  std::function<absl::Status(Database&)> write;
+  std::function<void(Database&)> check;
+};
+
+const std::vector<Seed>& Seeds() {
+  static const auto* seeds = new std::vector<Seed>{
+      // Version 0: an empty file. Nothing to keep.
+      {[](Database&) { return absl::OkStatus(); }, [](Database&) {}},
+      // Version 1: a task, an episode with its shape, a step, an override.
+      {[](Database& db) {
+         return db.Exec(
+             "INSERT INTO tasks(id, name, split, action_count, labels, create_time_ns) "
+             "VALUES(3, 'seed-task', 2, 5, x'0a01', 11);"
+             "INSERT INTO episodes(id, episode_key, task_id, trial, source, policy_version, "
+             "labels, obs_kind, obs_width, obs_height, obs_channels, feature_dim, ended, "
+             "final_step_count, start_time_ns, end_time_ns) "
+             "VALUES(7, 'seed-episode', 3, 2, 2, 4, x'', 1, 8, 6, 3, 0, 1, 1, 100, 200);"
+             "INSERT INTO steps(episode_id, idx, timestamp_ns, expert_action, agent_action, "
+             "expert_in_control, content_hash, obs_kind, obs_width, obs_height, obs) "
+             "VALUES(7, 0, 123, 4, NULL, 1, -2, 1, 8, 6, x'89504e47');"
+             "INSERT INTO overrides(episode_id, step_index, kind, reason) "
+             "VALUES(7, 0, 1, 'on_grass');");
+       },
+       [](Database& db) {
+         auto query = [&](const char* sql) { return db.QueryInt(sql).value_or(-1000); };
+         EXPECT_EQ(query("SELECT COUNT(*) FROM tasks WHERE name = 'seed-task' AND split = 2"), 1);
+         EXPECT_EQ(query("SELECT task_id FROM episodes WHERE episode_key = 'seed-episode'"), 3);
+         EXPECT_EQ(query("SELECT content_hash FROM steps WHERE episode_id = 7 AND idx = 0"), -2);
+         EXPECT_EQ(query("SELECT length(obs) FROM steps WHERE episode_id = 7"), 4);
+         EXPECT_EQ(query("SELECT expert_action FROM steps WHERE episode_id = 7"), 4);
+         EXPECT_EQ(query("SELECT COUNT(*) FROM overrides WHERE reason = 'on_grass'"), 1);
+       }},
+  };
+  return *seeds;
+}
+
+class MigrationFromVersionTest : public SchemaTest, public ::testing::WithParamInterface<int> {};
+
+TEST_P(MigrationFromVersionTest, ReachesTheLatestVersionKeepingTheData) {
+  const int from = GetParam();
+  ASSERT_LT(from, static_cast<int>(Seeds().size()))
+      << "no seed data for schema version " << from << ": add one to Seeds()";
+  {
+    std::unique_ptr<Database> db = Open();
+    ASSERT_NE(db, nullptr);
+    ASSERT_OK(Migrate(*db, from));
+    ASSERT_OK_AND_ASSIGN(int version, SchemaVersion(*db));
+    ASSERT_EQ(version, from);
+    ASSERT_OK(Seeds()[from].write(*db));
+  }
+  std::unique_ptr<Database> db = Open();  // as a new server would find the file
+  ASSERT_NE(db, nullptr);
+  ASSERT_OK(Migrate(*db));
+  ASSERT_OK_AND_ASSIGN(int version, SchemaVersion(*db));
+  EXPECT_EQ(version, LatestSchemaVersion());
+  EXPECT_THAT(Names(*db, "table"), IsSupersetOf({"episodes", "overrides", "steps", "tasks"}));
+  Seeds()[from].check(*db);
+  ASSERT_OK_AND_ASSIGN(StatementLease integrity, db->Prepare("PRAGMA integrity_check"));
+  ASSERT_OK_AND_ASSIGN(bool row, integrity->Step());
+  ASSERT_TRUE(row);
+  EXPECT_EQ(integrity->ColumnText(0), "ok");
+}
+
+INSTANTIATE_TEST_SUITE_P(EveryEarlierVersion, MigrationFromVersionTest,
+                         ::testing::Range(0, LatestSchemaVersion()),
+                         [](const ::testing::TestParamInfo<int>& info) {
+                           return absl::StrCat("FromVersion", info.param);
+                         });
+
+TEST_F(SchemaTest, DataWrittenAtTheLatestVersionSurvivesAnotherMigrate) {
+  // Exercises the newest seed, which the parameterised test only reaches once
+  // a later version exists.
+  const int latest = LatestSchemaVersion();
+  ASSERT_LT(latest, static_cast<int>(Seeds().size())) << "no seed data for schema version " << latest;
+  std::unique_ptr<Database> db = Open();
+  ASSERT_NE(db, nullptr);
+  ASSERT_OK(Migrate(*db));
+  ASSERT_OK(Seeds()[latest].write(*db));
+  ASSERT_OK(Migrate(*db));
+  Seeds()[latest].check(*db);
+}
+
+}  // namespace
+}  // namespace metaadapt::storage
