@@ -4,10 +4,11 @@ add_library(metaadapt_common STATIC
   log.cc
   observation.cc
   status.cc
+  thread_pool.cc
 )
 add_library(metaadapt::common ALIAS metaadapt_common)
 target_include_directories(metaadapt_common PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(metaadapt_common
-  PUBLIC metaadapt::proto gRPC::grpc++ absl::status absl::statusor absl::strings
+  PUBLIC metaadapt::proto gRPC::grpc++ absl::status absl::statusor absl::strings absl::synchronization Threads::Threads
          opencv_core opencv_imgproc opencv_imgcodecs Eigen3::Eigen
   PRIVATE metaadapt::warnings)
