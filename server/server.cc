@@ -34,6 +34,10 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
   grpc::ServerBuilder builder;
   builder.AddListeningPort(options.listen, grpc::InsecureServerCredentials(), &server->port_);
   builder.SetMaxReceiveMessageSize(options.max_message_bytes);
+  // A Record stream carries megabytes per second: let HTTP/2 flow control
+  // run far enough ahead that a sender is not stalled waiting for window
+  // updates between two batches.
+  builder.AddChannelArgument(GRPC_ARG_HTTP2_STREAM_LOOKAHEAD_BYTES, 8 << 20);
   builder.SetMaxSendMessageSize(options.max_message_bytes);
   builder.RegisterService(server->demonstrations_.get());
   server->grpc_server_ = builder.BuildAndStart();

@@ -32,6 +32,7 @@ Recorder::Recorder(RecorderOptions options) : options_(std::move(options)) {
   // Reconnect quickly after a cut; the Recorder does its own backoff too.
   args.SetInt(GRPC_ARG_INITIAL_RECONNECT_BACKOFF_MS, 100);
   args.SetInt(GRPC_ARG_MAX_RECONNECT_BACKOFF_MS, 2000);
+  args.SetInt(GRPC_ARG_HTTP2_STREAM_LOOKAHEAD_BYTES, 8 << 20);
   channel_ = grpc::CreateCustomChannel(
       options_.target,
       options_.credentials ? options_.credentials : grpc::InsecureChannelCredentials(), args);
@@ -48,6 +49,8 @@ absl::Status Recorder::Enqueue(Item item) {
   mu_.Await(absl::Condition(&room));
   if (!error_.ok()) return error_;
   if (stopped_ || closing_) return absl::FailedPreconditionError("recorder is closed");
+  // Anything but a step (start, override, end) goes out without lingering.
+  if (item.kind != Kind::kStep) urgent_ = true;
   outbox_.push_back(std::move(item));
   return absl::OkStatus();
 }
@@ -220,6 +223,18 @@ grpc::Status Recorder::RunStream() {
       mu_.Await(absl::Condition(&ready));
       if (stream_broken_) break;
       if (next_send_ >= outbox_.size()) break;  // closing, all acked
+      // Linger briefly for a fuller batch when only a few steps are waiting
+      // and nothing asks for them to go now: each write wakes threads on
+      // both sides, which costs more than the step itself on a busy host.
+      auto full = [this]() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_) {
+        return stream_broken_ || urgent_ || closing_ ||
+               static_cast<int>(outbox_.size() - next_send_) >= options_.max_batch_steps / 2;
+      };
+      if (!full() && options_.linger > absl::ZeroDuration()) {
+        mu_.AwaitWithTimeout(absl::Condition(&full), options_.linger);
+        if (stream_broken_) break;
+      }
+      urgent_ = false;
       Item& item = outbox_[next_send_++];
       // A start already re-sent at the top of this stream is skipped.
       if (item.kind == Kind::kStart && episodes_.at(item.episode_id).start_acked) continue;
@@ -303,6 +318,7 @@ void Recorder::Run() {
 
 absl::Status Recorder::Flush(absl::Duration timeout) {
   absl::MutexLock lock(&mu_);
+  urgent_ = true;
   auto done = [this]() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_) {
     return outbox_.empty() || !error_.ok() || stopped_;
   };

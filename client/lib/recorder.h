@@ -50,6 +50,10 @@ struct RecorderOptions {
   // steps or (about) this many bytes; 1 sends every step on its own.
   int max_batch_steps = 64;
   int max_batch_bytes = 1 << 20;
+  // While fewer than max_batch_steps / 2 steps wait, the sender waits up to
+  // this long for more (starts, overrides, ends and Flush send at once).
+  // Bounds the added latency; 0 sends every step as soon as it is queued.
+  absl::Duration linger = absl::Milliseconds(2);
   // Reconnect backoff: doubles from initial to max, with jitter.
   absl::Duration initial_backoff = absl::Milliseconds(50);
   absl::Duration max_backoff = absl::Seconds(2);
@@ -133,6 +137,7 @@ class Recorder {
   size_t next_send_ ABSL_GUARDED_BY(mu_) = 0;
   bool stream_broken_ ABSL_GUARDED_BY(mu_) = false;
   bool closing_ ABSL_GUARDED_BY(mu_) = false;
+  bool urgent_ ABSL_GUARDED_BY(mu_) = false;  // send without lingering
   bool stopped_ ABSL_GUARDED_BY(mu_) = false;
   absl::Status error_ ABSL_GUARDED_BY(mu_);
   int reconnects_ ABSL_GUARDED_BY(mu_) = 0;

@@ -1,6 +1,7 @@
 #include "server/service/demonstration_service.h"
 
 #include <deque>
+#include <thread>
 #include <vector>
 
 #include "absl/strings/str_cat.h"
@@ -9,67 +10,56 @@
 
 namespace metaadapt::service {
 
-// One Record stream: reads requests one at a time into the session, and
-// writes the session's acks one at a time, coalescing acks of the same
-// episode that queue up behind a write in flight.
+// One Record stream. Reads a request, hands it to the session (which
+// prevalidates it on the ingest pool and applies it in order) and reads the
+// next at once, up to kMaxInFlight requests ahead; writes the session's acks
+// one at a time, coalescing acks of the same episode that queue up behind a
+// write in flight.
 class RecordReactor final : public grpc::ServerBidiReactor<v1::RecordRequest, v1::RecordAck>,
                             public RecordSession::Sink {
  public:
+  // Requests read ahead of the sequencer: enough to keep both pool threads
+  // decoding while one request is applied.
+  static constexpr int kMaxInFlight = 4;
+
   RecordReactor(DemonstrationServiceImpl* service, grpc::CallbackServerContext* context)
       : service_(service),
         peer_(context->peer()),
         session_(std::make_shared<RecordSession>(service->store_, &service->registry_,
+                                                 service->ingest_pool_.get(),
                                                  service->options_.limits)) {
     session_->SetSink(this);
   }
 
   void Begin(bool refuse) {
+    absl::MutexLock lock(&mu_);
     if (refuse) {
-      absl::MutexLock lock(&mu_);
       finish_status_ = absl::UnavailableError("server is shutting down; reconnect and resume");
       stop_reading_ = true;
       MaybeFinishLocked();
       return;
     }
-    StartRead(&request_);
+    StartReadLocked();
   }
 
   void OnReadDone(bool ok) override {
+    absl::MutexLock lock(&mu_);
+    reading_ = false;
     if (!ok) {
-      // The client half-closed: release its episodes before the status goes
-      // out, so that a client that saw OK can delete them at once.
-      session_->Close();
-      absl::MutexLock lock(&mu_);
-      read_outstanding_ = false;
+      // The client half-closed (or went away): release its episodes once
+      // everything it sent is applied, before the status goes out, so that
+      // a client that saw OK can delete them at once.
+      if (!stop_reading_) session_->SubmitClose();
       stop_reading_ = true;
-      MaybeFinishLocked();
-      return;
+      return MaybeFinishLocked();
     }
-    {
+    if (stop_reading_) {
       // After a shutdown or an error, requests still in flight are dropped:
       // the client resends them after reconnecting.
-      absl::MutexLock lock(&mu_);
-      if (stop_reading_) {
-        read_outstanding_ = false;
-        return MaybeFinishLocked();
-      }
+      return MaybeFinishLocked();
     }
-    absl::Status status = session_->Handle(request_);
-    if (!status.ok()) session_->Close();
-    absl::MutexLock lock(&mu_);
-    read_outstanding_ = false;
-    if (!status.ok()) {
-      METAADAPT_LOG(INFO) << "Record stream from " << peer_ << " rejected a request: " << status;
-      if (finish_status_.ok()) finish_status_ = status;
-      stop_reading_ = true;
-    }
-    if (stop_reading_) return MaybeFinishLocked();
-    if (session_->pending() >= service_->options_.max_pending_writes_per_stream) {
-      read_paused_ = true;  // resumed by OnAck when the writer catches up
-      return;
-    }
-    read_outstanding_ = true;
-    StartRead(&request_);
+    session_->Submit(std::move(request_));
+    MaybeReadLocked();
   }
 
   void OnWriteDone(bool ok) override {
@@ -94,7 +84,7 @@ class RecordReactor final : public grpc::ServerBidiReactor<v1::RecordRequest, v1
     delete this;
   }
 
-  // --- RecordSession::Sink (writer thread) ---
+  // --- RecordSession::Sink (pool and writer threads) ---
   void OnAck(const v1::RecordAck& ack) override {
     absl::MutexLock lock(&mu_);
     if (client_gone_ || finished_) return;
@@ -105,24 +95,23 @@ class RecordReactor final : public grpc::ServerBidiReactor<v1::RecordRequest, v1
       acks_.push_back(ack);
     }
     StartNextWriteLocked();
-    if (read_paused_ && !stop_reading_ &&
-        session_->pending() <= service_->options_.max_pending_writes_per_stream / 2) {
-      read_paused_ = false;
-      read_outstanding_ = true;
-      StartRead(&request_);
-    }
   }
 
-  void OnWriteFailed(const absl::Status& status) override {
+  void OnFailed(const absl::Status& status) override {
     absl::MutexLock lock(&mu_);
-    METAADAPT_LOG(ERROR) << "Record stream from " << peer_ << ": " << status;
-    if (finish_status_.ok()) finish_status_ = absl::UnavailableError(status.message());
+    if (status.code() == absl::StatusCode::kUnavailable) {
+      METAADAPT_LOG(ERROR) << "Record stream from " << peer_ << ": " << status;
+    } else {
+      METAADAPT_LOG(INFO) << "Record stream from " << peer_ << " rejected a request: " << status;
+    }
+    if (finish_status_.ok()) finish_status_ = status;
     stop_reading_ = true;
     MaybeFinishLocked();
   }
 
-  void OnIdle() override {
+  void OnProgress() override {
     absl::MutexLock lock(&mu_);
+    MaybeReadLocked();
     MaybeFinishLocked();
   }
 
@@ -137,6 +126,22 @@ class RecordReactor final : public grpc::ServerBidiReactor<v1::RecordRequest, v1
   }
 
  private:
+  void StartReadLocked() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_) {
+    reading_ = true;
+    request_ = std::make_unique<v1::RecordRequest>();
+    StartRead(request_.get());
+  }
+
+  // Reads on while the session keeps up: few requests waiting to be
+  // applied, and a bounded number of writes queued (the memory one fast
+  // client can pin).
+  void MaybeReadLocked() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_) {
+    if (reading_ || stop_reading_ || finished_) return;
+    if (session_->in_flight() >= kMaxInFlight) return;
+    if (session_->pending() >= service_->options_.max_pending_writes_per_stream) return;
+    StartReadLocked();
+  }
+
   void StartNextWriteLocked() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_) {
     if (writing_ || finished_ || client_gone_ || acks_.empty()) return;
     writing_ = true;
@@ -146,10 +151,12 @@ class RecordReactor final : public grpc::ServerBidiReactor<v1::RecordRequest, v1
   }
 
   // Finishes when no more requests will be handled and everything the
-  // session queued is committed and acked (or the client is gone).
+  // session took is applied, committed and acked (or the client is gone).
   void MaybeFinishLocked() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_) {
     if (finished_ || !stop_reading_ || writing_) return;
-    if (!client_gone_ && (session_->pending() > 0 || !acks_.empty())) return;
+    if (!client_gone_ && (session_->in_flight() > 0 || session_->pending() > 0 || !acks_.empty())) {
+      return;
+    }
     finished_ = true;
     Finish(ToGrpcStatus(finish_status_));
   }
@@ -157,14 +164,13 @@ class RecordReactor final : public grpc::ServerBidiReactor<v1::RecordRequest, v1
   DemonstrationServiceImpl* const service_;
   const std::string peer_;
   const std::shared_ptr<RecordSession> session_;
-  v1::RecordRequest request_;  // the read buffer; one read at a time
 
   absl::Mutex mu_;  // guards everything below
+  std::unique_ptr<v1::RecordRequest> request_ ABSL_GUARDED_BY(mu_);  // the read in progress
   std::deque<v1::RecordAck> acks_ ABSL_GUARDED_BY(mu_);
   v1::RecordAck current_ ABSL_GUARDED_BY(mu_);  // the ack being written
+  bool reading_ ABSL_GUARDED_BY(mu_) = false;
   bool writing_ ABSL_GUARDED_BY(mu_) = false;
-  bool read_outstanding_ ABSL_GUARDED_BY(mu_) = true;
-  bool read_paused_ ABSL_GUARDED_BY(mu_) = false;
   bool stop_reading_ ABSL_GUARDED_BY(mu_) = false;
   bool client_gone_ ABSL_GUARDED_BY(mu_) = false;
   bool finished_ ABSL_GUARDED_BY(mu_) = false;
@@ -268,7 +274,13 @@ absl::Status ValidateNewTask(const v1::Task& task, const RecordLimits& limits) {
 
 DemonstrationServiceImpl::DemonstrationServiceImpl(storage::Store* store,
                                                    DemonstrationServiceOptions options)
-    : store_(store), options_(options), registry_(store) {}
+    : store_(store),
+      options_(options),
+      registry_(store),
+      ingest_pool_(std::make_unique<ThreadPool>(
+          options.ingest_threads > 0 ? options.ingest_threads
+                                     : std::max(1u, std::thread::hardware_concurrency()),
+          "ingest")) {}
 
 DemonstrationServiceImpl::~DemonstrationServiceImpl() = default;
 

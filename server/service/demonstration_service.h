@@ -16,6 +16,7 @@
 #include "absl/synchronization/mutex.h"
 #include "absl/time/time.h"
 #include "metaadapt/v1/demonstration.grpc.pb.h"
+#include "common/thread_pool.h"
 #include "server/service/episode_registry.h"
 #include "server/service/record_session.h"
 #include "server/storage/store.h"
@@ -29,6 +30,8 @@ struct DemonstrationServiceOptions {
   // A Record stream stops reading once this many of its writes are queued
   // and resumes at half: bounds the memory one fast client can pin.
   int max_pending_writes_per_stream = 2048;
+  // Threads that decode and check incoming frames (0: one per core).
+  int ingest_threads = 0;
 };
 
 class DemonstrationServiceImpl final : public v1::DemonstrationService::CallbackService {
@@ -73,6 +76,8 @@ class DemonstrationServiceImpl final : public v1::DemonstrationService::Callback
   storage::Store* const store_;
   const DemonstrationServiceOptions options_;
   EpisodeRegistry registry_;
+  // Prevalidation of Record requests (image decoding): off the gRPC threads.
+  std::unique_ptr<ThreadPool> ingest_pool_;
 
   absl::Mutex mu_;  // guards streams_ and shutting_down_
   absl::flat_hash_set<RecordReactor*> streams_ ABSL_GUARDED_BY(mu_);

@@ -109,7 +109,19 @@ void RecordSession::SetSink(Sink* sink) {
   sink_ = sink;
 }
 
+void RecordSession::Report(const absl::Status& status) {
+  absl::MutexLock lock(&mu_);
+  if (sink_ == nullptr) return;
+  if (!status.ok()) sink_->OnFailed(status);
+  sink_->OnProgress();
+}
+
 void RecordSession::Close() {
+  absl::MutexLock lock(&apply_mu_);
+  CloseLocked();
+}
+
+void RecordSession::CloseLocked() {
   if (closed_) return;
   closed_ = true;
   for (auto& [id, state] : open_) {
@@ -117,21 +129,138 @@ void RecordSession::Close() {
     --state->open_streams;
   }
   open_.clear();
+  // Requests that are prevalidated but not yet applied will not be.
+  in_flight_.fetch_sub(static_cast<int>(ready_.size()));
+  ready_.clear();
+}
+
+RecordSession::Checked RecordSession::Prevalidate(const v1::Step& step) const {
+  Checked checked;
+  checked.hash = StepContentHash(step);
+  const v1::Observation& obs = step.observation();
+  if (obs.has_image()) {
+    absl::StatusOr<ImageShape> image = ValidateImage(obs.image(), limits_.image);
+    if (!image.ok()) {
+      checked.status = image.status();
+      return checked;
+    }
+    checked.shape.kind = KindOf(obs.image().encoding());
+    checked.shape.width = image->width;
+    checked.shape.height = image->height;
+    checked.shape.channels = image->channels;
+  } else if (obs.has_features()) {
+    checked.status = ValidateFeatures(obs.features());
+    if (checked.status.ok() && obs.features().values_size() > limits_.max_feature_dim) {
+      checked.status = absl::InvalidArgumentError(absl::StrCat(
+          "observation.features has ", obs.features().values_size(), " values; at most ",
+          limits_.max_feature_dim));
+    }
+    checked.shape.kind = storage::ObsKind::kFeatures;
+    checked.shape.feature_dim = obs.features().values_size();
+  } else {
+    checked.status = absl::InvalidArgumentError("observation: empty; set image or features");
+  }
+  return checked;
 }
 
 absl::Status RecordSession::Handle(const v1::RecordRequest& request) {
+  std::vector<Checked> checked;
+  if (request.has_step()) checked.push_back(Prevalidate(request.step()));
+  for (const v1::Step& step : request.steps().steps()) checked.push_back(Prevalidate(step));
+  absl::MutexLock lock(&apply_mu_);
+  if (closed_) return absl::FailedPreconditionError("the stream is closed");
+  return Apply(request, checked);
+}
+
+void RecordSession::Submit(std::unique_ptr<v1::RecordRequest> request) {
+  auto job = std::make_shared<Job>();
+  job->seq = next_seq_++;
+  in_flight_.fetch_add(1);
+  const int steps = request->has_step() ? 1 : request->steps().steps_size();
+  job->request = std::move(request);
+  job->checked.resize(steps);
+  // Chunks of a StepBatch decode in parallel; small requests in one task.
+  constexpr int kStepsPerChunk = 8;
+  const int chunks = std::max(1, (steps + kStepsPerChunk - 1) / kStepsPerChunk);
+  job->chunks_left.store(chunks);
+  for (int c = 0; c < chunks; ++c) {
+    auto task = [self = shared_from_this(), job, c, steps] {
+      const v1::RecordRequest& r = *job->request;
+      const int end = std::min(steps, (c + 1) * kStepsPerChunk);
+      for (int i = c * kStepsPerChunk; i < end; ++i) {
+        job->checked[i] = self->Prevalidate(r.has_step() ? r.step() : r.steps().steps(i));
+      }
+      if (job->chunks_left.fetch_sub(1) == 1) self->Prevalidated(job);
+    };
+    if (pool_ != nullptr) {
+      pool_->Schedule(std::move(task));
+    } else {
+      task();
+    }
+  }
+}
+
+void RecordSession::SubmitClose() {
+  auto job = std::make_shared<Job>();
+  job->seq = next_seq_++;
+  in_flight_.fetch_add(1);
+  if (pool_ != nullptr) {
+    pool_->Schedule([self = shared_from_this(), job] { self->Prevalidated(job); });
+  } else {
+    Prevalidated(job);
+  }
+}
+
+void RecordSession::Prevalidated(std::shared_ptr<Job> job) {
+  absl::Status failure;
+  {
+    absl::MutexLock lock(&apply_mu_);
+    if (closed_) {
+      in_flight_.fetch_sub(1);
+    } else {
+      ready_[job->seq] = std::move(job);
+      // Apply every request that is next in line; the thread that completes
+      // the head of the line applies those queued behind it too.
+      while (!ready_.empty() && ready_.begin()->first == next_apply_) {
+        std::shared_ptr<Job> next = std::move(ready_.begin()->second);
+        ready_.erase(ready_.begin());
+        ++next_apply_;
+        if (!failed_) {
+          if (next->request == nullptr) {
+            CloseLocked();
+          } else {
+            absl::Status status = Apply(*next->request, next->checked);
+            if (!status.ok()) {
+              failed_ = true;
+              failure = status;
+            }
+          }
+        }
+        in_flight_.fetch_sub(1);
+        if (closed_) break;
+      }
+      if (failed_) CloseLocked();
+    }
+  }
+  Report(failure);
+}
+
+absl::Status RecordSession::Apply(const v1::RecordRequest& request,
+                                  const std::vector<Checked>& checked) {
   switch (request.kind_case()) {
-    case v1::RecordRequest::kStart: return HandleStart(request.start());
-    case v1::RecordRequest::kStep: return HandleStep(request.step());
-    case v1::RecordRequest::kOverrideEvent: return HandleOverride(request.override_event());
-    case v1::RecordRequest::kEnd: return HandleEnd(request.end());
-    case v1::RecordRequest::kQuery: return HandleQuery(request.query());
-    case v1::RecordRequest::kSteps:
+    case v1::RecordRequest::kStart: return ApplyStart(request.start());
+    case v1::RecordRequest::kStep: return ApplySteps({&request.step()}, checked);
+    case v1::RecordRequest::kSteps: {
       if (request.steps().steps_size() == 0) {
         return absl::InvalidArgumentError("steps: empty StepBatch");
       }
-      for (const v1::Step& step : request.steps().steps()) RETURN_IF_ERROR(HandleStep(step));
-      return absl::OkStatus();
+      std::vector<const v1::Step*> steps(request.steps().steps_size());
+      for (int i = 0; i < request.steps().steps_size(); ++i) steps[i] = &request.steps().steps(i);
+      return ApplySteps(steps, checked);
+    }
+    case v1::RecordRequest::kOverrideEvent: return ApplyOverride(request.override_event());
+    case v1::RecordRequest::kEnd: return ApplyEnd(request.end());
+    case v1::RecordRequest::kQuery: return ApplyQuery(request.query());
     case v1::RecordRequest::KIND_NOT_SET: break;
   }
   return absl::InvalidArgumentError(
@@ -167,12 +296,12 @@ void RecordSession::Completed(const std::shared_ptr<EpisodeState>& state, const 
     if (status.ok()) {
       sink_->OnAck(ack);
     } else {
-      sink_->OnWriteFailed(Annotate(status, absl::StrCat("episode '", state->start.episode_id(),
-                                                         "': write failed")));
+      sink_->OnFailed(Annotate(absl::UnavailableError(status.message()),
+                               absl::StrCat("episode '", state->start.episode_id(), "': write failed")));
     }
   }
-  const bool idle = pending_.fetch_sub(1) == 1;
-  if (idle && sink_ != nullptr) sink_->OnIdle();
+  pending_.fetch_sub(1);
+  if (sink_ != nullptr) sink_->OnProgress();
 }
 
 void RecordSession::QueueUnknownAck(const std::string& episode_id) {
@@ -183,8 +312,8 @@ void RecordSession::QueueUnknownAck(const std::string& episode_id) {
     ack.set_known(false);
     absl::MutexLock lock(&self->mu_);
     if (self->sink_ != nullptr) self->sink_->OnAck(ack);
-    const bool idle = self->pending_.fetch_sub(1) == 1;
-    if (idle && self->sink_ != nullptr) self->sink_->OnIdle();
+    self->pending_.fetch_sub(1);
+    if (self->sink_ != nullptr) self->sink_->OnProgress();
   });
 }
 
@@ -200,7 +329,7 @@ absl::StatusOr<std::shared_ptr<EpisodeState>> RecordSession::OpenEpisode(
   return it->second;
 }
 
-absl::Status RecordSession::HandleStart(const v1::EpisodeStart& start) {
+absl::Status RecordSession::ApplyStart(const v1::EpisodeStart& start) {
   RETURN_IF_ERROR(ValidateEpisodeId("start.episode_id", start.episode_id()));
   RETURN_IF_ERROR(ValidateTaskName("start.task", start.task()));
   if (start.source() != v1::SOURCE_EXPERT && start.source() != v1::SOURCE_AGENT &&
@@ -239,9 +368,43 @@ absl::Status RecordSession::HandleStart(const v1::EpisodeStart& start) {
   return absl::OkStatus();
 }
 
-absl::Status RecordSession::HandleStep(const v1::Step& step) {
+absl::Status RecordSession::ApplySteps(const std::vector<const v1::Step*>& steps,
+                                       const std::vector<Checked>& checked) {
+  // New steps are queued together, so that the writer usually commits a
+  // whole batch in one transaction; those before a refused step still go.
+  std::vector<storage::StepRow> rows;
+  std::vector<storage::Store::Done> dones;
+  rows.reserve(steps.size());
+  dones.reserve(steps.size());
+  absl::Status status;
+  for (size_t i = 0; i < steps.size(); ++i) {
+    std::shared_ptr<EpisodeState> state;
+    storage::StepRow row;
+    status = ApplyStep(*steps[i], checked[i], &state, &row);
+    if (!status.ok()) break;
+    if (row.episode_id == 0) {  // an identical resend: nothing to store, but an ack
+      store_->InsertSteps(std::move(rows), std::move(dones));
+      rows.clear();
+      dones.clear();
+      store_->AfterQueuedWrites(AfterWrite(state, nullptr));
+      continue;
+    }
+    const int64_t index = row.index;
+    rows.push_back(std::move(row));
+    dones.push_back(AfterWrite(state, [index](EpisodeState& s) {
+      s.committed_steps = std::max(s.committed_steps, index + 1);
+    }));
+  }
+  if (!rows.empty()) store_->InsertSteps(std::move(rows), std::move(dones));
+  return status;
+}
+
+absl::Status RecordSession::ApplyStep(const v1::Step& step, const Checked& checked,
+                                      std::shared_ptr<EpisodeState>* state_out,
+                                      storage::StepRow* row) {
   ASSIGN_OR_RETURN(std::shared_ptr<EpisodeState> state,
                    OpenEpisode("step.episode_id", step.episode_id()));
+  *state_out = state;
   const int64_t index = step.index();
   const std::string& id = step.episode_id();
   auto where = [&] { return absl::StrCat("step ", index, " of episode '", id, "'"); };
@@ -249,104 +412,77 @@ absl::Status RecordSession::HandleStep(const v1::Step& step) {
     return absl::InvalidArgumentError(absl::StrCat("step.index: ", index, " is negative (episode '",
                                                    id, "')"));
   }
-  const uint64_t hash = StepContentHash(step);
-  storage::StepRow row;
-  {
-    absl::MutexLock lock(&state->mu);
-    if (state->poisoned) {
-      return absl::UnavailableError(absl::StrCat(where(), ": the episode was deleted or a write "
-                                                          "failed; reconnect and resume"));
-    }
-    const int64_t accepted = static_cast<int64_t>(state->hashes.size());
-    if (index < accepted) {
-      if (state->hashes[index] != hash) {
-        return absl::AlreadyExistsError(absl::StrCat(
-            where(), ": index ", index, " is already stored with different content"));
-      }
-      // An identical resend: nothing to store, but the client gets an ack.
-    } else if (state->end_accepted) {
-      return absl::FailedPreconditionError(
-          absl::StrCat(where(), ": the episode has ended (", accepted, " steps)"));
-    } else if (index > accepted) {
-      return absl::InvalidArgumentError(absl::StrCat("step.index: episode '", id, "' expected step ",
-                                                     accepted, ", received ", index, " (a gap)"));
-    }
-    if (index == accepted) {
-      if (step.timestamp_ns() < 0) {
-        return absl::InvalidArgumentError(
-            absl::StrCat(where(), ": step.timestamp_ns ", step.timestamp_ns(), " is negative"));
-      }
-      if (step.has_expert_action()) {
-        RETURN_IF_ERROR(ValidateAction("step.expert_action", step.expert_action(), *state, index));
-      }
-      if (step.has_agent_action()) {
-        RETURN_IF_ERROR(ValidateAction("step.agent_action", step.agent_action(), *state, index));
-      }
-      storage::EpisodeShape shape;
-      const v1::Observation& obs = step.observation();
-      if (obs.has_image()) {
-        absl::StatusOr<ImageShape> image = ValidateImage(obs.image(), limits_.image);
-        if (!image.ok()) return Annotate(image.status(), where());
-        shape.kind = KindOf(obs.image().encoding());
-        shape.width = image->width;
-        shape.height = image->height;
-        shape.channels = image->channels;
-        row.obs = obs.image().data();
-        row.obs_width = obs.image().width();
-        row.obs_height = obs.image().height();
-      } else if (obs.has_features()) {
-        RETURN_IF_ERROR(Annotate(ValidateFeatures(obs.features()), where()));
-        if (obs.features().values_size() > limits_.max_feature_dim) {
-          return absl::InvalidArgumentError(absl::StrCat(
-              where(), ": observation.features has ", obs.features().values_size(),
-              " values; at most ", limits_.max_feature_dim));
-        }
-        shape.kind = storage::ObsKind::kFeatures;
-        shape.feature_dim = obs.features().values_size();
-        row.obs = PackFeatures(
-            std::span<const float>(obs.features().values().data(), obs.features().values_size()));
-      } else {
-        return absl::InvalidArgumentError(
-            absl::StrCat(where(), ": observation: empty; set image or features"));
-      }
-      if (state->shape.has_value()) {
-        const storage::EpisodeShape& have = *state->shape;
-        const bool both_images = have.kind != storage::ObsKind::kFeatures &&
-                                 shape.kind != storage::ObsKind::kFeatures;
-        const bool same = both_images ? (have.width == shape.width && have.height == shape.height &&
-                                         have.channels == shape.channels)
-                                      : (have.kind == shape.kind && have.feature_dim == shape.feature_dim);
-        if (!same) {
-          return absl::InvalidArgumentError(
-              absl::StrCat(where(), ": observation is ", DescribeShape(shape), " but the episode's "
-                           "first step fixed ", DescribeShape(have)));
-        }
-      } else {
-        state->shape = shape;
-        row.sets_shape = shape;
-      }
-      row.episode_id = state->id;
-      row.index = index;
-      row.timestamp_ns = step.timestamp_ns();
-      if (step.has_expert_action()) row.expert_action = step.expert_action();
-      if (step.has_agent_action()) row.agent_action = step.agent_action();
-      row.expert_in_control = step.expert_in_control();
-      row.content_hash = hash;
-      row.obs_kind = shape.kind;
-      state->hashes.push_back(hash);
-    }
+  absl::MutexLock lock(&state->mu);
+  if (state->poisoned) {
+    return absl::UnavailableError(
+        absl::StrCat(where(), ": the episode was deleted or a write failed; reconnect and resume"));
   }
-  if (row.episode_id == 0) {  // an identical resend
-    store_->AfterQueuedWrites(AfterWrite(state, nullptr));
-    return absl::OkStatus();
+  const int64_t accepted = static_cast<int64_t>(state->hashes.size());
+  if (index < accepted) {
+    if (state->hashes[index] != checked.hash) {
+      return absl::AlreadyExistsError(
+          absl::StrCat(where(), ": index ", index, " is already stored with different content"));
+    }
+    return absl::OkStatus();  // an identical resend; row->episode_id stays 0
   }
-  store_->InsertStep(std::move(row), AfterWrite(state, [index](EpisodeState& s) {
-                       s.committed_steps = std::max(s.committed_steps, index + 1);
-                     }));
+  if (state->end_accepted) {
+    return absl::FailedPreconditionError(
+        absl::StrCat(where(), ": the episode has ended (", accepted, " steps)"));
+  }
+  if (index > accepted) {
+    return absl::InvalidArgumentError(absl::StrCat("step.index: episode '", id, "' expected step ",
+                                                   accepted, ", received ", index, " (a gap)"));
+  }
+  if (step.timestamp_ns() < 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat(where(), ": step.timestamp_ns ", step.timestamp_ns(), " is negative"));
+  }
+  if (step.has_expert_action()) {
+    RETURN_IF_ERROR(ValidateAction("step.expert_action", step.expert_action(), *state, index));
+  }
+  if (step.has_agent_action()) {
+    RETURN_IF_ERROR(ValidateAction("step.agent_action", step.agent_action(), *state, index));
+  }
+  if (!checked.status.ok()) return Annotate(checked.status, where());
+  const storage::EpisodeShape& shape = checked.shape;
+  if (state->shape.has_value()) {
+    const storage::EpisodeShape& have = *state->shape;
+    const bool both_images =
+        have.kind != storage::ObsKind::kFeatures && shape.kind != storage::ObsKind::kFeatures;
+    const bool same = both_images ? (have.width == shape.width && have.height == shape.height &&
+                                     have.channels == shape.channels)
+                                  : (have.kind == shape.kind && have.feature_dim == shape.feature_dim);
+    if (!same) {
+      return absl::InvalidArgumentError(absl::StrCat(where(), ": observation is ",
+                                                     DescribeShape(shape), " but the episode's "
+                                                     "first step fixed ", DescribeShape(have)));
+    }
+  } else {
+    state->shape = shape;
+    row->sets_shape = shape;
+  }
+  const v1::Observation& obs = step.observation();
+  if (obs.has_image()) {
+    row->obs = obs.image().data();
+    row->obs_width = obs.image().width();
+    row->obs_height = obs.image().height();
+  } else {
+    row->obs = PackFeatures(
+        std::span<const float>(obs.features().values().data(), obs.features().values_size()));
+  }
+  row->episode_id = state->id;
+  row->index = index;
+  row->timestamp_ns = step.timestamp_ns();
+  if (step.has_expert_action()) row->expert_action = step.expert_action();
+  if (step.has_agent_action()) row->agent_action = step.agent_action();
+  row->expert_in_control = step.expert_in_control();
+  row->content_hash = checked.hash;
+  row->obs_kind = shape.kind;
+  state->hashes.push_back(checked.hash);
   return absl::OkStatus();
 }
 
-absl::Status RecordSession::HandleOverride(const v1::OverrideEvent& event) {
+absl::Status RecordSession::ApplyOverride(const v1::OverrideEvent& event) {
   ASSIGN_OR_RETURN(std::shared_ptr<EpisodeState> state,
                    OpenEpisode("override_event.episode_id", event.episode_id()));
   const std::string& id = event.episode_id();
@@ -420,7 +556,7 @@ absl::Status RecordSession::HandleOverride(const v1::OverrideEvent& event) {
   return absl::OkStatus();
 }
 
-absl::Status RecordSession::HandleEnd(const v1::EpisodeEnd& end) {
+absl::Status RecordSession::ApplyEnd(const v1::EpisodeEnd& end) {
   ASSIGN_OR_RETURN(std::shared_ptr<EpisodeState> state,
                    OpenEpisode("end.episode_id", end.episode_id()));
   bool duplicate = false;
@@ -448,7 +584,7 @@ absl::Status RecordSession::HandleEnd(const v1::EpisodeEnd& end) {
   return absl::OkStatus();
 }
 
-absl::Status RecordSession::HandleQuery(const v1::ResumeQuery& query) {
+absl::Status RecordSession::ApplyQuery(const v1::ResumeQuery& query) {
   RETURN_IF_ERROR(ValidateEpisodeId("query.episode_id", query.episode_id()));
   ASSIGN_OR_RETURN(std::shared_ptr<EpisodeState> state, registry_->Find(query.episode_id()));
   if (state == nullptr) {

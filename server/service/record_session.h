@@ -1,28 +1,43 @@
 // The protocol of one Record stream, without gRPC: validates each request
 // against the episode's live state, queues the writes, and reports acks as
-// the writer commits them. RecordReactor (service.cc) wires it to a stream;
-// the unit tests drive it directly.
+// the writer commits them. RecordReactor (demonstration_service.cc) wires it
+// to a stream; the unit tests drive it directly.
+//
+// Two stages per request, so that decoding frames never holds up the
+// stream nor runs on a gRPC thread:
+//   1. Prevalidate (no state): decode images, check feature vectors, hash
+//      the content. Runs on the ingest pool, several requests (and chunks of
+//      one StepBatch) at once.
+//   2. Apply (in request order): the checks that need the episode's state
+//      (index, shape, duplicates, override order), then queue the writes.
+//      A sequencer applies requests strictly in the order they were
+//      submitted, whichever pool thread finishes prevalidating first.
+// The first request that fails ends the session: later ones are dropped.
 //
 // Every ack is produced by a write callback (for a request that writes
 // nothing, an empty barrier write), so acks arrive in request order and an
 // ack never reports something that is not durable.
 //
-// Thread safety: Handle() is called by one thread at a time (the stream's
-// reads are sequential). Write callbacks arrive on the store's writer
-// thread; they call the Sink with the session's mutex held, so a Sink must
-// not call back into the session.
+// Thread safety: Submit() and SubmitClose() are called by one thread at a
+// time (the stream's reads are sequential); Handle() is the synchronous
+// form for tests and must not be mixed with Submit(). Sink callbacks run on
+// pool and writer threads with the session's mutex held, so a Sink must not
+// call back into the session (other than the counters).
 #ifndef METAADAPT_SERVER_SERVICE_RECORD_SESSION_H_
 #define METAADAPT_SERVER_SERVICE_RECORD_SESSION_H_
 
 #include <atomic>
+#include <map>
 #include <memory>
 #include <string>
+#include <vector>
 
 #include "absl/base/thread_annotations.h"
 #include "absl/container/flat_hash_map.h"
 #include "absl/status/status.h"
 #include "absl/synchronization/mutex.h"
 #include "common/observation.h"
+#include "common/thread_pool.h"
 #include "metaadapt/v1/demonstration.pb.h"
 #include "server/service/episode_registry.h"
 #include "server/storage/store.h"
@@ -44,63 +59,110 @@ class RecordSession : public std::enable_shared_from_this<RecordSession> {
     virtual ~Sink() = default;
     // A durable ack to send to the client.
     virtual void OnAck(const v1::RecordAck& ack) = 0;
-    // A queued write failed: the stream must end with this status.
-    virtual void OnWriteFailed(const absl::Status& status) = 0;
-    // All queued writes of this session have completed.
-    virtual void OnIdle() = 0;
+    // A request was refused, or a queued write failed: the stream must end
+    // with this status (once everything before it is acked).
+    virtual void OnFailed(const absl::Status& status) = 0;
+    // Something completed: a request was applied or a write committed; the
+    // sink may re-check in_flight() and pending().
+    virtual void OnProgress() = 0;
   };
 
-  RecordSession(storage::Store* store, EpisodeRegistry* registry, RecordLimits limits)
-      : store_(store), registry_(registry), limits_(limits) {}
+  // pool: where prevalidation runs (nullptr: inline, on the caller).
+  RecordSession(storage::Store* store, EpisodeRegistry* registry, ThreadPool* pool,
+                RecordLimits limits)
+      : store_(store), registry_(registry), pool_(pool), limits_(limits) {}
   ~RecordSession();
 
   // Sets or clears (nullptr) the sink. Clearing waits for a running
   // callback to return; after it, no callback reaches the old sink.
   void SetSink(Sink* sink) ABSL_LOCKS_EXCLUDED(mu_);
 
-  // Validates and queues one request. A non-OK status ends the stream: it
-  // names the field, the episode and the step index. Nothing is queued for
-  // a rejected request.
+  // Queues a request: prevalidated on the pool, then applied in order.
+  // Errors arrive through Sink::OnFailed.
+  void Submit(std::unique_ptr<v1::RecordRequest> request);
+  // Queues the stream's end: once every request before it is applied, the
+  // episodes it opened are released (see Close).
+  void SubmitClose();
+
+  // Synchronous form (tests): prevalidates and applies at once. A non-OK
+  // status names the field, the episode and the step index; nothing is
+  // queued for the refused part of the request.
   absl::Status Handle(const v1::RecordRequest& request);
 
+  // Requests submitted and not yet applied (or dropped).
+  int in_flight() const { return in_flight_.load(); }
   // Writes queued and not yet completed.
   int pending() const { return pending_.load(); }
 
-  // Releases the episodes this stream had open (for DeleteEpisode). Called
-  // when the stream stops reading, on the reading thread or after the last
-  // reaction; idempotent. Handle() must not be called after it.
-  void Close();
+  // Releases the episodes this stream had open (so DeleteEpisode may remove
+  // them) and drops whatever is still in flight. Idempotent.
+  void Close() ABSL_LOCKS_EXCLUDED(apply_mu_);
 
  private:
-  absl::Status HandleStart(const v1::EpisodeStart& start);
-  absl::Status HandleStep(const v1::Step& step);
-  absl::Status HandleOverride(const v1::OverrideEvent& event);
-  absl::Status HandleEnd(const v1::EpisodeEnd& end);
-  absl::Status HandleQuery(const v1::ResumeQuery& query);
+  // What prevalidation learnt about one step's observation.
+  struct Checked {
+    absl::Status status;
+    uint64_t hash = 0;
+    storage::EpisodeShape shape;
+  };
+  struct Job {
+    int64_t seq = 0;
+    std::unique_ptr<v1::RecordRequest> request;  // null: the close marker
+    std::vector<Checked> checked;                // one per step
+    std::atomic<int> chunks_left{0};
+  };
+
+  Checked Prevalidate(const v1::Step& step) const;
+  void Prevalidated(std::shared_ptr<Job> job) ABSL_LOCKS_EXCLUDED(apply_mu_);
+  absl::Status Apply(const v1::RecordRequest& request, const std::vector<Checked>& checked)
+      ABSL_EXCLUSIVE_LOCKS_REQUIRED(apply_mu_);
+  void CloseLocked() ABSL_EXCLUSIVE_LOCKS_REQUIRED(apply_mu_);
+
+  absl::Status ApplyStart(const v1::EpisodeStart& start) ABSL_EXCLUSIVE_LOCKS_REQUIRED(apply_mu_);
+  // Validates one step against its episode; on success either fills `row`
+  // (a new step) or leaves row->episode_id 0 (an identical resend).
+  absl::Status ApplyStep(const v1::Step& step, const Checked& checked,
+                         std::shared_ptr<EpisodeState>* state, storage::StepRow* row)
+      ABSL_EXCLUSIVE_LOCKS_REQUIRED(apply_mu_);
+  absl::Status ApplySteps(const std::vector<const v1::Step*>& steps,
+                          const std::vector<Checked>& checked)
+      ABSL_EXCLUSIVE_LOCKS_REQUIRED(apply_mu_);
+  absl::Status ApplyOverride(const v1::OverrideEvent& event) ABSL_EXCLUSIVE_LOCKS_REQUIRED(apply_mu_);
+  absl::Status ApplyEnd(const v1::EpisodeEnd& end) ABSL_EXCLUSIVE_LOCKS_REQUIRED(apply_mu_);
+  absl::Status ApplyQuery(const v1::ResumeQuery& query) ABSL_EXCLUSIVE_LOCKS_REQUIRED(apply_mu_);
 
   // The episode as opened on this stream, or FAILED_PRECONDITION.
   absl::StatusOr<std::shared_ptr<EpisodeState>> OpenEpisode(const std::string& field,
-                                                            const std::string& episode_id);
+                                                            const std::string& episode_id)
+      ABSL_EXCLUSIVE_LOCKS_REQUIRED(apply_mu_);
   // A callback for a queued write that, once it completes, updates the
   // state with `commit` and sends the episode's ack.
   storage::Store::Done AfterWrite(std::shared_ptr<EpisodeState> state,
                                   std::function<void(EpisodeState&)> commit);
   void Completed(const std::shared_ptr<EpisodeState>& state, const absl::Status& status,
-                 const std::function<void(EpisodeState&)>& commit);
+                 const std::function<void(EpisodeState&)>& commit) ABSL_LOCKS_EXCLUDED(mu_);
   // An ack that does not refer to an episode's state (unknown episode).
   void QueueUnknownAck(const std::string& episode_id);
+  void Report(const absl::Status& status) ABSL_LOCKS_EXCLUDED(mu_);
 
   storage::Store* const store_;
   EpisodeRegistry* const registry_;
+  ThreadPool* const pool_;
   const RecordLimits limits_;
   std::atomic<int> pending_{0};
+  std::atomic<int> in_flight_{0};
+  int64_t next_seq_ = 0;  // the submitting thread only
 
   absl::Mutex mu_;  // guards sink_; held while calling it
   Sink* sink_ ABSL_GUARDED_BY(mu_) = nullptr;
 
-  // Episodes started on this stream. Only the reading thread touches it.
-  absl::flat_hash_map<std::string, std::shared_ptr<EpisodeState>> open_;
-  bool closed_ = false;
+  absl::Mutex apply_mu_;  // the sequencer: guards everything below
+  int64_t next_apply_ ABSL_GUARDED_BY(apply_mu_) = 0;
+  std::map<int64_t, std::shared_ptr<Job>> ready_ ABSL_GUARDED_BY(apply_mu_);
+  bool failed_ ABSL_GUARDED_BY(apply_mu_) = false;
+  bool closed_ ABSL_GUARDED_BY(apply_mu_) = false;
+  // Episodes started on this stream.
+  absl::flat_hash_map<std::string, std::shared_ptr<EpisodeState>> open_ ABSL_GUARDED_BY(apply_mu_);
 };
 
 // Field checks shared with unary RPCs.

@@ -312,8 +312,29 @@ void Store::InsertEpisode(EpisodeRow row, Done done) {
       std::move(done), 0});
 }
 
-void Store::InsertStep(StepRow row, Done done) {
-  Enqueue(WriteOp{
+void Store::InsertStep(StepRow row, Done done) { Enqueue(StepOp(std::move(row), std::move(done))); }
+
+void Store::InsertSteps(std::vector<StepRow> rows, std::vector<Done> dones) {
+  std::vector<WriteOp> ops;
+  ops.reserve(rows.size());
+  for (size_t i = 0; i < rows.size(); ++i) ops.push_back(StepOp(std::move(rows[i]), std::move(dones[i])));
+  EnqueueAll(std::move(ops));
+}
+
+void Store::EnqueueAll(std::vector<WriteOp> ops) {
+  if (ops.empty()) return;
+  {
+    absl::MutexLock lock(&queue_mu_);
+    if (!stopping_) {
+      for (WriteOp& op : ops) queue_.push_back(std::move(op));
+      return;
+    }
+  }
+  for (WriteOp& op : ops) op.done(absl::UnavailableError("store is shutting down"));
+}
+
+Store::WriteOp Store::StepOp(StepRow row, Done done) {
+  return WriteOp{
       [row = std::move(row)](Database& db) -> absl::Status {
         if (row.sets_shape.has_value()) {
           ASSIGN_OR_RETURN(StatementLease u, db.Prepare(
@@ -341,7 +362,7 @@ void Store::InsertStep(StepRow row, Done done) {
         q->BindBlobNoCopy(11, row.obs);
         return q->Run();
       },
-      std::move(done), 1});
+      std::move(done), 1};
 }
 
 void Store::InsertOverride(int64_t episode_id, v1::OverrideEvent event, Done done) {

@@ -121,6 +121,9 @@ class Store {
   void CreateTask(v1::Task task, std::function<void(absl::StatusOr<v1::Task>)> done);
   void InsertEpisode(EpisodeRow row, Done done);
   void InsertStep(StepRow row, Done done);
+  // Queues several steps at once (one queue operation, one writer wake-up),
+  // so that they usually commit in one transaction. dones[i] is rows[i]'s.
+  void InsertSteps(std::vector<StepRow> rows, std::vector<Done> dones);
   void InsertOverride(int64_t episode_id, v1::OverrideEvent event, Done done);
   void EndEpisode(int64_t episode_id, int64_t step_count, Done done);
   // Removes an episode with its steps and overrides; reports the counts.
@@ -169,6 +172,8 @@ class Store {
   explicit Store(StoreOptions options) : options_(std::move(options)) {}
   absl::Status Init();
   void Enqueue(WriteOp op);
+  void EnqueueAll(std::vector<WriteOp> ops);
+  static WriteOp StepOp(StepRow row, Done done);
   void WriterLoop();
   // Applies ops in one transaction; on failure, one transaction per op.
   void ApplyBatch(std::vector<WriteOp>& batch);

@@ -104,6 +104,8 @@ struct EndToEnd {
   double mean_batch = 0;
 };
 
+int g_batch_steps = 64;
+
 EndToEnd EndToEndRate(const std::string& dir, const Frames& frames, int total, int clients) {
   const std::string path = dir + "/server.db";
   for (const char* suffix : {"", "-wal", "-shm"}) std::filesystem::remove(path + suffix);
@@ -128,6 +130,7 @@ EndToEnd EndToEndRate(const std::string& dir, const Frames& frames, int total, i
   for (int c = 0; c < clients; ++c) {
     client::RecorderOptions options;
     options.target = server.address();
+    options.max_batch_steps = g_batch_steps;
     recorders.push_back(client::Recorder::Create(options).value());
   }
   const int per_client = total / clients;
@@ -187,6 +190,7 @@ int main(int argc, char** argv) {
   for (int i = 1; i < argc; ++i) {
     if (std::strncmp(argv[i], "--reps=", 7) == 0) reps = std::atoi(argv[i] + 7);
     if (std::strncmp(argv[i], "--frames=", 9) == 0) total = std::atoi(argv[i] + 9);
+    if (std::strncmp(argv[i], "--batch_steps=", 14) == 0) g_batch_steps = std::atoi(argv[i] + 14);
   }
   const std::string dir = metaadapt::testing::MakeTempDir("metaadapt-ingest-bench");
   const Frames frames = MakeFrames(512);

@@ -25,11 +25,11 @@ class CollectingSink : public RecordSession::Sink {
     absl::MutexLock lock(&mu_);
     acks_.push_back(ack);
   }
-  void OnWriteFailed(const absl::Status& status) override {
+  void OnFailed(const absl::Status& status) override {
     absl::MutexLock lock(&mu_);
     failure_ = status;
   }
-  void OnIdle() override {
+  void OnProgress() override {
     absl::MutexLock lock(&mu_);
     ++idle_;
   }
@@ -73,7 +73,7 @@ class RecordSessionTest : public ::testing::Test {
   }
 
   std::shared_ptr<RecordSession> NewSession(CollectingSink* sink) {
-    auto session = std::make_shared<RecordSession>(store_.get(), registry_.get(), RecordLimits{});
+    auto session = std::make_shared<RecordSession>(store_.get(), registry_.get(), nullptr, RecordLimits{});
     session->SetSink(sink);
     sessions_.push_back(session);
     return session;
