@@ -93,15 +93,21 @@ void Car::Integrate(double h, double mu_front, double mu_rear, double rr_front,
   const double delta = s.steer_rad;
 
   // Longitudinal tyre forces that act through the friction ellipse: drive
-  // (rear) and brakes. Drive force is power / speed, traction limited.
-  const double drive =
-      s.throttle * std::min(p.engine_power_w / std::max(s.vx_mps, 1.0), cap_rear);
+  // and brakes. Drive force is power / speed, split between the axles, and
+  // traction control keeps each axle's share below traction_control of its
+  // friction: full power at the traction limit would leave no lateral grip
+  // and spin the car on every straight.
+  const double drive_total = s.throttle * p.engine_power_w / std::max(s.vx_mps, 1.0);
+  const double drive_front = std::min(p.drive_front_share * drive_total, p.traction_control * cap_front);
+  const double drive_rear =
+      std::min((1.0 - p.drive_front_share) * drive_total, p.traction_control * cap_rear);
   const double brake_total = s.brake * p.brake_decel_mps2 * m;
   const double brake_front = std::min(0.6 * brake_total, cap_front);
   const double brake_rear = std::min(0.4 * brake_total, cap_rear);
   const double moving = s.vx_mps > 0.05 ? 1.0 : (s.vx_mps < -0.05 ? -1.0 : 0.0);
-  const double fx_front = -brake_front * moving;
-  const double fx_rear = std::clamp(drive - brake_rear * moving, -cap_rear, cap_rear);
+  const double fx_front = std::clamp(drive_front - brake_front * moving, -cap_front, cap_front);
+  const double fx_rear = std::clamp(drive_rear - brake_rear * moving, -cap_rear, cap_rear);
+  const double drive = drive_front + drive_rear;
 
   // Lateral forces with what friction the longitudinal forces leave; a
   // tenth of the capacity always remains so the formula stays defined.
@@ -125,7 +131,12 @@ void Car::Integrate(double h, double mu_front, double mu_rear, double rr_front,
   const double yaw_accel =
       (lf * (fy_front * cos_d + fx_front * sin_d) - lr * fy_rear) / p.yaw_inertia_kgm2;
 
-  double vx = s.vx_mps + ax * h;
+  // Below walking speed the slip angles, and so the lateral forces, are
+  // artefacts of the vx floor: the kinematic limit keeps only the
+  // longitudinal forces (blended by w below).
+  const double w = std::clamp((std::abs(s.vx_mps) - 1.5) / 1.5, 0.0, 1.0);
+  const double ax_kin = (fx_front + fx_rear) / m;
+  double vx = s.vx_mps + (w * ax + (1.0 - w) * ax_kin) * h;
   double vy = s.vy_mps + ay * h;
   double r = s.yaw_rate_rps + yaw_accel * h;
 
@@ -139,7 +150,6 @@ void Car::Integrate(double h, double mu_front, double mu_rear, double rr_front,
 
   // Kinematic bicycle model below 1.5 m/s, blended up to 3 m/s: at walking
   // speed slip angles are meaningless and the dynamic model is stiff.
-  const double w = std::clamp((std::abs(vx) - 1.5) / 1.5, 0.0, 1.0);
   if (w < 1.0) {
     const double r_kin = vx * std::tan(delta) / wheelbase;
     const double vy_kin = r_kin * lr;

@@ -4,8 +4,8 @@
 //   position (x, y) m, heading psi rad, body velocity (vx, vy) m/s, yaw rate
 //   r rad/s, and the driver controls: steering angle delta rad, throttle and
 //   brake in [0, 1].
-// Forces: each axle's tyre gives a longitudinal force Fx (drive on the rear
-// axle, brakes on both, rolling resistance) and a lateral force from the
+// Forces: each axle's tyre gives a longitudinal force Fx (all-wheel drive
+// with traction control, brakes) and a lateral force from the
 // simplified Pacejka magic formula
 //   Fy = D sin(C atan(B alpha)),  B C D = k * Fz (cornering stiffness),
 // where alpha is the axle's slip angle (front: delta - atan((vy + lf r) / vx),
@@ -73,12 +73,15 @@ struct CarParams {
   // rolling-resistance coefficients.
   double grass_friction = 0.45;
   double road_rolling_resistance = 0.015;
-  double grass_rolling_resistance = 0.12;
+  double grass_rolling_resistance = 0.25;
   // Power train and brakes. Engine force is power / speed at full throttle,
-  // limited by rear traction. Brake force at full brake is
+  // drive_front_share of it on the front axle, each axle's share limited to
+  // traction_control times its friction (traction control). Brake force at full brake is
   // brake_decel * mass, 60 % front, each axle limited to its friction (ABS).
-  double engine_power_w = 220e3;
-  double top_speed_mps = 55.0;
+  double engine_power_w = 150e3;
+  double drive_front_share = 0.5;
+  double traction_control = 0.7;
+  double top_speed_mps = 50.0;
   double brake_decel_mps2 = 10.0;
   // Steering: full lock, and the rate toward the target at standstill,
   // falling as rate / (1 + v / steer_rate_speed_mps).

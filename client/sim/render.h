@@ -118,7 +118,7 @@ class Renderer {
   cv::Mat light_;
   const Track* track_ = nullptr;
   uint64_t seed_ = 0;
-  // Per tile: drawn shade, and whether it differs from the base road colour.
+  // Per tile: its drawn shade (base road colour with the tile's jitter).
   std::vector<cv::Scalar> tile_shade_;
   // Scratch reused every frame.
   std::vector<uint8_t> visible_;

@@ -17,6 +17,10 @@ constexpr double kTwoPi = 2.0 * M_PI;
 // below a pixel.
 constexpr int kDenseSamplesPerSegment = 96;
 constexpr int kMinPoints = 16;
+// Gaussian smoothing of the spline along its length, m: kMinSmoothing at
+// turn_sharpness 1, kMinSmoothing + kExtraSmoothing at 0.
+constexpr double kMinSmoothing = 2.0;
+constexpr double kExtraSmoothing = 14.0;
 
 // Resamples a closed polyline (last point joins the first) into n points at
 // equal arc length, starting at polyline[0].
@@ -43,8 +47,74 @@ std::vector<Vec2> ResampleClosed(const std::vector<Vec2>& polyline,
   return out;
 }
 
+// Closes a polyline sampled ~1 m apart by circular Gaussian smoothing of
+// its points: sigma_m along the curve, in samples of spacing_m.
+std::vector<Vec2> SmoothClosed(const std::vector<Vec2>& pts, double sigma_m, double spacing_m) {
+  const int n = static_cast<int>(pts.size());
+  const double sigma = sigma_m / spacing_m;
+  if (sigma < 0.5) return pts;
+  const int half = std::min(n / 2 - 1, static_cast<int>(std::ceil(3.0 * sigma)));
+  std::vector<double> kernel(2 * half + 1);
+  double total = 0.0;
+  for (int k = -half; k <= half; ++k) {
+    kernel[k + half] = std::exp(-0.5 * k * k / (sigma * sigma));
+    total += kernel[k + half];
+  }
+  std::vector<Vec2> out(n, Vec2::Zero());
+  for (int i = 0; i < n; ++i) {
+    Vec2 acc = Vec2::Zero();
+    for (int k = -half; k <= half; ++k) acc += kernel[k + half] * pts[((i + k) % n + n) % n];
+    out[i] = acc / total;
+  }
+  return out;
+}
+
+// Curve fairing: where the curvature of a closed polyline (respaced at
+// spacing_m, measured over +-3 points) exceeds max_curvature, Laplacian steps
+// p <- p / 2 + (p- + p+) / 4 open the bend there (and 4 points either side),
+// until no bend is too tight or the iterations run out. Random checkpoints
+// often make one or two hairpins far tighter than the rest; fairing opens
+// just those instead of rejecting the whole track.
+void FairBends(std::vector<Vec2>& pts, double max_curvature, double spacing_m) {
+  constexpr int kIterations = 400;
+  constexpr int kReach = 3;
+  constexpr int kSpread = 4;
+  std::vector<uint8_t> mark;
+  std::vector<Vec2> next;
+  for (int it = 0; it < kIterations; ++it) {
+    // Laplacian steps bunch points up at a bend's apex, where +-kReach
+    // points would then span too little arc to measure it: respace first.
+    pts = ResampleClosed(pts, 0, spacing_m);
+    const int n = static_cast<int>(pts.size());
+    mark.assign(n, 0);
+    bool any = false;
+    for (int i = 0; i < n; ++i) {
+      const Vec2& a = pts[(i - kReach + n) % n];
+      const Vec2& b = pts[i];
+      const Vec2& c = pts[(i + kReach) % n];
+      const Vec2 ab = b - a, bc = c - b, ac = c - a;
+      const double cross = ab.x() * bc.y() - ab.y() * bc.x();
+      const double denom = ab.norm() * bc.norm() * ac.norm();
+      // Circumcircle curvature 2 sin(turn) / |ac|.
+      if (denom > 0.0 && std::abs(2.0 * cross / denom) > max_curvature) {
+        any = true;
+        for (int d = -kSpread; d <= kSpread; ++d) mark[(i + d + n) % n] = 1;
+      }
+    }
+    if (!any) return;
+    next = pts;
+    for (int i = 0; i < n; ++i) {
+      if (mark[i]) next[i] = 0.5 * pts[i] + 0.25 * (pts[(i + n - 1) % n] + pts[(i + 1) % n]);
+    }
+    pts.swap(next);
+  }
+}
+
 // One candidate centreline: checkpoints around the circle joined by a closed
-// cardinal spline (Hermite segments with tangents (1 - c)(P+ - P-) / 2).
+// centripetal Catmull-Rom spline (Barry-Goldman form, alpha = 1/2, which
+// has no cusps or loops within a segment however uneven the checkpoints),
+// smoothed with a Gaussian whose width falls as turn_sharpness rises, then
+// resampled at the tile length.
 std::vector<Vec2> DrawCandidate(const TrackParams& p, std::mt19937_64& rng) {
   const int n = p.checkpoints;
   std::vector<Vec2> cp(n);
@@ -53,30 +123,35 @@ std::vector<Vec2> DrawCandidate(const TrackParams& p, std::mt19937_64& rng) {
     // keep their angular order and the curve winds once around the origin.
     const double u = Uniform01(rng) - 0.5;
     const double angle = kTwoPi * (c + 0.5 + p.angle_jitter * 0.9 * u) / n;
-    const double radius =
-        p.radius_m * UniformRange(rng, p.radius_min_fraction, 1.0);
+    const double radius = p.radius_m * UniformRange(rng, p.radius_min_fraction, 1.0);
     cp[c] = radius * Vec2(std::cos(angle), std::sin(angle));
-  }
-  const double tension = p.turn_sharpness - 0.5;
-  std::vector<Vec2> tangent(n);
-  for (int c = 0; c < n; ++c) {
-    tangent[c] = (1.0 - tension) * 0.5 * (cp[(c + 1) % n] - cp[(c + n - 1) % n]);
   }
   std::vector<Vec2> dense;
   dense.reserve(static_cast<size_t>(n) * kDenseSamplesPerSegment);
   for (int c = 0; c < n; ++c) {
-    const Vec2& p0 = cp[c];
-    const Vec2& p1 = cp[(c + 1) % n];
-    const Vec2& m0 = tangent[c];
-    const Vec2& m1 = tangent[(c + 1) % n];
+    const Vec2& p0 = cp[(c + n - 1) % n];
+    const Vec2& p1 = cp[c];
+    const Vec2& p2 = cp[(c + 1) % n];
+    const Vec2& p3 = cp[(c + 2) % n];
+    const double t0 = 0.0;
+    const double t1 = t0 + std::sqrt((p1 - p0).norm());
+    const double t2 = t1 + std::sqrt((p2 - p1).norm());
+    const double t3 = t2 + std::sqrt((p3 - p2).norm());
     for (int k = 0; k < kDenseSamplesPerSegment; ++k) {
-      const double t = static_cast<double>(k) / kDenseSamplesPerSegment;
-      const double t2 = t * t, t3 = t2 * t;
-      dense.push_back((2 * t3 - 3 * t2 + 1) * p0 + (t3 - 2 * t2 + t) * m0 +
-                      (-2 * t3 + 3 * t2) * p1 + (t3 - t2) * m1);
+      const double t = t1 + (t2 - t1) * k / kDenseSamplesPerSegment;
+      const Vec2 a1 = ((t1 - t) * p0 + (t - t0) * p1) / (t1 - t0);
+      const Vec2 a2 = ((t2 - t) * p1 + (t - t1) * p2) / (t2 - t1);
+      const Vec2 a3 = ((t3 - t) * p2 + (t - t2) * p3) / (t3 - t2);
+      const Vec2 b1 = ((t2 - t) * a1 + (t - t0) * a2) / (t2 - t0);
+      const Vec2 b2 = ((t3 - t) * a2 + (t - t1) * a3) / (t3 - t1);
+      dense.push_back(((t2 - t) * b1 + (t - t1) * b2) / (t2 - t1));
     }
   }
-  return ResampleClosed(dense, 0, p.tile_length_m);
+  constexpr double kFine = 1.0;
+  const double sigma_m = kMinSmoothing + (1.0 - p.turn_sharpness) * kExtraSmoothing;
+  std::vector<Vec2> fine = SmoothClosed(ResampleClosed(dense, 0, kFine), sigma_m, kFine);
+  FairBends(fine, 1.0 / (1.1 * p.min_turn_radius_m), kFine);
+  return ResampleClosed(fine, 0, p.tile_length_m);
 }
 
 // Chord headings theta_i = direction of point i -> i+1.

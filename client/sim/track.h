@@ -8,8 +8,9 @@
 //
 // Generation (Track::Generate): `checkpoints` points on a circle at jittered
 // angles and random radii in [radius_min_fraction, 1] * radius_m, joined by a
-// closed cardinal spline whose tension is set by turn_sharpness, resampled at
-// equal arc length. A candidate that fails the validity check (closed, no
+// closed centripetal Catmull-Rom spline, smoothed along its length by a
+// Gaussian of 2 + 14 * (1 - turn_sharpness) m, with bends still tighter than
+// min_turn_radius_m opened by local fairing, resampled at equal arc length. A candidate that fails the validity check (closed, no
 // part of the road overlapping another, no bend tighter than
 // min_turn_radius_m) is drawn again from the same random stream, so a seed
 // always yields the same track.
@@ -35,17 +36,18 @@ namespace metaadapt::sim {
 using Vec2 = Eigen::Vector2d;
 
 // The parameters of a family of tracks. Defaults give CarRacing-like tracks
-// of about 400 to 550 m, 120 to 160 tiles.
+// of about 270 to 340 m, 80 to 95 tiles: a lap the expert drives in about
+// 17 s of the episode's 20.
 struct TrackParams {
   int checkpoints = 12;
   // Largest checkpoint radius, m.
-  double radius_m = 90.0;
+  double radius_m = 68.0;
   // Smallest checkpoint radius as a fraction of radius_m.
-  double radius_min_fraction = 1.0 / 3.0;
+  double radius_min_fraction = 0.4;
   // How far a checkpoint's angle may move within its sector, 0 to 1.
   double angle_jitter = 1.0;
-  // 0: round bends between checkpoints; 1: hard turns at the checkpoints.
-  // Maps to the cardinal spline tension c = turn_sharpness - 0.5.
+  // 0: bends rounded over ~16 m; 1: the spline's turns at the checkpoints
+  // kept nearly as sharp as they are (Gaussian smoothing of 2 m).
   double turn_sharpness = 0.5;
   // Validity: no bend of the centreline tighter than this radius, m.
   double min_turn_radius_m = 14.0;

@@ -1,0 +1,79 @@
+// metaadapt-sim: the car-racing simulator client. Flags are copied into
+// CliOptions and the subcommand (the first positional argument) runs from
+// cli.h.
+#include <cstdio>
+#include <functional>
+#include <iostream>
+#include <map>
+#include <string>
+#include <vector>
+
+#include <opencv2/core.hpp>
+
+#include "absl/flags/flag.h"
+#include "absl/flags/parse.h"
+#include "absl/flags/usage.h"
+#include "client/sim/cli.h"
+
+ABSL_FLAG(std::string, tasks, "", "Task file (text-format TaskSet); default: the shipped tasks");
+ABSL_FLAG(std::string, task, "", "rollout: task name (see `list`)");
+ABSL_FLAG(int, episodes, 1, "rollout: number of episodes");
+ABSL_FLAG(uint64_t, seed, 0, "Episode e uses seed + e (render: the seed of the sample frames)");
+ABSL_FLAG(std::string, driver, "expert",
+          "rollout: expert, scripted-bad, noisy-expert, random, always-left, always-right, "
+          "always-gas, noop");
+ABSL_FLAG(bool, supervise, true, "rollout: let the expert take over in vulnerable states");
+ABSL_FLAG(std::string, out, "contact_sheet.png", "render: output PNG");
+ABSL_FLAG(int, frames, 4, "render: sample frames per task");
+ABSL_FLAG(double, progress_seconds, 2.0, "Print progress every N seconds in long runs (0: never)");
+
+namespace {
+
+constexpr char kUsage[] =
+    "metaadapt-sim <subcommand> [flags]\n"
+    "  list                      tasks with split and key parameters\n"
+    "  render --out=sheet.png    contact sheet of sample frames of every task\n"
+    "  rollout --task=X [--episodes=N --seed=S --driver=expert|scripted-bad|...]\n"
+    "                            local episodes under the override supervisor\n";
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  absl::SetProgramUsageMessage(kUsage);
+  std::vector<char*> positional = absl::ParseCommandLine(argc, argv);
+  if (positional.size() != 2) {
+    std::fprintf(stderr, "%s", kUsage);
+    return 2;
+  }
+  // One environment per core is how this scales; OpenCV's own thread pool
+  // would only add contention on 64 x 64 images.
+  cv::setNumThreads(1);
+
+  metaadapt::sim::CliOptions options;
+  options.tasks_path = absl::GetFlag(FLAGS_tasks);
+  options.task = absl::GetFlag(FLAGS_task);
+  options.episodes = absl::GetFlag(FLAGS_episodes);
+  options.seed = absl::GetFlag(FLAGS_seed);
+  options.driver = absl::GetFlag(FLAGS_driver);
+  options.supervise = absl::GetFlag(FLAGS_supervise);
+  options.out = absl::GetFlag(FLAGS_out);
+  options.frames_per_task = absl::GetFlag(FLAGS_frames);
+  options.progress_seconds = absl::GetFlag(FLAGS_progress_seconds);
+
+  const std::map<std::string, std::function<absl::Status()>> commands = {
+      {"list", [&] { return metaadapt::sim::RunList(options, std::cout); }},
+      {"render", [&] { return metaadapt::sim::RunRender(options, std::cout); }},
+      {"rollout", [&] { return metaadapt::sim::RunRollout(options, std::cout, std::cerr); }},
+  };
+  const auto it = commands.find(positional[1]);
+  if (it == commands.end()) {
+    std::fprintf(stderr, "unknown subcommand \"%s\"\n%s", positional[1], kUsage);
+    return 2;
+  }
+  const absl::Status status = it->second();
+  if (!status.ok()) {
+    std::fprintf(stderr, "metaadapt-sim %s: %s\n", positional[1], status.ToString().c_str());
+    return 1;
+  }
+  return 0;
+}

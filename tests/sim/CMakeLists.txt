@@ -1,0 +1,16 @@
+# Tests of the car-racing simulator (client/sim), and its benchmark.
+metaadapt_test(sim_test
+  SOURCES
+    car_test.cc
+    env_test.cc
+    expert_test.cc
+    overrides_test.cc
+    render_test.cc
+    tasks_test.cc
+    track_test.cc
+  LIBS metaadapt::sim metaadapt::sim_cli)
+
+# Steps per second with rendering and observations, on one core: a plain
+# executable, not a ctest test (it prints figures, it does not assert).
+add_executable(sim_bench ${CMAKE_SOURCE_DIR}/tests/bench/sim_bench.cc)
+target_link_libraries(sim_bench PRIVATE metaadapt::sim metaadapt::warnings)
