@@ -41,7 +41,9 @@ Recorder::Recorder(RecorderOptions options) : options_(std::move(options)) {
 
 Recorder::~Recorder() { (void)Close(absl::Seconds(5)); }
 
-absl::Status Recorder::Enqueue(Item item) {
+absl::Status Recorder::Enqueue(Kind kind, const std::string& episode_id, int64_t ordinal,
+                               v1::RecordRequest request) {
+  auto shared = std::make_shared<const v1::RecordRequest>(std::move(request));
   absl::MutexLock lock(&mu_);
   auto room = [this]() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_) {
     return static_cast<int>(outbox_.size()) < options_.max_unacked || !error_.ok() || stopped_;
@@ -50,8 +52,8 @@ absl::Status Recorder::Enqueue(Item item) {
   if (!error_.ok()) return error_;
   if (stopped_ || closing_) return absl::FailedPreconditionError("recorder is closed");
   // Anything but a step (start, override, end) goes out without lingering.
-  if (item.kind != Kind::kStep) urgent_ = true;
-  outbox_.push_back(std::move(item));
+  if (kind != Kind::kStep) urgent_ = true;
+  outbox_.push_back(Item{kind, &episodes_.at(episode_id), ordinal, std::move(shared)});
   return absl::OkStatus();
 }
 
@@ -64,9 +66,9 @@ absl::Status Recorder::StartEpisode(const v1::EpisodeStart& start) {
     }
     episodes_[start.episode_id()].start = start;
   }
-  Item item{Kind::kStart, start.episode_id(), 0, {}};
-  *item.request.mutable_start() = start;
-  return Enqueue(std::move(item));
+  v1::RecordRequest request;
+  *request.mutable_start() = start;
+  return Enqueue(Kind::kStart, start.episode_id(), 0, std::move(request));
 }
 
 absl::Status Recorder::AddStep(v1::Step step) {
@@ -84,9 +86,10 @@ absl::Status Recorder::AddStep(v1::Step step) {
     }
     ordinal = it->second.steps_added++;
   }
-  Item item{Kind::kStep, step.episode_id(), ordinal, {}};
-  *item.request.mutable_step() = std::move(step);
-  return Enqueue(std::move(item));
+  const std::string id = step.episode_id();
+  v1::RecordRequest request;
+  *request.mutable_step() = std::move(step);
+  return Enqueue(Kind::kStep, id, ordinal, std::move(request));
 }
 
 absl::Status Recorder::AddOverride(v1::OverrideEvent event) {
@@ -100,9 +103,10 @@ absl::Status Recorder::AddOverride(v1::OverrideEvent event) {
     }
     ordinal = it->second.overrides_added++;
   }
-  Item item{Kind::kOverride, event.episode_id(), ordinal, {}};
-  *item.request.mutable_override_event() = std::move(event);
-  return Enqueue(std::move(item));
+  const std::string id = event.episode_id();
+  v1::RecordRequest request;
+  *request.mutable_override_event() = std::move(event);
+  return Enqueue(Kind::kOverride, id, ordinal, std::move(request));
 }
 
 absl::Status Recorder::EndEpisode(const std::string& episode_id) {
@@ -116,16 +120,14 @@ absl::Status Recorder::EndEpisode(const std::string& episode_id) {
     it->second.end_added = true;
     steps = it->second.steps_added;
   }
-  Item item{Kind::kEnd, episode_id, 0, {}};
-  item.request.mutable_end()->set_episode_id(episode_id);
-  item.request.mutable_end()->set_step_count(steps);
-  return Enqueue(std::move(item));
+  v1::RecordRequest request;
+  request.mutable_end()->set_episode_id(episode_id);
+  request.mutable_end()->set_step_count(steps);
+  return Enqueue(Kind::kEnd, episode_id, 0, std::move(request));
 }
 
 bool Recorder::Acked(const Item& item) const {
-  auto it = episodes_.find(item.episode_id);
-  if (it == episodes_.end()) return true;
-  const Episode& e = it->second;
+  const Episode& e = *item.episode;
   switch (item.kind) {
     case Kind::kStart: return e.start_acked;
     case Kind::kStep: return e.progress.committed_steps > item.ordinal;
@@ -159,12 +161,13 @@ void Recorder::HandleAck(const v1::RecordAck& ack) {
   e.progress.committed_overrides =
       std::max(e.progress.committed_overrides, ack.committed_overrides());
   e.progress.ended = e.progress.ended || ack.ended();
-  // Pruning walks the outbox: do it only when the front is acked, which
-  // with one episode at a time is the common case, or when memory is short.
-  if ((!outbox_.empty() && Acked(outbox_.front())) ||
-      static_cast<int>(outbox_.size()) >= options_.max_unacked) {
-    PruneLocked();
+  // Drop acked messages from the front (the common case: one episode at a
+  // time); walk the whole outbox only when it is full.
+  while (!outbox_.empty() && Acked(outbox_.front())) {
+    outbox_.pop_front();
+    if (next_send_ > 0) --next_send_;
   }
+  if (static_cast<int>(outbox_.size()) >= options_.max_unacked) PruneLocked();
 }
 
 grpc::Status Recorder::RunStream() {
@@ -211,10 +214,12 @@ grpc::Status Recorder::RunStream() {
   }
 
   // Send loop: write the outbox in order, coalescing writes while more are
-  // waiting (buffer_hint), until closing with everything acked.
+  // waiting (buffer_hint), until closing with everything acked. The
+  // messages are picked under the lock and copied into the batch outside it.
+  std::vector<std::shared_ptr<const v1::RecordRequest>> picked;
   while (ok) {
-    v1::RecordRequest request;
     bool more = false;
+    picked.clear();
     {
       absl::MutexLock lock(&mu_);
       auto ready = [this]() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_) {
@@ -235,28 +240,33 @@ grpc::Status Recorder::RunStream() {
         if (stream_broken_) break;
       }
       urgent_ = false;
-      Item& item = outbox_[next_send_++];
+      const Item& item = outbox_[next_send_++];
       // A start already re-sent at the top of this stream is skipped.
-      if (item.kind == Kind::kStart && episodes_.at(item.episode_id).start_acked) continue;
-      if (item.kind != Kind::kStep) {
-        request = item.request;
-      } else {
-        // Consecutive steps go out as one StepBatch: whatever has queued up
-        // since the last write, so batching adds no latency.
-        v1::StepBatch* batch = request.mutable_steps();
-        size_t bytes = item.request.step().ByteSizeLong();
-        *batch->add_steps() = item.request.step();
+      if (item.kind == Kind::kStart && item.episode->start_acked) continue;
+      picked.push_back(item.request);
+      if (item.kind == Kind::kStep) {
+        size_t bytes = item.request->step().ByteSizeLong();
         while (next_send_ < outbox_.size() && outbox_[next_send_].kind == Kind::kStep &&
-               batch->steps_size() < options_.max_batch_steps &&
+               static_cast<int>(picked.size()) < options_.max_batch_steps &&
                bytes < static_cast<size_t>(options_.max_batch_bytes)) {
-          const v1::Step& next = outbox_[next_send_++].request.step();
-          bytes += next.ByteSizeLong();
-          *batch->add_steps() = next;
+          picked.push_back(outbox_[next_send_].request);
+          bytes += outbox_[next_send_++].request->step().ByteSizeLong();
         }
       }
       more = next_send_ < outbox_.size();
     }
-    ok = stream->Write(request, more ? grpc::WriteOptions().set_buffer_hint() : grpc::WriteOptions());
+    if (picked.empty()) continue;
+    v1::RecordRequest batch;
+    const v1::RecordRequest* request = picked.front().get();
+    if (picked.front()->has_step()) {
+      // Consecutive steps go out as one StepBatch: whatever has queued up
+      // since the last write.
+      v1::StepBatch* steps = batch.mutable_steps();
+      steps->mutable_steps()->Reserve(static_cast<int>(picked.size()));
+      for (const auto& r : picked) *steps->add_steps() = r->step();
+      request = &batch;
+    }
+    ok = stream->Write(*request, more ? grpc::WriteOptions().set_buffer_hint() : grpc::WriteOptions());
   }
   bool clean_close;
   {

@@ -30,7 +30,7 @@
 #include <grpcpp/grpcpp.h>
 
 #include "absl/base/thread_annotations.h"
-#include "absl/container/flat_hash_map.h"
+#include "absl/container/node_hash_map.h"
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "absl/synchronization/mutex.h"
@@ -100,11 +100,13 @@ class Recorder {
 
  private:
   enum class Kind { kStart, kStep, kOverride, kEnd };
+  struct Episode;
   struct Item {
     Kind kind;
-    std::string episode_id;
-    int64_t ordinal;  // step index, or the override's position in its episode
-    v1::RecordRequest request;
+    Episode* episode;  // owned by episodes_ (node map: stable)
+    int64_t ordinal;   // step index, or the override's position in its episode
+    // Shared so that the sender copies it into a batch outside the lock.
+    std::shared_ptr<const v1::RecordRequest> request;
   };
   struct Episode {
     v1::EpisodeStart start;
@@ -116,7 +118,8 @@ class Recorder {
   };
 
   explicit Recorder(RecorderOptions options);
-  absl::Status Enqueue(Item item) ABSL_LOCKS_EXCLUDED(mu_);
+  absl::Status Enqueue(Kind kind, const std::string& episode_id, int64_t ordinal,
+                       v1::RecordRequest request) ABSL_LOCKS_EXCLUDED(mu_);
   bool Acked(const Item& item) const ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_);
   void PruneLocked() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_);
   void HandleAck(const v1::RecordAck& ack) ABSL_LOCKS_EXCLUDED(mu_);
@@ -130,7 +133,7 @@ class Recorder {
   std::thread worker_;
 
   mutable absl::Mutex mu_;  // guards everything below
-  absl::flat_hash_map<std::string, Episode> episodes_ ABSL_GUARDED_BY(mu_);
+  absl::node_hash_map<std::string, Episode> episodes_ ABSL_GUARDED_BY(mu_);
   // Unacked messages in the order they were queued; next_send_ is the first
   // not yet written on the current stream.
   std::deque<Item> outbox_ ABSL_GUARDED_BY(mu_);

@@ -180,7 +180,7 @@ void RecordSession::Submit(std::unique_ptr<v1::RecordRequest> request) {
   job->request = std::move(request);
   job->checked.resize(steps);
   // Chunks of a StepBatch decode in parallel; small requests in one task.
-  constexpr int kStepsPerChunk = 8;
+  constexpr int kStepsPerChunk = 64;
   const int chunks = std::max(1, (steps + kStepsPerChunk - 1) / kStepsPerChunk);
   job->chunks_left.store(chunks);
   for (int c = 0; c < chunks; ++c) {
@@ -370,32 +370,38 @@ absl::Status RecordSession::ApplyStart(const v1::EpisodeStart& start) {
 
 absl::Status RecordSession::ApplySteps(const std::vector<const v1::Step*>& steps,
                                        const std::vector<Checked>& checked) {
-  // New steps are queued together, so that the writer usually commits a
-  // whole batch in one transaction; those before a refused step still go.
+  // New steps are queued as groups, one per run of steps of one episode,
+  // each with one completion callback: the writer usually commits a group
+  // in one transaction, and acks it once instead of step by step. Steps
+  // before a refused one still go.
   std::vector<storage::StepRow> rows;
-  std::vector<storage::Store::Done> dones;
-  rows.reserve(steps.size());
-  dones.reserve(steps.size());
+  std::shared_ptr<EpisodeState> group_state;
+  auto flush = [&] {
+    if (rows.empty()) return;
+    const int64_t last = rows.back().index;
+    store_->InsertSteps(std::move(rows), AfterWrite(group_state, [last](EpisodeState& s) {
+                          s.committed_steps = std::max(s.committed_steps, last + 1);
+                        }));
+    rows.clear();
+  };
   absl::Status status;
   for (size_t i = 0; i < steps.size(); ++i) {
     std::shared_ptr<EpisodeState> state;
     storage::StepRow row;
     status = ApplyStep(*steps[i], checked[i], &state, &row);
     if (!status.ok()) break;
+    if (state != group_state) {
+      flush();
+      group_state = state;
+    }
     if (row.episode_id == 0) {  // an identical resend: nothing to store, but an ack
-      store_->InsertSteps(std::move(rows), std::move(dones));
-      rows.clear();
-      dones.clear();
+      flush();
       store_->AfterQueuedWrites(AfterWrite(state, nullptr));
       continue;
     }
-    const int64_t index = row.index;
     rows.push_back(std::move(row));
-    dones.push_back(AfterWrite(state, [index](EpisodeState& s) {
-      s.committed_steps = std::max(s.committed_steps, index + 1);
-    }));
   }
-  if (!rows.empty()) store_->InsertSteps(std::move(rows), std::move(dones));
+  flush();
   return status;
 }
 

@@ -314,10 +314,34 @@ void Store::InsertEpisode(EpisodeRow row, Done done) {
 
 void Store::InsertStep(StepRow row, Done done) { Enqueue(StepOp(std::move(row), std::move(done))); }
 
-void Store::InsertSteps(std::vector<StepRow> rows, std::vector<Done> dones) {
+void Store::InsertSteps(std::vector<StepRow> rows, Done done) {
+  if (rows.empty()) return AfterQueuedWrites(std::move(done));
+  // The group's callback fires when its last op completes; ops complete in
+  // queue order, but a replayed batch reports errors op by op, so the first
+  // error is kept.
+  struct Group {
+    absl::Mutex mu;
+    size_t remaining;
+    absl::Status first_error;
+    Done done;
+  };
+  auto group = std::make_shared<Group>();
+  group->remaining = rows.size();
+  group->done = std::move(done);
   std::vector<WriteOp> ops;
   ops.reserve(rows.size());
-  for (size_t i = 0; i < rows.size(); ++i) ops.push_back(StepOp(std::move(rows[i]), std::move(dones[i])));
+  for (StepRow& row : rows) {
+    ops.push_back(StepOp(std::move(row), [group](const absl::Status& status) {
+      absl::Status result;
+      {
+        absl::MutexLock lock(&group->mu);
+        if (!status.ok() && group->first_error.ok()) group->first_error = status;
+        if (--group->remaining > 0) return;
+        result = group->first_error;
+      }
+      group->done(result);
+    }));
+  }
   EnqueueAll(std::move(ops));
 }
 

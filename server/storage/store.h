@@ -122,8 +122,9 @@ class Store {
   void InsertEpisode(EpisodeRow row, Done done);
   void InsertStep(StepRow row, Done done);
   // Queues several steps at once (one queue operation, one writer wake-up),
-  // so that they usually commit in one transaction. dones[i] is rows[i]'s.
-  void InsertSteps(std::vector<StepRow> rows, std::vector<Done> dones);
+  // so that they usually commit in one transaction. `done` runs once, after
+  // the last of them commits, with the first error among them if any.
+  void InsertSteps(std::vector<StepRow> rows, Done done);
   void InsertOverride(int64_t episode_id, v1::OverrideEvent event, Done done);
   void EndEpisode(int64_t episode_id, int64_t step_count, Done done);
   // Removes an episode with its steps and overrides; reports the counts.

@@ -13,7 +13,7 @@
 // Targets: 1 client >= 70 %, 4 clients together >= 90 % of the same-batching
 // rate. Medians over interleaved repetitions.
 //
-//   ingest_bench [--reps=5] [--frames=8000]
+//   ingest_bench [--reps=5] [--frames=40000] [--batch_steps=64] [--profile_clients=N]
 #include <cmath>
 #include <cstdio>
 #include <cstring>
@@ -28,6 +28,7 @@
 
 #include "client/lib/recorder.h"
 #include "client/lib/synthetic.h"
+#include "common/observation.h"
 #include "metaadapt/v1/demonstration.grpc.pb.h"
 #include "server/storage/schema.h"
 #include "server/storage/sqlite.h"
@@ -44,11 +45,22 @@ struct Frames {
   double mean_png_bytes = 0;
 };
 
+bool g_raw = false;
+bool g_features = false;  // --features: 64-float vectors, the pipeline without images  // --raw: RAW_RGB8 frames (no decode), to isolate the pipeline
+
 Frames MakeFrames(int count) {
   Frames frames;
   double bytes = 0;
   for (int i = 0; i < count; ++i) {
     frames.steps.push_back(client::SyntheticPngStep("x", 11, i));
+    if (g_features) frames.steps.back().clear_observation();
+    if (g_features) {
+      v1::FeatureVector* f = frames.steps.back().mutable_observation()->mutable_features();
+      for (int k = 0; k < 64; ++k) f->add_values(0.01f * k + i);
+    } else if (g_raw) {
+      client::SyntheticScene scene = client::RenderSyntheticScene(11, i, 64);
+      *frames.steps.back().mutable_observation()->mutable_image() = MakeRawRgb8(scene.rgb);
+    }
     bytes += frames.steps.back().observation().image().data().size();
   }
   frames.mean_png_bytes = bytes / count;
@@ -57,7 +69,8 @@ Frames MakeFrames(int count) {
 
 // Bare SQLite: same schema (Migrate), same insert statement, same pragmas
 // (WAL, synchronous NORMAL), `batch` inserts per transaction.
-double BareSqliteRate(const std::string& dir, const Frames& frames, int total, int batch) {
+double BareSqliteRate(const std::string& dir, const Frames& frames, int total, int batch,
+                      bool decode = false) {
   const std::string path = dir + "/bare.db";
   std::filesystem::remove(path);
   std::filesystem::remove(path + "-wal");
@@ -78,6 +91,7 @@ double BareSqliteRate(const std::string& dir, const Frames& frames, int total, i
     if (!db->Exec("BEGIN IMMEDIATE").ok()) std::abort();
     for (int k = 0; k < batch && done < total; ++k, ++done) {
       const v1::Step& step = frames.steps[done % frames.steps.size()];
+      if (decode && !ValidateImage(step.observation().image()).ok()) std::abort();
       auto q = db->Prepare(storage::kInsertStepSql).value();
       q->BindInt(1, 1 + done / 1000);
       q->BindInt(2, done % 1000);
@@ -186,18 +200,28 @@ EndToEnd EndToEndRate(const std::string& dir, const Frames& frames, int total, i
 int main(int argc, char** argv) {
   using namespace metaadapt::bench;
   absl::SetMutexDeadlockDetectionMode(absl::OnDeadlockCycle::kIgnore);  // as the server does
-  int reps = 5, total = 8000;
+  int reps = 5, total = 40000;
   for (int i = 1; i < argc; ++i) {
     if (std::strncmp(argv[i], "--reps=", 7) == 0) reps = std::atoi(argv[i] + 7);
     if (std::strncmp(argv[i], "--frames=", 9) == 0) total = std::atoi(argv[i] + 9);
     if (std::strncmp(argv[i], "--batch_steps=", 14) == 0) g_batch_steps = std::atoi(argv[i] + 14);
+    if (std::strcmp(argv[i], "--raw") == 0) g_raw = true;
+    if (std::strcmp(argv[i], "--features") == 0) g_features = true;
+    if (std::strncmp(argv[i], "--profile_clients=", 18) == 0) {
+      // One end-to-end run only, for profilers.
+      const std::string dir = metaadapt::testing::MakeTempDir("metaadapt-ingest-profile");
+      const EndToEnd r = EndToEndRate(dir, MakeFrames(512), total, std::atoi(argv[i] + 18));
+      std::printf("%.0f frames/s, writer batch %.1f\n", r.rate, r.mean_batch);
+      std::filesystem::remove_all(dir);
+      return 0;
+    }
   }
   const std::string dir = metaadapt::testing::MakeTempDir("metaadapt-ingest-bench");
   const Frames frames = MakeFrames(512);
   std::printf("ingest benchmark: %d frames of 64x64 RGB PNG (mean %.0f bytes) per run, %d repetitions, "
               "%u hardware threads\n", total, frames.mean_png_bytes, reps,
               std::thread::hardware_concurrency());
-  std::vector<double> e2e1, e2e4, same1, same4, bare512, batch1, batch4;
+  std::vector<double> e2e1, e2e4, same1, same4, bare512, batch1, batch4, decode_insert;
   for (int r = 0; r < reps; ++r) {
     const EndToEnd one = EndToEndRate(dir, frames, total, 1);
     const EndToEnd four = EndToEndRate(dir, frames, total, 4);
@@ -208,6 +232,7 @@ int main(int argc, char** argv) {
     same1.push_back(BareSqliteRate(dir, frames, total, std::max(1, static_cast<int>(std::lround(one.mean_batch)))));
     same4.push_back(BareSqliteRate(dir, frames, total, std::max(1, static_cast<int>(std::lround(four.mean_batch)))));
     bare512.push_back(BareSqliteRate(dir, frames, total, 512));
+    decode_insert.push_back(BareSqliteRate(dir, frames, total, 512, /*decode=*/true));
     std::printf("  rep %d: 1 client %.0f/s (batch %.1f), 4 clients %.0f/s (batch %.1f), bare same-batch %.0f / %.0f, bare 512 %.0f\n",
                 r + 1, one.rate, one.mean_batch, four.rate, four.mean_batch, same1.back(), same4.back(),
                 bare512.back());
@@ -219,10 +244,13 @@ int main(int argc, char** argv) {
   std::printf("%-44s %12.0f\n", "bare SQLite, server's batching (1-client run)", s1);
   std::printf("%-44s %12.0f\n", "bare SQLite, server's batching (4-client run)", s4);
   std::printf("%-44s %12.0f\n", "bare SQLite, batch 512", b);
+  std::printf("%-44s %12.0f\n", "  + OpenCV decode of each frame, one thread", Median(decode_insert));
   std::printf("%-44s %12.0f %9.0f%% %9s\n", "end to end, 1 client", m1, 100 * m1 / s1, ">= 70%");
   std::printf("%-44s %12.0f %9.0f%% %9s\n", "end to end, 4 clients together", m4, 100 * m4 / s4, ">= 90%");
   std::printf("%-44s %12s %9.0f%% / %.0f%%\n", "  (vs bare SQLite batch 512: 1 / 4 clients)", "",
               100 * m1 / b, 100 * m4 / b);
+  std::printf("%-44s %12s %9.0f%% / %.0f%%\n", "  (vs decode + insert on one thread: 1 / 4)", "",
+              100 * m1 / Median(decode_insert), 100 * m4 / Median(decode_insert));
   std::printf("writer's mean batch: %.1f steps (1 client), %.1f (4 clients)\n", Median(batch1), Median(batch4));
   const bool pass = m1 >= 0.7 * s1 && m4 >= 0.9 * s4;
   std::printf("targets %s\n", pass ? "met" : "NOT met");
