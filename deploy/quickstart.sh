@@ -5,8 +5,9 @@
 #
 # The main job, until the experiment runner lands: start metaadapt-server,
 # record synthetic episodes (64x64 PNG frames, expert labels, overrides)
-# through the real API with the client library's Recorder, print the
-# server's stats, and stop the server cleanly with SIGTERM.
+# through the real API with the client library's Recorder, record one expert
+# lap of each car-racing train task with metaadapt-sim, print the server's
+# stats, and stop the server cleanly with SIGTERM.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 deploy/install_deps.sh
@@ -33,6 +34,9 @@ echo "quickstart: metaadapt-server on $address, database $db"
 
 "$bin/client/tools/metaadapt-ctl" wait --server="$address" --timeout_s=30
 "$bin/client/tools/metaadapt-ctl" demo --server="$address" --episodes=3 --steps=200
+echo "quickstart: one expert lap on each car-racing train task, recorded through the same API"
+"$bin/client/sim/metaadapt-sim" record-expert --server="$address" --split=train --episodes=1 \
+  --episode_prefix="quickstart-$(date +%s)-" --progress_seconds=0
 echo "quickstart: server stats"
 "$bin/client/tools/metaadapt-ctl" stats --server="$address"
 

@@ -43,10 +43,11 @@ target_compile_definitions(metaadapt_sim_lib PRIVATE
 add_library(metaadapt_sim_cli STATIC
   cli.cc
   drivers.cc
+  record.cc
 )
 add_library(metaadapt::sim_cli ALIAS metaadapt_sim_cli)
 target_link_libraries(metaadapt_sim_cli
-  PUBLIC metaadapt::sim absl::strings absl::str_format absl::time
+  PUBLIC metaadapt::sim metaadapt::client_lib absl::strings absl::str_format absl::time
   PRIVATE metaadapt::warnings)
 
 add_executable(metaadapt-sim main.cc)

@@ -41,6 +41,13 @@ struct CliOptions {
   int frames_per_task = 4;
   // Print progress every this many seconds during long runs (0: never).
   double progress_seconds = 2.0;
+  // record-expert: metaadapt-server address; the split to record when no
+  // --task is given ("train" or "test"); a prefix for episode ids.
+  std::string server;
+  std::string split;
+  std::string episode_prefix;
+  // record: the trial index of agent-driven episodes.
+  int trial = 0;
 };
 
 // Loads options.tasks_path, or the default task file.

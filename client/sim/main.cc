@@ -14,6 +14,7 @@
 #include "absl/flags/parse.h"
 #include "absl/flags/usage.h"
 #include "client/sim/cli.h"
+#include "client/sim/record.h"
 
 ABSL_FLAG(std::string, tasks, "", "Task file (text-format TaskSet); default: the shipped tasks");
 ABSL_FLAG(std::string, task, "", "rollout: task name (see `list`)");
@@ -25,6 +26,10 @@ ABSL_FLAG(std::string, driver, "expert",
 ABSL_FLAG(bool, supervise, true, "rollout: let the expert take over in vulnerable states");
 ABSL_FLAG(std::string, out, "contact_sheet.png", "render: output PNG");
 ABSL_FLAG(int, frames, 4, "render: sample frames per task");
+ABSL_FLAG(std::string, server, "", "record-expert: metaadapt-server host:port");
+ABSL_FLAG(std::string, split, "", "record-expert: record every task of this split (train, test)");
+ABSL_FLAG(int, trial, 0, "record: trial index of agent-driven episodes");
+ABSL_FLAG(std::string, episode_prefix, "", "record-expert: prefix for episode ids (e.g. a run name)");
 ABSL_FLAG(double, progress_seconds, 2.0, "Print progress every N seconds in long runs (0: never)");
 
 namespace {
@@ -34,7 +39,10 @@ constexpr char kUsage[] =
     "  list                      tasks with split and key parameters\n"
     "  render --out=sheet.png    contact sheet of sample frames of every task\n"
     "  rollout --task=X [--episodes=N --seed=S --driver=expert|scripted-bad|...]\n"
-    "                            local episodes under the override supervisor\n";
+    "                            local episodes under the override supervisor\n"
+    "  record --server=HOST:PORT (--task=X | --split=train) [--episodes=N --driver=D --trial=T]\n"
+    "                            rollouts recorded to the server, expert-labelled, with overrides\n"
+    "  record-expert ...         record with the expert driving\n";
 
 }  // namespace
 
@@ -59,11 +67,20 @@ int main(int argc, char** argv) {
   options.out = absl::GetFlag(FLAGS_out);
   options.frames_per_task = absl::GetFlag(FLAGS_frames);
   options.progress_seconds = absl::GetFlag(FLAGS_progress_seconds);
+  options.server = absl::GetFlag(FLAGS_server);
+  options.split = absl::GetFlag(FLAGS_split);
+  options.episode_prefix = absl::GetFlag(FLAGS_episode_prefix);
+  options.trial = absl::GetFlag(FLAGS_trial);
 
   const std::map<std::string, std::function<absl::Status()>> commands = {
       {"list", [&] { return metaadapt::sim::RunList(options, std::cout); }},
       {"render", [&] { return metaadapt::sim::RunRender(options, std::cout); }},
       {"rollout", [&] { return metaadapt::sim::RunRollout(options, std::cout, std::cerr); }},
+      {"record", [&] { return metaadapt::sim::RunRecord(options, std::cout, std::cerr); }},
+      {"record-expert", [&] {
+         options.driver = "expert";
+         return metaadapt::sim::RunRecord(options, std::cout, std::cerr);
+       }},
   };
   const auto it = commands.find(positional[1]);
   if (it == commands.end()) {

@@ -10,6 +10,10 @@ metaadapt_test(sim_test
     track_test.cc
   LIBS metaadapt::sim metaadapt::sim_cli)
 
+# A trial recorded through the real server and read back.
+metaadapt_test(sim_record_test SOURCES record_test.cc LIBS metaadapt::sim_cli metaadapt::client_lib)
+add_dependencies(sim_record_test metaadapt-server)
+
 # Steps per second with rendering and observations, on one core: a plain
 # executable, not a ctest test (it prints figures, it does not assert).
 add_executable(sim_bench ${CMAKE_SOURCE_DIR}/tests/bench/sim_bench.cc)
