@@ -233,6 +233,9 @@ void RecordSession::Prevalidated(std::shared_ptr<Job> job) {
             if (!status.ok()) {
               failed_ = true;
               failure = status;
+              // Stays counted in flight until the failure is reported, so
+              // that the stream cannot finish OK in between.
+              continue;
             }
           }
         }
@@ -243,6 +246,10 @@ void RecordSession::Prevalidated(std::shared_ptr<Job> job) {
     }
   }
   Report(failure);
+  if (!failure.ok()) {
+    in_flight_.fetch_sub(1);
+    Report(absl::OkStatus());  // progress: the sink may finish now
+  }
 }
 
 absl::Status RecordSession::Apply(const v1::RecordRequest& request,

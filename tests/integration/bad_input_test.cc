@@ -353,3 +353,22 @@ TEST_F(BadInputTest, MalformedEpisodeIdAndSource) {
 
 }  // namespace
 }  // namespace metaadapt::testing
+
+namespace metaadapt::testing {
+namespace {
+
+// The stream half-closes right after the bad request, so the refusal races
+// the end of the stream: it must still be the stream's status, every time.
+TEST_F(BadInputTest, ARefusalIsNeverReportedAsOkWhenTheClientHalfClosesAtOnce) {
+  auto stub = MakeStub(server_->address());
+  for (int i = 0; i < 100; ++i) {
+    const std::string id = Id();
+    v1::Step bad = FeatureStep(id, 0);
+    bad.set_agent_action(-1);
+    StreamResult r = RunStream(*stub, {StartRequest(id, "train-a"), AsRequest(bad)});
+    ASSERT_EQ(r.status.error_code(), grpc::StatusCode::INVALID_ARGUMENT) << "iteration " << i;
+  }
+}
+
+}  // namespace
+}  // namespace metaadapt::testing
