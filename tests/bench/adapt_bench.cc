@@ -12,7 +12,8 @@
 // Then a whole paper-scale Adapt (tau^ = 4000, K = 10) on 2 threads.
 // Targets: fast p-step >= 5x faster than materialised, and within 2x of
 // reading S twice; the paper-scale Adapt under 30 s on 2 cores.
-// Medians over repetitions.
+// Medians over interleaved repetitions, each timing a few consecutive calls
+// after an untimed one (see Millis).
 //
 //   adapt_bench [--smoke] [--reps=15] [--adapt_iterations=4000]
 #include <cstdio>
@@ -45,14 +46,20 @@ struct Config {
   int64_t adapt_iterations = 4000;
 };
 
+// Milliseconds per call of fn: one untimed call (so that the figure is not
+// charged for the previous measurement evicting S or G from the caches, as
+// the Adapt loop, which reads S 2K + 2 times in a row, is not), then the
+// mean of `calls` timed calls.
 template <typename Fn>
-double Millis(Fn&& fn) {
-  const Clock::time_point start = Clock::now();
+double Millis(Fn&& fn, int calls = 4) {
   fn();
-  return 1e3 * Seconds(Clock::now() - start);
+  const Clock::time_point start = Clock::now();
+  for (int i = 0; i < calls; ++i) fn();
+  return 1e3 * Seconds(Clock::now() - start) / calls;
 }
 
-const char* Verdict(bool met) { return met ? "MET" : "NOT MET"; }
+bool g_judge = true;  // false in --smoke: the sizes are too small to judge
+const char* Verdict(bool met) { return !g_judge ? "n/a (smoke)" : met ? "MET" : "NOT MET"; }
 
 int Run(const Config& config) {
   std::printf("adapt_bench: N = %lld, d = %d, A = %d, D = %lld, K = %d, reps = %d, kernels: %s\n",
@@ -91,15 +98,14 @@ int Run(const Config& config) {
     VectorF ones = VectorF::Ones(config.d), row_sums(config.N);
     auto read_S = [&] {
       internal::ForEachBlock(pool, config.N, [&](int64_t, int64_t begin, int64_t end) {
-        internal::RowDots(S.data() + begin * config.d, config.d, end - begin, config.d,
-                          ones.data(), 1, row_sums.data() + begin, 1);
+        internal::RowDots(S.data() + begin * config.d, config.d, end - begin, config.d, ones.data(),
+                          1, row_sums.data() + begin, 1);
       });
     };
     SoftmaxPolicy phi_fast = theta, phi_mat = theta;
     auto fast_iteration = [&] {
       ComputeResiduals(phi_fast, S_test, a_test, &R_test, nullptr, pool);
-      WeightedGradient(S_test, R_test, nullptr, 1.0f / config.test_rows, &g_test, &workspace,
-                       pool);
+      WeightedGradient(S_test, R_test, nullptr, 1.0f / config.test_rows, &g_test, &workspace, pool);
       ComputeResiduals(phi_fast, S, a, &R, &loss, pool);
       for (int k = 0; k < config.K; ++k) {
         matcher.Evaluate(S, R, g_test, nullptr, nullptr, p_fast, 0.0f, true);
@@ -110,8 +116,7 @@ int Run(const Config& config) {
     };
     auto materialized_iteration = [&] {
       ComputeResiduals(phi_mat, S_test, a_test, &R_test, nullptr, pool);
-      WeightedGradient(S_test, R_test, nullptr, 1.0f / config.test_rows, &g_test, &workspace,
-                       pool);
+      WeightedGradient(S_test, R_test, nullptr, 1.0f / config.test_rows, &g_test, &workspace, pool);
       materialized.Form(phi_mat, S, a);
       for (int k = 0; k < config.K; ++k) materialized.Step(g_test, gamma, &p_mat, pool);
       phi_mat.mutable_parameters() -= 0.01f * materialized.WeightedGradient(p_mat, pool);
@@ -122,7 +127,10 @@ int Run(const Config& config) {
     materialized.Step(g_test, gamma, &p_mat, pool);
     std::vector<double> floor_ms, fast_ms, mat_ms, fast_it_ms, mat_it_ms;
     for (int rep = 0; rep < config.reps; ++rep) {
-      floor_ms.push_back(Millis([&] { read_S(); read_S(); }));
+      floor_ms.push_back(Millis([&] {
+        read_S();
+        read_S();
+      }));
       fast_ms.push_back(Millis([&] {
         matcher.Evaluate(S, R, g_test, nullptr, nullptr, p_fast, 0.0f, true);
         p_fast -= gamma * matcher.grad_p();
@@ -130,8 +138,8 @@ int Run(const Config& config) {
       mat_ms.push_back(Millis([&] { materialized.Step(g_test, gamma, &p_mat, pool); }));
     }
     for (int rep = 0; rep < std::max(3, config.reps / 3); ++rep) {
-      fast_it_ms.push_back(Millis(fast_iteration));
-      mat_it_ms.push_back(Millis(materialized_iteration));
+      fast_it_ms.push_back(Millis(fast_iteration, 2));
+      mat_it_ms.push_back(Millis(materialized_iteration, 1));
     }
     const double floor = Median(floor_ms), fast = Median(fast_ms), mat = Median(mat_ms);
     const double fast_it = Median(fast_it_ms), mat_it = Median(mat_it_ms);
@@ -141,8 +149,9 @@ int Run(const Config& config) {
     std::printf("  read S twice (floor)          %8.3f ms\n", floor);
     std::printf("  p-step, fast (factored)       %8.3f ms   %.2fx the floor   target <= 2x: %s\n",
                 fast, fast / floor, Verdict(floor_met));
-    std::printf("  p-step, materialised G        %8.3f ms   fast is %.1fx faster   target >= 5x: %s\n",
-                mat, mat / fast, Verdict(speedup_met));
+    std::printf(
+        "  p-step, materialised G        %8.3f ms   fast is %.1fx faster   target >= 5x: %s\n", mat,
+        mat / fast, Verdict(speedup_met));
     std::printf("  outer iteration (K = %d), fast          %8.2f ms\n", config.K, fast_it);
     std::printf("  outer iteration (K = %d), materialised  %8.2f ms   ratio %.1fx\n", config.K,
                 mat_it, mat_it / fast_it);
@@ -176,17 +185,19 @@ int Run(const Config& config) {
     }
     const bool met = seconds < 30.0;
     all_met = all_met && (config.adapt_iterations < 4000 || met);
-    std::printf("\nAdapt, WEIGHTED, tau^ = %lld, K = %d, 2 threads: %.2f s (%.2f ms/iteration;"
-                " the per-iteration loop above predicts %.2f s)   target < 30 s: %s\n",
-                static_cast<long long>(config.adapt_iterations), config.K, seconds,
-                1e3 * seconds / config.adapt_iterations,
-                fast_iteration_2 * config.adapt_iterations / 1e3,
-                config.adapt_iterations >= 4000 ? Verdict(met) : "(not paper scale)");
+    std::printf(
+        "\nAdapt, WEIGHTED, tau^ = %lld, K = %d, 2 threads: %.2f s (%.2f ms/iteration;"
+        " the per-iteration loop above predicts %.2f s)   target < 30 s: %s\n",
+        static_cast<long long>(config.adapt_iterations), config.K, seconds,
+        1e3 * seconds / config.adapt_iterations, fast_iteration_2 * config.adapt_iterations / 1e3,
+        config.adapt_iterations >= 4000 ? Verdict(met) : "(not paper scale)");
     std::printf("  final J %.4g, ESS %.1f of %lld\n", result->final_progress.J,
                 result->final_progress.effective_sample_size, static_cast<long long>(config.N));
   }
   std::printf("\n2-thread p-step %.3f ms; all targets %s\n", fast_step_2,
-              all_met ? "met" : "NOT all met");
+              !g_judge  ? "n/a (smoke)"
+              : all_met ? "met"
+                        : "NOT all met");
   return 0;
 }
 
@@ -194,6 +205,7 @@ int Run(const Config& config) {
 }  // namespace metaadapt::bench
 
 int main(int argc, char** argv) {
+  std::setvbuf(stdout, nullptr, _IOLBF, 0);  // figures appear as they are measured
   metaadapt::bench::Config config;
   for (int i = 1; i < argc; ++i) {
     if (std::strcmp(argv[i], "--smoke") == 0) {
@@ -202,6 +214,7 @@ int main(int argc, char** argv) {
       config.test_rows = 200;
       config.reps = 3;
       config.adapt_iterations = 20;
+      metaadapt::bench::g_judge = false;
     } else if (std::strncmp(argv[i], "--reps=", 7) == 0) {
       config.reps = std::max(1, std::atoi(argv[i] + 7));
     } else if (std::strncmp(argv[i], "--adapt_iterations=", 19) == 0) {

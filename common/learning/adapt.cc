@@ -1,0 +1,492 @@
+#include "common/learning/adapt.h"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <numeric>
+#include <random>
+#include <vector>
+
+#include "absl/strings/str_cat.h"
+
+namespace metaadapt::learning {
+namespace {
+
+using Clock = std::chrono::steady_clock;
+
+double SecondsSince(Clock::time_point start) {
+  return std::chrono::duration<double>(Clock::now() - start).count();
+}
+
+bool Cancelled(const RunContext& context) {
+  return context.cancel != nullptr && context.cancel->load(std::memory_order_relaxed);
+}
+
+absl::Status CancelledError(int64_t iteration) {
+  return absl::CancelledError(absl::StrCat("cancelled at iteration ", iteration));
+}
+
+// False if the callback asked to stop.
+bool Report(const RunContext& context, const Progress& progress) {
+  return !context.progress || context.progress(progress);
+}
+
+// Rows [0, N) drawn `batch` at a time without replacement (a partial
+// Fisher-Yates shuffle over a permutation kept between draws): O(batch).
+class BatchSampler {
+ public:
+  BatchSampler(int64_t num_rows, int64_t batch, uint64_t seed)
+      : rows_(num_rows), batch_(std::min(batch, num_rows)), rng_(seed) {
+    std::iota(rows_.begin(), rows_.end(), 0);
+  }
+  // The batch's rows, valid until the next call.
+  const int64_t* Next() {
+    const int64_t N = static_cast<int64_t>(rows_.size());
+    for (int64_t i = 0; i < batch_; ++i) {
+      std::uniform_int_distribution<int64_t> pick(i, N - 1);
+      std::swap(rows_[i], rows_[pick(rng_)]);
+    }
+    return rows_.data();
+  }
+  int64_t batch() const { return batch_; }
+
+ private:
+  std::vector<int64_t> rows_;
+  int64_t batch_;
+  std::mt19937_64 rng_;
+};
+
+// Sb.row(i) = S.row(rows[i]), ab[i] = a[rows[i]] for i < batch.
+void Gather(const ConstMatrixRef& S, const int32_t* a, const int64_t* rows, int64_t batch,
+            MatrixRM* Sb, VectorI* ab) {
+  for (int64_t i = 0; i < batch; ++i) {
+    Sb->row(i) = S.row(rows[i]);
+    (*ab)[i] = a[rows[i]];
+  }
+}
+
+absl::Status NotPositive(absl::string_view field, double value) {
+  return absl::InvalidArgumentError(absl::StrCat(field, ": must be > 0, got ", value));
+}
+absl::Status Negative(absl::string_view field, double value) {
+  return absl::InvalidArgumentError(absl::StrCat(field, ": must be >= 0, got ", value));
+}
+
+// Plain SGD on the rows of (S, a): phi <- phi - lr * mean_n g_n, `steps`
+// times, on all rows or on minibatches. report(step, batch evaluation) is
+// called before the step when it is a reporting step; it returns false to
+// cancel.
+template <typename ReportFn>
+absl::Status RunSgd(SoftmaxPolicy* phi, const ConstMatrixRef& S, const int32_t* a, int64_t steps,
+                    float lr, int64_t batch_size, uint64_t seed, int64_t progress_every,
+                    const RunContext& context, ReportFn report) {
+  const int64_t N = S.rows();
+  const bool full = batch_size == 0 || batch_size >= N;
+  const int64_t B = full ? N : batch_size;
+  BatchSampler sampler(full ? 0 : N, B, seed);
+  MatrixRM Sb(full ? 0 : B, S.cols());
+  VectorI ab(full ? 0 : B);
+  MatrixRM R(B, phi->num_actions());
+  VectorF grad;
+  Workspace workspace;
+  for (int64_t step = 0; step < steps; ++step) {
+    if (Cancelled(context)) return CancelledError(step);
+    if (!full) Gather(S, a, sampler.Next(), B, &Sb, &ab);
+    const ConstMatrixRef S_in = full ? S : ConstMatrixRef(Sb);
+    const ConstVectorIMap a_in(full ? a : ab.data(), B);
+    const Evaluation evaluation = ComputeResiduals(*phi, S_in, a_in, &R, nullptr, context.pool);
+    if (step % progress_every == 0 && !report(step, evaluation)) return CancelledError(step);
+    WeightedGradient(S_in, R, nullptr, 1.0f / static_cast<float>(B), &grad, &workspace,
+                     context.pool);
+    phi->mutable_parameters() -= lr * grad;  // phi <- phi - lr grad L(phi)
+  }
+  return absl::OkStatus();
+}
+
+absl::Status CheckNonEmpty(const Demonstrations& demos, absl::string_view what) {
+  if (demos.size == 0) {
+    return absl::FailedPreconditionError(absl::StrCat(what, " is empty: record ",
+                                                      what == "D_test"
+                                                          ? "at least one trial on the test task"
+                                                          : "demonstrations on training tasks",
+                                                      " first"));
+  }
+  return absl::OkStatus();
+}
+
+}  // namespace
+
+absl::Status ValidateDemonstrations(const Demonstrations& demos, int num_actions, int state_dim,
+                                    absl::string_view name) {
+  if (demos.size < 0) return Negative(absl::StrCat(name, ".size"), double(demos.size));
+  if (demos.size == 0) return absl::OkStatus();
+  if (demos.states == nullptr || demos.actions == nullptr) {
+    return absl::InvalidArgumentError(absl::StrCat(name, ": states and actions must be set"));
+  }
+  if (demos.state_dim != state_dim) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        name, ": states have dimension ", demos.state_dim, ", the policy expects ", state_dim));
+  }
+  const ConstMatrixRMMap S = demos.S();
+  for (int64_t n = 0; n < demos.size; ++n) {
+    if (demos.actions[n] < 0 || demos.actions[n] >= num_actions) {
+      return absl::InvalidArgumentError(absl::StrCat(name, ": action of row ", n, " is ",
+                                                     demos.actions[n], ", not in [0, ", num_actions,
+                                                     ")"));
+    }
+    if (!S.row(n).allFinite()) {
+      return absl::InvalidArgumentError(absl::StrCat(name, ": state of row ", n, " is not finite"));
+    }
+    if ((demos.episode_ids != nullptr && demos.episode_ids[n] < 0) ||
+        (demos.task_ids != nullptr && demos.task_ids[n] < 0)) {
+      return absl::InvalidArgumentError(absl::StrCat(name, ": ids of row ", n, " must be >= 0"));
+    }
+  }
+  return absl::OkStatus();
+}
+
+absl::Status TrainPolicyOptions::Validate() const {
+  if (steps < 0) return Negative("steps", double(steps));
+  if (!(alpha > 0.0f) || !std::isfinite(alpha)) return NotPositive("alpha", alpha);
+  if (batch_size < 0) return Negative("batch_size", double(batch_size));
+  if (!(init_stddev >= 0.0f) || !std::isfinite(init_stddev)) {
+    return Negative("init_stddev", init_stddev);
+  }
+  if (progress_every < 1) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("progress_every: must be >= 1, got ", progress_every));
+  }
+  return absl::OkStatus();
+}
+
+absl::StatusOr<TrainPolicyResult> TrainPolicy(const Demonstrations& train, int num_actions,
+                                              const SoftmaxPolicy* initial,
+                                              const TrainPolicyOptions& options,
+                                              const RunContext& context) {
+  const Clock::time_point start = Clock::now();
+  if (absl::Status status = options.Validate(); !status.ok()) return status;
+  if (num_actions < 1) {
+    return absl::InvalidArgumentError(absl::StrCat("num_actions: must be >= 1, got ", num_actions));
+  }
+  if (initial != nullptr && initial->num_actions() != num_actions) {
+    return absl::InvalidArgumentError(absl::StrCat("initial policy: has ", initial->num_actions(),
+                                                   " actions, expected ", num_actions));
+  }
+  if (absl::Status status = CheckNonEmpty(train, "D_train"); !status.ok()) return status;
+  const int d = initial != nullptr ? initial->state_dim() : train.state_dim;
+  if (d < 1) return absl::InvalidArgumentError("D_train: state_dim must be >= 1");
+  if (absl::Status status = ValidateDemonstrations(train, num_actions, d, "D_train");
+      !status.ok()) {
+    return status;
+  }
+
+  TrainPolicyResult result;
+  result.policy =
+      initial != nullptr
+          ? *initial
+          : (options.init_stddev > 0.0f
+                 ? SoftmaxPolicy::Random(num_actions, d, options.init_stddev, options.seed)
+                 : SoftmaxPolicy(num_actions, d));
+  const ConstMatrixRMMap S = train.S();
+  const double N = static_cast<double>(train.size);
+  absl::Status status = RunSgd(&result.policy, S, train.actions, options.steps, options.alpha,
+                               options.batch_size, options.seed + 1, options.progress_every,
+                               context, [&](int64_t step, const Evaluation& batch) {
+                                 Progress progress;
+                                 progress.iteration = step;
+                                 progress.iterations = options.steps;
+                                 progress.weighted_train_loss = batch.mean_loss;
+                                 progress.effective_sample_size = N;
+                                 progress.elapsed_seconds = SecondsSince(start);
+                                 return Report(context, progress);
+                               });
+  if (!status.ok()) return status;
+  MatrixRM R;
+  result.train = ComputeResiduals(result.policy, S, train.a(), &R, nullptr, context.pool);
+  Progress& final_progress = result.final_progress;
+  final_progress.iteration = final_progress.iterations = options.steps;
+  final_progress.weighted_train_loss = result.train.mean_loss;
+  final_progress.effective_sample_size = N;
+  final_progress.elapsed_seconds = SecondsSince(start);
+  if (!Report(context, final_progress)) return CancelledError(options.steps);
+  return result;
+}
+
+absl::string_view MethodName(Method method) {
+  switch (method) {
+    case Method::kDagger: return "DAGGER";
+    case Method::kFinetune: return "FINETUNE";
+    case Method::kWeighted: return "WEIGHTED";
+  }
+  return "UNKNOWN";
+}
+
+absl::Status AdaptOptions::Validate() const {
+  if (method != Method::kDagger && method != Method::kFinetune && method != Method::kWeighted) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("method: unknown value ", static_cast<int>(method)));
+  }
+  if (iterations < 0) return Negative("iterations", double(iterations));
+  if (!(beta > 0.0f) || !std::isfinite(beta)) return NotPositive("beta", beta);
+  if (!(gamma > 0.0f) || !std::isfinite(gamma)) return NotPositive("gamma", gamma);
+  if (inner_steps < 0) return Negative("inner_steps", inner_steps);
+  if (train_batch_size < 0) return Negative("train_batch_size", double(train_batch_size));
+  if (test_batch_size < 0) return Negative("test_batch_size", double(test_batch_size));
+  if (!(lambda >= 0.0f) || !std::isfinite(lambda)) return Negative("lambda", lambda);
+  if (!(kl_weight >= 0.0f) || !std::isfinite(kl_weight)) return Negative("kl_weight", kl_weight);
+  if (sharing != WeightSharing::kPerSample && sharing != WeightSharing::kPerEpisode &&
+      sharing != WeightSharing::kPerTask) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("sharing: unknown value ", static_cast<int>(sharing)));
+  }
+  if (progress_every < 1) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("progress_every: must be >= 1, got ", progress_every));
+  }
+  if (summary_rows < 0) return Negative("summary_rows", summary_rows);
+  return absl::OkStatus();
+}
+
+namespace {
+
+// DAGGER and FINETUNE: plain SGD on D_train + D_test, or on D_test.
+absl::StatusOr<AdaptResult> AdaptBySgd(const SoftmaxPolicy& base, const Demonstrations& train,
+                                       const Demonstrations& test, const AdaptOptions& options,
+                                       const RunContext& context, Clock::time_point start) {
+  AdaptResult result;
+  result.policy = base;
+  const ConstMatrixRMMap S_test = test.S();
+  MatrixRM R_test;
+  auto evaluate_test = [&] {
+    return ComputeResiduals(result.policy, S_test, test.a(), &R_test, nullptr, context.pool);
+  };
+  // DAGGER aggregates everything: one copy of D_train and D_test, made once.
+  MatrixRM S_all;
+  VectorI a_all;
+  const bool dagger = options.method == Method::kDagger;
+  if (dagger) {
+    S_all.resize(train.size + test.size, base.state_dim());
+    a_all.resize(train.size + test.size);
+    S_all.topRows(train.size) = train.S();
+    S_all.bottomRows(test.size) = S_test;
+    a_all.head(train.size) = train.a();
+    a_all.tail(test.size) = test.a();
+  }
+  const ConstMatrixRef S = dagger ? ConstMatrixRef(S_all) : ConstMatrixRef(S_test);
+  const int32_t* a = dagger ? a_all.data() : test.actions;
+  const int64_t batch = dagger ? options.train_batch_size : options.test_batch_size;
+  const double rows = static_cast<double>(S.rows());
+  auto progress_at = [&](int64_t iteration, double train_loss) {
+    const Evaluation test_eval = evaluate_test();
+    Progress progress;
+    progress.iteration = iteration;
+    progress.iterations = options.iterations;
+    progress.weighted_train_loss = dagger ? train_loss : test_eval.mean_loss;
+    progress.test_loss = test_eval.mean_loss;
+    progress.test_accuracy = test_eval.accuracy;
+    progress.effective_sample_size = rows;
+    progress.elapsed_seconds = SecondsSince(start);
+    return progress;
+  };
+  absl::Status status =
+      RunSgd(&result.policy, S, a, options.iterations, options.beta, batch, options.seed,
+             options.progress_every, context, [&](int64_t step, const Evaluation& batch_eval) {
+               return Report(context, progress_at(step, batch_eval.mean_loss));
+             });
+  if (!status.ok()) return status;
+  MatrixRM R;
+  const Evaluation train_eval =
+      ComputeResiduals(result.policy, S, ConstVectorIMap(a, S.rows()), &R, nullptr, context.pool);
+  result.final_progress = progress_at(options.iterations, train_eval.mean_loss);
+  if (!Report(context, result.final_progress)) return CancelledError(options.iterations);
+  return result;
+}
+
+// WEIGHTED: PAPER.md section 4, adaptation steps 1 to 3.
+absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demonstrations& train,
+                                          const Demonstrations& test, const AdaptOptions& options,
+                                          ImportanceWeights* weights, const RunContext& context,
+                                          Clock::time_point start) {
+  const int64_t N = train.size;
+  const int A = base.num_actions();
+  const int d = base.state_dim();
+  const int32_t* group_ids = options.sharing == WeightSharing::kPerEpisode ? train.episode_ids
+                             : options.sharing == WeightSharing::kPerTask  ? train.task_ids
+                                                                           : nullptr;
+  absl::StatusOr<WeightLayout> layout_or = WeightLayout::Make(options.sharing, group_ids, N);
+  if (!layout_or.ok()) return layout_or.status();
+  const WeightLayout& layout = *layout_or;
+
+  // p: the caller's logits, extended with 0 for rows (groups) added since.
+  if (weights->p.size() > 0 && weights->sharing != options.sharing) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("sharing: the task's weights are ", WeightSharingName(weights->sharing),
+                     ", the request asks for ", WeightSharingName(options.sharing),
+                     "; start from fresh weights to change it"));
+  }
+  if (weights->p.size() > layout.num_logits()) {
+    return absl::FailedPreconditionError(absl::StrCat(
+        "weights: hold ", weights->p.size(), " logits but D_train has only ", layout.num_logits(),
+        (layout.shared() ? " groups" : " rows"), "; D_train may only grow by appending rows"));
+  }
+  VectorF p = VectorF::Zero(layout.num_logits());
+  p.head(weights->p.size()) = weights->p;
+
+  int64_t nonempty_groups = 0;
+  for (int64_t size : layout.group_sizes()) nonempty_groups += size > 0;
+
+  const ConstMatrixRMMap S_train = train.S();
+  const ConstMatrixRMMap S_test = test.S();
+  const bool full_train = options.train_batch_size == 0 || options.train_batch_size >= N;
+  const bool full_test = options.test_batch_size == 0 || options.test_batch_size >= test.size;
+  const int64_t B = full_train ? N : options.train_batch_size;
+  const int64_t B_test = full_test ? test.size : options.test_batch_size;
+  const float gamma_step =
+      options.scale_free_gamma
+          ? options.gamma * static_cast<float>(layout.shared() ? nonempty_groups : B)
+          : options.gamma;
+
+  // Buffers for the whole run (nothing N-sized is allocated in the loop).
+  std::mt19937_64 seeds(options.seed);
+  BatchSampler train_sampler(full_train ? 0 : N, B, seeds());
+  BatchSampler test_sampler(full_test ? 0 : test.size, B_test, seeds());
+  MatrixRM S_batch(full_train ? 0 : B, d), S_test_batch(full_test ? 0 : B_test, d);
+  VectorI a_batch(full_train ? 0 : B), a_test_batch(full_test ? 0 : B_test);
+  VectorI index_batch(full_train ? 0 : B);
+  VectorF offset_batch(full_train || !layout.shared() ? 0 : B);
+  MatrixRM R_train(B, A), R_test(B_test, A), R_test_full;
+  VectorF loss_train(B), g_test, phi_step;
+  Workspace workspace;
+  GradientMatcher matcher(context.pool, &workspace);
+
+  const int32_t* index =
+      full_train ? (layout.shared() ? layout.group_of().data() : nullptr) : index_batch.data();
+  const float* offset = full_train ? (layout.shared() ? layout.offsets().data() : nullptr)
+                                   : (layout.shared() ? offset_batch.data() : nullptr);
+  const ConstMatrixRef S_in = full_train ? ConstMatrixRef(S_train) : ConstMatrixRef(S_batch);
+  const ConstVectorIMap a_in(full_train ? train.actions : a_batch.data(), B);
+  const ConstMatrixRef S_test_in =
+      full_test ? ConstMatrixRef(S_test) : ConstMatrixRef(S_test_batch);
+  const ConstVectorIMap a_test_in(full_test ? test.actions : a_test_batch.data(), B_test);
+
+  AdaptResult result;
+  result.policy = base;
+  result.gamma_used = gamma_step;
+  SoftmaxPolicy& phi = result.policy;
+  auto weighted_loss = [&](const float* loss) {
+    const ConstVectorFMap P = matcher.P();
+    double sum = 0.0;
+    for (int64_t n = 0; n < P.size(); ++n) sum += double{P[n]} * loss[n];
+    return sum;
+  };
+
+  for (int64_t it = 0; it < options.iterations; ++it) {
+    if (Cancelled(context)) return CancelledError(it);
+    // g_test = mean_n g_n(phi) over D_test (or its minibatch).
+    if (!full_test)
+      Gather(S_test, test.actions, test_sampler.Next(), B_test, &S_test_batch, &a_test_batch);
+    Evaluation test_eval =
+        ComputeResiduals(phi, S_test_in, a_test_in, &R_test, nullptr, context.pool);
+    WeightedGradient(S_test_in, R_test, nullptr, 1.0f / static_cast<float>(B_test), &g_test,
+                     &workspace, context.pool);
+    // r_n at phi for the D_train rows in play: once per outer iteration,
+    // shared by the K p-steps.
+    if (!full_train) {
+      const int64_t* rows = train_sampler.Next();
+      Gather(S_train, train.actions, rows, B, &S_batch, &a_batch);
+      for (int64_t i = 0; i < B; ++i) {
+        index_batch[i] = layout.index(rows[i]);
+        if (layout.shared()) offset_batch[i] = layout.offset(rows[i]);
+      }
+    }
+    ComputeResiduals(phi, S_in, a_in, &R_train, &loss_train, context.pool);
+    // K updates p <- p - gamma grad_p (J + kl_weight KL)   (Eqs. 5 to 8).
+    for (int k = 0; k < options.inner_steps; ++k) {
+      matcher.Evaluate(S_in, R_train, g_test, index, offset, p, options.kl_weight, true);
+      p -= gamma_step * matcher.grad_p();
+    }
+    // sum_n P_n g_n at the final P (and J there).
+    matcher.Evaluate(S_in, R_train, g_test, index, offset, p, options.kl_weight, false);
+    if (it % options.progress_every == 0) {
+      if (!full_test) {
+        test_eval = ComputeResiduals(phi, S_test, test.a(), &R_test_full, nullptr, context.pool);
+      }
+      Progress progress;
+      progress.iteration = it;
+      progress.iterations = options.iterations;
+      progress.J = matcher.J();
+      progress.kl = matcher.kl();
+      progress.weighted_train_loss = weighted_loss(loss_train.data());
+      progress.test_loss = test_eval.mean_loss;
+      progress.test_accuracy = test_eval.accuracy;
+      progress.effective_sample_size = matcher.effective_sample_size();
+      progress.elapsed_seconds = SecondsSince(start);
+      if (!Report(context, progress)) return CancelledError(it);
+    }
+    // phi <- phi - beta (sum_n P_n g_n(phi) + lambda g_test)   (Algorithm 1, line 24)
+    phi_step = matcher.GtP();
+    if (options.lambda != 0.0f) phi_step += options.lambda * g_test;
+    phi.mutable_parameters() -= options.beta * phi_step;
+  }
+
+  // Final report at the returned phi, over all of D_train and D_test.
+  const Evaluation test_eval =
+      ComputeResiduals(phi, S_test, test.a(), &R_test_full, nullptr, context.pool);
+  WeightedGradient(S_test, R_test_full, nullptr, 1.0f / static_cast<float>(test.size), &g_test,
+                   &workspace, context.pool);
+  MatrixRM R_full(N, A);
+  VectorF loss_full(N);
+  ComputeResiduals(phi, S_train, train.a(), &R_full, &loss_full, context.pool);
+  matcher.Evaluate(S_train, R_full, g_test, layout.shared() ? layout.group_of().data() : nullptr,
+                   layout.shared() ? layout.offsets().data() : nullptr, p, options.kl_weight,
+                   false);
+  Progress& final_progress = result.final_progress;
+  final_progress.iteration = final_progress.iterations = options.iterations;
+  final_progress.J = matcher.J();
+  final_progress.kl = matcher.kl();
+  final_progress.weighted_train_loss = weighted_loss(loss_full.data());
+  final_progress.test_loss = test_eval.mean_loss;
+  final_progress.test_accuracy = test_eval.accuracy;
+  final_progress.effective_sample_size = matcher.effective_sample_size();
+  final_progress.elapsed_seconds = SecondsSince(start);
+  if (!Report(context, final_progress)) return CancelledError(options.iterations);
+  result.P = matcher.P();
+  result.summary =
+      SummarizeWeights(result.P, train.task_ids, train.episode_ids, options.summary_rows);
+  weights->sharing = options.sharing;
+  weights->p = std::move(p);
+  return result;
+}
+
+}  // namespace
+
+absl::StatusOr<AdaptResult> Adapt(const SoftmaxPolicy& base, const Demonstrations& train,
+                                  const Demonstrations& test, const AdaptOptions& options,
+                                  ImportanceWeights* weights, const RunContext& context) {
+  const Clock::time_point start = Clock::now();
+  if (absl::Status status = options.Validate(); !status.ok()) return status;
+  if (base.num_parameters() == 0) {
+    return absl::InvalidArgumentError("base policy: is empty (0 actions or 0 state dimensions)");
+  }
+  const int A = base.num_actions();
+  const int d = base.state_dim();
+  if (absl::Status status = ValidateDemonstrations(test, A, d, "D_test"); !status.ok()) {
+    return status;
+  }
+  if (absl::Status status = CheckNonEmpty(test, "D_test"); !status.ok()) return status;
+  if (options.method != Method::kFinetune) {
+    if (absl::Status status = ValidateDemonstrations(train, A, d, "D_train"); !status.ok()) {
+      return status;
+    }
+    if (absl::Status status = CheckNonEmpty(train, "D_train"); !status.ok()) return status;
+  }
+  if (options.method != Method::kWeighted) {
+    return AdaptBySgd(base, train, test, options, context, start);
+  }
+  if (weights == nullptr) {
+    return absl::InvalidArgumentError("weights: WEIGHTED needs the task's importance weights");
+  }
+  return AdaptWeighted(base, train, test, options, weights, context, start);
+}
+
+}  // namespace metaadapt::learning

@@ -1,0 +1,178 @@
+// Importance weights over the training demonstrations: PAPER.md section 3,
+// the paper's Eqs. 3 to 8 (Lekkala, Abu-El-Haija, Itti, arXiv 1911.10322).
+//
+// The weights are a distribution P over the rows of D_train, P = softmax(p).
+// They are fitted so that the P-weighted training gradient matches the test
+// gradient at the current policy phi:
+//
+//   J(P, phi) = 1/2 || G^T P - g_test ||^2                       (Eq. 5)
+//   grad_P J  = G (G^T P - g_test)                               (Eq. 6)
+//   grad_p J  = (diag(P) - P P^T) grad_P J = P .* (v - <P, v>)   (Eqs. 7, 8)
+//
+// G (N x D, row n is g_n = [r_n s_n^T, r_n]) is never formed. With
+// u = G^T P - g_test reshaped as [U_W (A x d); u_b (A)]:
+//   G^T P     = [R^T diag(P) S ; R^T P]                      (one pass over S)
+//   (G u)_n   = r_n^T U_W s_n + r_n^T u_b                    (one pass over S)
+// and the N x N Jacobian is applied in O(N). Because every r_n sums to 0,
+// both passes run over A - 1 actions (the last row of U_W enters as
+// U_W[a] - U_W[A-1]).
+//
+// Beyond the paper (defaults off; issue 3):
+//  - Weight sharing. One logit per group (training episode or task) instead
+//    of per sample: q = softmax_g(p_g) over the non-empty groups, and
+//    P_n = q_{g(n)} / |g(n)|: a group's mass is spread evenly over its
+//    samples. Equivalently P = softmax_n(l_n) with l_n = p_{g(n)} - log|g(n)|,
+//    which is how it is computed; per-sample weights are the case g(n) = n.
+//    grad_p = E^T (P .* (v - <P, v>)), E the N x G membership matrix: the
+//    per-row gradient summed over each group's rows.
+//  - A KL-to-uniform penalty kl_weight * KL(P || uniform), KL(P || U) =
+//    sum_n P_n log(N P_n) = log N - H(P): the same as an entropy bonus, up
+//    to a constant. grad_P KL = log(N P_n) + 1 (the +1 cancels through the
+//    softmax). It pulls P towards uniform and so raises the effective sample
+//    size 1 / sum_n P_n^2.
+//  - Minibatches of D_train: the rows B of a minibatch get the conditional
+//    distribution P^B = softmax_{n in B}(l_n); J, the penalty (with N = |B|)
+//    and the gradients are those of the minibatch, and only the logits of
+//    its rows move.
+#ifndef METAADAPT_COMMON_LEARNING_IMPORTANCE_WEIGHTS_H_
+#define METAADAPT_COMMON_LEARNING_IMPORTANCE_WEIGHTS_H_
+
+#include <cstdint>
+#include <vector>
+
+#include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "absl/strings/string_view.h"
+#include "common/learning/eigen.h"
+#include "common/learning/policy.h"
+#include "common/thread_pool.h"
+
+namespace metaadapt::learning {
+
+enum class WeightSharing {
+  kPerSample,   // one logit per training sample: the paper's
+  kPerEpisode,  // one logit per training episode
+  kPerTask,     // one logit per training task
+};
+absl::string_view WeightSharingName(WeightSharing sharing);
+
+// How the rows of D_train map to logits.
+class WeightLayout {
+ public:
+  // Per sample: num_logits = N. Shared: group_ids (N entries, each in
+  // [0, G)) says which logit row n uses, num_logits = G = max id + 1; ids
+  // without rows are allowed (their logits are never used or moved).
+  static absl::StatusOr<WeightLayout> Make(WeightSharing sharing, const int32_t* group_ids,
+                                           int64_t num_rows);
+
+  WeightSharing sharing() const { return sharing_; }
+  bool shared() const { return sharing_ != WeightSharing::kPerSample; }
+  int64_t num_rows() const { return num_rows_; }
+  int64_t num_logits() const { return num_logits_; }
+  // Row n uses logit index(n) with offset(n): l_n = p[index(n)] + offset(n).
+  int32_t index(int64_t n) const { return shared() ? group_of_[n] : static_cast<int32_t>(n); }
+  float offset(int64_t n) const { return shared() ? offset_[n] : 0.0f; }
+  // Shared only (empty otherwise): N entries each.
+  const VectorI& group_of() const { return group_of_; }
+  const VectorF& offsets() const { return offset_; }  // offset_n = -log |g(n)|
+  // Shared only: G entries, the number of rows per group.
+  const std::vector<int64_t>& group_sizes() const { return group_size_; }
+
+ private:
+  WeightSharing sharing_ = WeightSharing::kPerSample;
+  int64_t num_rows_ = 0;
+  int64_t num_logits_ = 0;
+  VectorI group_of_;
+  VectorF offset_;
+  std::vector<int64_t> group_size_;
+};
+
+// The importance weights of one test task: the caller owns them and keeps
+// them across outer iterations and trials ([choice] in PAPER.md section 3).
+//
+// p is indexed by training row (per sample) or group id (shared). D_train
+// may only grow between calls, by appending rows (rows keep their index):
+// logits of new rows or groups start at 0, the paper's initial value, i.e.
+// a new sample enters with the weight a sample had before any adaptation,
+// relative to the current normaliser. Shrinking D_train, or changing the
+// sharing, needs fresh weights (an empty p).
+struct ImportanceWeights {
+  WeightSharing sharing = WeightSharing::kPerSample;
+  VectorF p;  // logits: N (per sample) or G (shared); empty = all 0
+};
+
+// P over all rows of D_train: P_n = softmax_n(p[index(n)] + offset(n)).
+// p: layout.num_logits() entries.
+VectorF SampleWeights(const WeightLayout& layout, const ConstVectorRef& p);
+
+// 1 / sum_n P_n^2: N for uniform P, 1 when P is on one sample.
+double EffectiveSampleSize(const ConstVectorRef& P);
+
+// J, the penalty and their gradients, Eqs. 5 to 8 in factored form over
+// the rows of S. One object per job: it owns the output buffers and uses
+// `workspace` for scratch; not thread safe.
+class GradientMatcher {
+ public:
+  // pool may be null (calling thread only); workspace must outlive this.
+  GradientMatcher(ThreadPool* pool, Workspace* workspace) : pool_(pool), workspace_(workspace) {}
+
+  // At P = softmax_n(l_n), l_n = p[index[n]] + offset[n] over the n rows:
+  //   S: n x d, row n is s_n;  R: n x A, row n is r_n (rows sum to 0, as
+  //   ComputeResiduals writes them);  g_test: D = A (d + 1);
+  //   index: n logit indices into p (null: row n uses p[n]);
+  //   offset: n (null: 0);  p: logits.
+  // Computes J, the penalty, the ESS and G^T P; with `gradient`, also
+  // grad_P (the gradient of J + kl_weight * KL w.r.t. P, n entries) and
+  // grad_p (w.r.t. the logits, p.size() entries; 0 for logits no row uses).
+  // Cost: 1 pass over S without gradient, 2 with.
+  void Evaluate(const ConstMatrixRef& S, const ConstMatrixRef& R, const ConstVectorRef& g_test,
+                const int32_t* index, const float* offset, const ConstVectorRef& p, float kl_weight,
+                bool gradient);
+
+  double J() const { return J_; }                         // 1/2 ||G^T P - g_test||^2
+  double kl() const { return kl_; }                       // KL(P || uniform) = sum P_n log(n P_n)
+  double objective() const { return objective_; }         // J + kl_weight * KL
+  double effective_sample_size() const { return ess_; }   // 1 / sum P_n^2
+  const VectorF& GtP() const { return GtP_; }             // G^T P (D)
+  ConstVectorFMap P() const { return {P_, rows_}; }       // n
+  ConstVectorFMap grad_P() const { return {v_, rows_}; }  // n, with `gradient`
+  const VectorF& grad_p() const { return grad_p_; }       // p.size(), with `gradient`
+
+ private:
+  ThreadPool* pool_;
+  Workspace* workspace_;
+  int64_t rows_ = 0;
+  float* P_ = nullptr;  // in workspace_: P_n
+  float* v_ = nullptr;  // in workspace_: v_n = (grad_P objective)_n
+  double J_ = 0.0;
+  double kl_ = 0.0;
+  double objective_ = 0.0;
+  double ess_ = 0.0;
+  VectorF GtP_;                   // G^T P
+  VectorF u_;                     // u = G^T P - g_test
+  VectorF Uprime_;                // U'_a = U_W[a] - U_W[A-1], a < A-1: x d
+  VectorF grad_p_;                // grad_p objective
+  std::vector<double> partials_;  // per-block partial sums
+};
+
+// Audit of the weights over D_train (GetImportanceWeights' summary).
+struct WeightsSummary {
+  double effective_sample_size = 0.0;  // 1 / sum_n P_n^2 over all of D_train
+  int64_t num_samples = 0;
+  // P mass per training task id (tasks given) and per episode id (episodes
+  // given): mass[t] = sum of P_n over rows with that id; empty otherwise.
+  std::vector<double> mass_per_task;
+  std::vector<double> mass_per_episode;
+  // Row indices of the lowest- and highest-weighted samples, lowest (resp.
+  // highest) first; ties broken by the lower index.
+  std::vector<int64_t> lowest;
+  std::vector<int64_t> highest;
+};
+
+// P: N; task_ids, episode_ids: N entries (>= 0) or null; k: list lengths.
+WeightsSummary SummarizeWeights(const ConstVectorRef& P, const int32_t* task_ids,
+                                const int32_t* episode_ids, int k);
+
+}  // namespace metaadapt::learning
+
+#endif  // METAADAPT_COMMON_LEARNING_IMPORTANCE_WEIGHTS_H_

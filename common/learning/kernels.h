@@ -1,0 +1,61 @@
+// The two hot loops of the learning core, hand-vectorised, and the fixed
+// row blocking that makes their multithreaded reductions deterministic.
+//
+// Every pass over S in policy.cc and importance_weights.cc is one of:
+//   AccumulateWeightedRows:  acc += C^T S    (C: n x m, acc: m x d)
+//   RowDots:                 T = S U^T       (U: m x d,  T: n x m)
+// with m = A or A - 1 (a handful of actions), d in the hundreds, n in the
+// tens of thousands. Both read S once and do m multiply-adds per element.
+//
+// Instruction sets: the library is compiled for baseline x86-64 (SSE2), as
+// the machines that run it may differ from the one that builds it. On x86
+// the kernels are compiled a second time for AVX2 + FMA and the wider code
+// is chosen at run time when the CPU supports it (CurrentIsa()). The two
+// variants round differently (FMA), so results are bitwise reproducible on
+// one machine, not across machines with different instruction sets.
+//
+// Internal to common/learning: callers use policy.h and importance_weights.h.
+#ifndef METAADAPT_COMMON_LEARNING_KERNELS_H_
+#define METAADAPT_COMMON_LEARNING_KERNELS_H_
+
+#include <cstdint>
+#include <functional>
+
+#include "common/thread_pool.h"
+
+namespace metaadapt::learning::internal {
+
+// Reductions over rows are summed per block of kBlockRows rows, and the
+// block partials in block order: the result does not depend on how many
+// threads ran the blocks.
+inline constexpr int64_t kBlockRows = 1024;
+
+inline int64_t NumBlocks(int64_t n) { return (n + kBlockRows - 1) / kBlockRows; }
+
+// Calls fn(block, begin, end) for every block of [0, n), in parallel on
+// `pool` (its workers and the calling thread) or inline if pool is null.
+void ForEachBlock(ThreadPool* pool, int64_t n,
+                  const std::function<void(int64_t block, int64_t begin, int64_t end)>& fn);
+
+enum class Isa { kGeneric, kAvx2Fma };
+const char* IsaName(Isa isa);
+// The instruction set the kernels run with: the best the CPU supports,
+// unless overridden. SetIsa fails (returns false) if the CPU lacks it.
+Isa CurrentIsa();
+bool SetIsa(Isa isa);
+
+// acc[a, j] += sum_i C[i, a] * S[i, j]   for a < m, j < d, i < n.
+// S: n x d with row stride lds; C: n x m with row stride ldc; acc: m x d
+// (contiguous, row-major).
+void AccumulateWeightedRows(const float* S, int64_t lds, int64_t n, int d, const float* C,
+                            int64_t ldc, int m, float* acc);
+
+// T[i, a] = sum_j U[a, j] * S[i, j]   for i < n, a < m.
+// S: n x d with row stride lds; U: m x d (contiguous); T: n x m with row
+// stride ldt.
+void RowDots(const float* S, int64_t lds, int64_t n, int d, const float* U, int m, float* T,
+             int64_t ldt);
+
+}  // namespace metaadapt::learning::internal
+
+#endif  // METAADAPT_COMMON_LEARNING_KERNELS_H_

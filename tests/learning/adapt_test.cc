@@ -1,0 +1,556 @@
+// The engine (adapt.h): options and input validation, the WEIGHTED loop
+// against the reference's Algorithm 1, determinism, cancellation, the
+// caller-owned weights, and behaviour on synthetic data: task shift, label
+// noise, and the options that keep P spread.
+#include "common/learning/adapt.h"
+
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <cstdio>
+#include <numeric>
+#include <random>
+#include <vector>
+
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+
+#include "common/learning/reference.h"
+#include "tests/learning/synthetic.h"
+#include "tests/testing/status_matchers.h"
+
+namespace metaadapt::learning {
+namespace {
+
+using ::metaadapt::testing::StatusIs;
+using ::testing::HasSubstr;
+using testing::Label;
+using testing::RandomActions;
+using testing::RandomStates;
+
+// Owning storage behind a Demonstrations view.
+struct Data {
+  MatrixRM S;
+  VectorI a;
+  VectorI episode;
+  VectorI task;
+  Demonstrations View() const {
+    Demonstrations demos = Demonstrations::Of(S, a);
+    if (episode.size() == a.size()) demos.episode_ids = episode.data();
+    if (task.size() == a.size()) demos.task_ids = task.data();
+    return demos;
+  }
+};
+
+Data RandomData(int64_t n, int d, int A, uint64_t seed, int episode_length = 10) {
+  std::mt19937_64 rng(seed);
+  Data data{RandomStates(n, d, rng), RandomActions(n, A, rng), VectorI(n), VectorI(n)};
+  for (int64_t i = 0; i < n; ++i) {
+    data.episode[i] = static_cast<int32_t>(i / episode_length);
+    data.task[i] = static_cast<int32_t>(i / (4 * episode_length));
+  }
+  return data;
+}
+
+// ---------------------------------------------------------------------------
+// Validation.
+
+TEST(AdaptOptionsTest, DefaultsAreThePapers) {
+  const AdaptOptions options;
+  EXPECT_EQ(options.method, Method::kWeighted);
+  EXPECT_EQ(options.beta, 0.01f);
+  EXPECT_EQ(options.gamma, 0.05f);
+  EXPECT_EQ(options.inner_steps, 10);
+  EXPECT_EQ(options.iterations, 4000);
+  EXPECT_FALSE(options.scale_free_gamma);
+  EXPECT_EQ(options.lambda, 0.0f);
+  EXPECT_EQ(options.kl_weight, 0.0f);
+  EXPECT_EQ(options.sharing, WeightSharing::kPerSample);
+  const TrainPolicyOptions train;
+  EXPECT_EQ(train.alpha, 0.01f);
+  EXPECT_EQ(train.steps, 3000);
+  EXPECT_OK(options.Validate());
+  EXPECT_OK(train.Validate());
+}
+
+TEST(AdaptOptionsTest, ValidateNamesTheField) {
+  AdaptOptions options;
+  options.gamma = -1.0f;
+  EXPECT_THAT(options.Validate(), StatusIs(absl::StatusCode::kInvalidArgument,
+                                           HasSubstr("gamma: must be > 0, got -1")));
+  options = AdaptOptions();
+  options.beta = 0.0f;
+  EXPECT_THAT(options.Validate(), StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("beta")));
+  options = AdaptOptions();
+  options.inner_steps = -2;
+  EXPECT_THAT(options.Validate(),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("inner_steps")));
+  options = AdaptOptions();
+  options.kl_weight = NAN;
+  EXPECT_THAT(options.Validate(),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("kl_weight")));
+  options = AdaptOptions();
+  options.test_batch_size = -1;
+  EXPECT_THAT(options.Validate(),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("test_batch_size")));
+  TrainPolicyOptions train;
+  train.alpha = INFINITY;
+  EXPECT_THAT(train.Validate(), StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("alpha")));
+}
+
+TEST(AdaptTest, RejectsBadInput) {
+  const Data train = RandomData(40, 4, 3, 1), test = RandomData(10, 4, 3, 2);
+  const SoftmaxPolicy base(3, 4);
+  ImportanceWeights weights;
+  AdaptOptions options;
+  options.iterations = 2;
+  const RunContext context;
+  EXPECT_THAT(Adapt(base, train.View(), Demonstrations(), options, &weights, context).status(),
+              StatusIs(absl::StatusCode::kFailedPrecondition, HasSubstr("D_test is empty")));
+  EXPECT_THAT(Adapt(base, Demonstrations(), test.View(), options, &weights, context).status(),
+              StatusIs(absl::StatusCode::kFailedPrecondition, HasSubstr("D_train is empty")));
+  EXPECT_THAT(
+      Adapt(SoftmaxPolicy(3, 5), train.View(), test.View(), options, &weights, context).status(),
+      StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("dimension 4")));
+  Data bad = test;
+  bad.a[3] = 7;
+  EXPECT_THAT(Adapt(base, train.View(), bad.View(), options, &weights, context).status(),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("row 3")));
+  bad = test;
+  bad.S(2, 1) = NAN;
+  EXPECT_THAT(Adapt(base, train.View(), bad.View(), options, &weights, context).status(),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("not finite")));
+  EXPECT_THAT(Adapt(base, train.View(), test.View(), options, nullptr, context).status(),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("weights")));
+  options.sharing = WeightSharing::kPerEpisode;
+  Data no_ids = train;
+  no_ids.episode.resize(0);
+  EXPECT_THAT(Adapt(base, no_ids.View(), test.View(), options, &weights, context).status(),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("episode ids")));
+  // FINETUNE needs no D_train.
+  options.method = Method::kFinetune;
+  EXPECT_OK(Adapt(base, Demonstrations(), test.View(), options, nullptr, context));
+}
+
+// ---------------------------------------------------------------------------
+// The WEIGHTED loop equals the reference's Algorithm 1 (explicit G and
+// Jacobian, double), with every option that changes the math turned on.
+
+class WeightedLoopTest : public ::testing::TestWithParam<WeightSharing> {};
+
+TEST_P(WeightedLoopTest, EqualsTheReferenceIterations) {
+  const WeightSharing sharing = GetParam();
+  const int A = 4, d = 6;
+  const Data train = RandomData(90, d, A, 3, 7), test = RandomData(15, d, A, 4);
+  const SoftmaxPolicy base = SoftmaxPolicy::Random(A, d, 0.4f, 5);
+  AdaptOptions options;
+  options.iterations = 4;
+  options.inner_steps = 3;
+  options.gamma = 0.5f;
+  options.scale_free_gamma = true;
+  options.beta = 0.2f;
+  options.lambda = 0.5f;
+  options.kl_weight = 0.05f;
+  options.sharing = sharing;
+  ThreadPool pool(1);
+  RunContext context;
+  context.pool = &pool;
+  ImportanceWeights weights;
+  ASSERT_OK_AND_ASSIGN(AdaptResult result,
+                       Adapt(base, train.View(), test.View(), options, &weights, context));
+
+  const int32_t* ids = sharing == WeightSharing::kPerEpisode ? train.episode.data()
+                       : sharing == WeightSharing::kPerTask  ? train.task.data()
+                                                             : nullptr;
+  ASSERT_OK_AND_ASSIGN(WeightLayout layout, WeightLayout::Make(sharing, ids, 90));
+  std::vector<double> offset(90);
+  for (int n = 0; n < 90; ++n) offset[n] = layout.offset(n);
+  int64_t groups = 0;
+  for (int64_t size : layout.group_sizes()) groups += size > 0;
+  const double gamma = 0.5 * (layout.shared() ? groups : 90);
+  EXPECT_FLOAT_EQ(result.gamma_used, gamma);
+  VectorD theta = base.parameters().cast<double>();
+  VectorD p = VectorD::Zero(layout.num_logits());
+  for (int it = 0; it < 4; ++it) {
+    reference::WeightedIteration(train.S, train.a, test.S, test.a, ids,
+                                 layout.shared() ? offset.data() : nullptr, A, d, gamma, 3, 0.2,
+                                 0.5, 0.05, &theta, &p);
+  }
+  EXPECT_LT((result.policy.parameters().cast<double>() - theta).cwiseAbs().maxCoeff(),
+            1e-4 * (1 + theta.cwiseAbs().maxCoeff()));
+  ASSERT_EQ(weights.p.size(), p.size());
+  EXPECT_GT(p.cwiseAbs().maxCoeff(), 1e-3);  // the weights did move
+  EXPECT_LT((weights.p.cast<double>() - p).cwiseAbs().maxCoeff(), 1e-3 * p.cwiseAbs().maxCoeff());
+  const VectorD P = reference::RowWeights(p, 90, ids, layout.shared() ? offset.data() : nullptr);
+  EXPECT_LT((result.P.cast<double>() - P).cwiseAbs().maxCoeff(), 1e-3 * P.maxCoeff());
+  EXPECT_NEAR(result.final_progress.effective_sample_size, 1.0 / P.squaredNorm(),
+              1e-3 / P.squaredNorm());
+}
+
+INSTANTIATE_TEST_SUITE_P(Sharing, WeightedLoopTest,
+                         ::testing::Values(WeightSharing::kPerSample, WeightSharing::kPerEpisode,
+                                           WeightSharing::kPerTask));
+
+TEST(AdaptTest, FullBatchRunsAreBitwiseDeterministicAcrossThreadCounts) {
+  const Data train = RandomData(3000, 12, 5, 6), test = RandomData(300, 12, 5, 7);
+  const SoftmaxPolicy base = SoftmaxPolicy::Random(5, 12, 0.2f, 8);
+  AdaptOptions options;
+  options.iterations = 5;
+  options.scale_free_gamma = true;
+  options.kl_weight = 0.01f;
+  ThreadPool pool(1);
+  auto run = [&](ThreadPool* threads) {
+    RunContext context;
+    context.pool = threads;
+    ImportanceWeights weights;
+    absl::StatusOr<AdaptResult> result =
+        Adapt(base, train.View(), test.View(), options, &weights, context);
+    EXPECT_OK(result);
+    return std::make_pair(result->policy.parameters(), weights.p);
+  };
+  const auto first = run(&pool);
+  EXPECT_EQ(first, run(&pool));
+  EXPECT_EQ(first, run(nullptr));
+}
+
+TEST(AdaptTest, MinibatchRunsAreDeterministicGivenTheSeed) {
+  const Data train = RandomData(500, 6, 3, 9), test = RandomData(80, 6, 3, 10);
+  const SoftmaxPolicy base(3, 6);
+  AdaptOptions options;
+  options.iterations = 6;
+  options.train_batch_size = 64;
+  options.test_batch_size = 16;
+  options.scale_free_gamma = true;
+  auto run = [&](uint64_t seed) {
+    options.seed = seed;
+    ImportanceWeights weights;
+    absl::StatusOr<AdaptResult> result =
+        Adapt(base, train.View(), test.View(), options, &weights, RunContext());
+    EXPECT_OK(result);
+    return weights.p;
+  };
+  const VectorF first = run(1);
+  EXPECT_EQ(first, run(1));
+  EXPECT_NE(first, run(2));
+  // Only the minibatches' logits move: at most 6 * 64 of the 500.
+  EXPECT_LE((first.array() != 0.0f).count(), 6 * 64);
+  EXPECT_GT((first.array() != 0.0f).count(), 64);
+}
+
+TEST(AdaptTest, CancelsThroughTheFlagOrTheCallbackAndLeavesWeightsUntouched) {
+  const Data train = RandomData(200, 5, 3, 11), test = RandomData(30, 5, 3, 12);
+  const SoftmaxPolicy base(3, 5);
+  AdaptOptions options;
+  options.iterations = 50;
+  options.progress_every = 1;
+  ImportanceWeights weights;
+  weights.p = VectorF::Constant(200, 0.25f);
+  std::atomic<bool> cancel{true};
+  RunContext context;
+  context.cancel = &cancel;
+  EXPECT_THAT(Adapt(base, train.View(), test.View(), options, &weights, context).status(),
+              StatusIs(absl::StatusCode::kCancelled, HasSubstr("iteration 0")));
+  cancel = false;
+  std::vector<int64_t> seen;
+  context.progress = [&](const Progress& progress) {
+    seen.push_back(progress.iteration);
+    return progress.iteration < 3;
+  };
+  EXPECT_THAT(Adapt(base, train.View(), test.View(), options, &weights, context).status(),
+              StatusIs(absl::StatusCode::kCancelled, HasSubstr("iteration 3")));
+  EXPECT_THAT(seen, ::testing::ElementsAre(0, 1, 2, 3));
+  EXPECT_EQ(weights.p, VectorF::Constant(200, 0.25f));
+  options.method = Method::kFinetune;
+  seen.clear();
+  EXPECT_THAT(Adapt(base, train.View(), test.View(), options, nullptr, context).status(),
+              StatusIs(absl::StatusCode::kCancelled, HasSubstr("cancelled")));
+  EXPECT_EQ(seen.size(), 4u);
+}
+
+TEST(AdaptTest, ReportsProgressEveryNIterationsAndAtTheEnd) {
+  const Data train = RandomData(100, 5, 3, 13), test = RandomData(20, 5, 3, 14);
+  AdaptOptions options;
+  options.iterations = 25;
+  options.progress_every = 10;
+  std::vector<Progress> reports;
+  RunContext context;
+  context.progress = [&](const Progress& progress) {
+    reports.push_back(progress);
+    return true;
+  };
+  ImportanceWeights weights;
+  ASSERT_OK(Adapt(SoftmaxPolicy(3, 5), train.View(), test.View(), options, &weights, context));
+  ASSERT_EQ(reports.size(), 4u);
+  EXPECT_EQ(reports[1].iteration, 10);
+  EXPECT_EQ(reports[3].iteration, 25);
+  EXPECT_EQ(reports[3].iterations, 25);
+  for (const Progress& progress : reports) {
+    EXPECT_GT(progress.J, 0.0);
+    EXPECT_GT(progress.test_loss, 0.0);
+    EXPECT_GT(progress.weighted_train_loss, 0.0);
+    EXPECT_GT(progress.effective_sample_size, 1.0);
+    EXPECT_LE(progress.effective_sample_size, 100.0 + 1e-3);
+  }
+  EXPECT_GE(reports[3].elapsed_seconds, reports[0].elapsed_seconds);
+}
+
+TEST(AdaptTest, WeightsPersistAndGrowWithDTrain) {
+  const Data train = RandomData(300, 5, 3, 15), test = RandomData(40, 5, 3, 16);
+  const SoftmaxPolicy base(3, 5);
+  AdaptOptions options;
+  options.iterations = 5;
+  options.scale_free_gamma = true;
+  ImportanceWeights weights;
+  Data first = train;
+  first.S.conservativeResize(200, Eigen::NoChange);
+  first.a.conservativeResize(200);
+  first.episode.conservativeResize(200);
+  first.task.conservativeResize(200);
+  ASSERT_OK(Adapt(base, first.View(), test.View(), options, &weights, RunContext()));
+  const VectorF after_first = weights.p;
+  ASSERT_EQ(after_first.size(), 200);
+  // A second trial with D_train grown by 100 rows: old logits carry over,
+  // the new rows start at 0.
+  options.iterations = 0;
+  ASSERT_OK_AND_ASSIGN(AdaptResult result,
+                       Adapt(base, train.View(), test.View(), options, &weights, RunContext()));
+  ASSERT_EQ(weights.p.size(), 300);
+  EXPECT_EQ(weights.p.head(200), after_first);
+  EXPECT_TRUE((weights.p.tail(100).array() == 0.0f).all());
+  EXPECT_EQ(result.P.size(), 300);
+  // Shrinking is refused, and so is changing the sharing of existing weights.
+  options.iterations = 1;
+  EXPECT_THAT(Adapt(base, first.View(), test.View(), options, &weights, RunContext()).status(),
+              StatusIs(absl::StatusCode::kFailedPrecondition, HasSubstr("only grow")));
+  options.sharing = WeightSharing::kPerTask;
+  EXPECT_THAT(Adapt(base, train.View(), test.View(), options, &weights, RunContext()).status(),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("sharing")));
+}
+
+TEST(TrainPolicyTest, LearnsALinearRuleAndValidates) {
+  std::mt19937_64 rng(17);
+  const MatrixRM rule = RandomStates(4, 6, rng);
+  Data train{RandomStates(2000, 6, rng), {}, {}, {}};
+  train.a = Label(rule, train.S);
+  TrainPolicyOptions options;
+  options.steps = 400;
+  options.alpha = 0.5f;
+  std::vector<double> losses;
+  RunContext context;
+  context.progress = [&](const Progress& progress) {
+    losses.push_back(progress.weighted_train_loss);
+    return true;
+  };
+  ASSERT_OK_AND_ASSIGN(TrainPolicyResult result,
+                       TrainPolicy(train.View(), 4, nullptr, options, context));
+  EXPECT_GT(result.train.accuracy, 0.9);
+  EXPECT_NEAR(losses.front(), std::log(4.0), 1e-5);  // theta = 0: uniform
+  EXPECT_LT(losses.back(), 0.5 * losses.front());
+  options.batch_size = 100;
+  ASSERT_OK_AND_ASSIGN(TrainPolicyResult batched,
+                       TrainPolicy(train.View(), 4, nullptr, options, RunContext()));
+  EXPECT_GT(batched.train.accuracy, 0.85);
+  EXPECT_THAT(TrainPolicy(Demonstrations(), 4, nullptr, options, RunContext()).status(),
+              StatusIs(absl::StatusCode::kFailedPrecondition, HasSubstr("D_train is empty")));
+  options.steps = -1;
+  EXPECT_THAT(TrainPolicy(train.View(), 4, nullptr, options, RunContext()).status(),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("steps")));
+}
+
+// ---------------------------------------------------------------------------
+// Behaviour on synthetic data.
+//
+// Task shift: kTasks training tasks draw states from the same distribution
+// (their inputs overlap completely) but label them by different linear
+// rules; the test task follows rule kMatching. theta* is trained on the
+// mixture, so it is mediocre on every rule.
+
+constexpr int kA = 3, kD = 8, kTasks = 4, kPerTask = 600, kMatching = 2;
+
+struct TaskShift {
+  Data train, test, held_out;
+  SoftmaxPolicy theta_star;
+};
+
+TaskShift MakeTaskShift(bool shuffle_test_labels) {
+  std::mt19937_64 rng(2024);
+  std::vector<MatrixRM> rules;
+  for (int t = 0; t < kTasks; ++t) rules.push_back(RandomStates(kA, kD, rng));
+  TaskShift shift;
+  Data& train = shift.train;
+  train.S = RandomStates(kTasks * kPerTask, kD, rng);
+  train.a.resize(kTasks * kPerTask);
+  train.task.resize(kTasks * kPerTask);
+  train.episode.resize(kTasks * kPerTask);
+  for (int t = 0; t < kTasks; ++t) {
+    train.a.segment(t * kPerTask, kPerTask) =
+        Label(rules[t], train.S.middleRows(t * kPerTask, kPerTask));
+    train.task.segment(t * kPerTask, kPerTask).setConstant(t);
+    for (int i = 0; i < kPerTask; ++i) train.episode[t * kPerTask + i] = t * 10 + i / 60;
+  }
+  shift.test.S = RandomStates(300, kD, rng);
+  shift.test.a = Label(rules[kMatching], shift.test.S);
+  if (shuffle_test_labels) std::shuffle(shift.test.a.begin(), shift.test.a.end(), rng);
+  shift.held_out.S = RandomStates(2000, kD, rng);
+  shift.held_out.a = Label(rules[kMatching], shift.held_out.S);
+  TrainPolicyOptions train_options;
+  train_options.steps = 300;
+  train_options.alpha = 0.5f;
+  shift.theta_star = TrainPolicy(train.View(), kA, nullptr, train_options, RunContext())->policy;
+  return shift;
+}
+
+double HeldOutAccuracy(const SoftmaxPolicy& policy, const Data& held_out) {
+  MatrixRM R;
+  return ComputeResiduals(policy, held_out.S, held_out.a, &R, nullptr).accuracy;
+}
+
+AdaptOptions TaskShiftOptions() {
+  AdaptOptions options;
+  options.iterations = 150;
+  options.scale_free_gamma = true;
+  options.gamma = 0.05f;  // the paper's, with the scale-free step: gamma * N
+  options.beta = 0.5f;
+  options.progress_every = 150;
+  return options;
+}
+
+double MatchingTaskMass(const AdaptResult& result) {
+  return result.summary.mass_per_task.at(kMatching);
+}
+
+TEST(BehaviourTest, TaskShiftPutsTheMassOnTheMatchingTask) {
+  const TaskShift shift = MakeTaskShift(false);
+  ImportanceWeights weights;
+  ASSERT_OK_AND_ASSIGN(AdaptResult result,
+                       Adapt(shift.theta_star, shift.train.View(), shift.test.View(),
+                             TaskShiftOptions(), &weights, RunContext()));
+  const double mass = MatchingTaskMass(result);
+  std::printf("task shift: P mass on the matching task %.3f (uniform share %.3f), ESS %.0f of %d\n",
+              mass, 1.0 / kTasks, result.final_progress.effective_sample_size, kTasks * kPerTask);
+  EXPECT_GT(mass, 0.7);  // uniform: 0.25
+  for (int t = 0; t < kTasks; ++t) {
+    if (t != kMatching) {
+      EXPECT_LT(result.summary.mass_per_task[t], 0.15) << "task " << t;
+    }
+  }
+  // The audit list: the highest-weighted rows are mostly the matching task's.
+  int matching_in_top = 0;
+  for (int64_t n : result.summary.highest) matching_in_top += shift.train.task[n] == kMatching;
+  std::printf("  of the 10 highest-weighted rows, %d are the matching task's\n", matching_in_top);
+  EXPECT_EQ(shift.train.task[result.summary.highest[0]], kMatching);
+  EXPECT_GE(matching_in_top, 7);
+
+  // The three methods, on held-out states of the test task (recorded for
+  // the experiment runner; the paper's ordering is DAgger < fine-tune < ours).
+  AdaptOptions options = TaskShiftOptions();
+  const double base = HeldOutAccuracy(shift.theta_star, shift.held_out);
+  std::printf("held-out accuracy on the test task: theta* %.3f", base);
+  for (Method method : {Method::kDagger, Method::kFinetune, Method::kWeighted}) {
+    options.method = method;
+    ImportanceWeights fresh;
+    ASSERT_OK_AND_ASSIGN(AdaptResult adapted,
+                         Adapt(shift.theta_star, shift.train.View(), shift.test.View(), options,
+                               &fresh, RunContext()));
+    std::printf(", %s %.3f (D_test %.3f)", std::string(MethodName(method)).c_str(),
+                HeldOutAccuracy(adapted.policy, shift.held_out),
+                adapted.final_progress.test_accuracy);
+    if (method == Method::kWeighted) {
+      EXPECT_GT(HeldOutAccuracy(adapted.policy, shift.held_out), base + 0.1);
+    }
+  }
+  std::printf("\n");
+}
+
+// The same with the test task's labels shuffled: no task's rule explains
+// them, so no task gets the mass a real match gets.
+TEST(BehaviourTest, TaskShiftWithShuffledTestLabelsFindsNoTask) {
+  const TaskShift shift = MakeTaskShift(true);
+  ImportanceWeights weights;
+  ASSERT_OK_AND_ASSIGN(AdaptResult result,
+                       Adapt(shift.theta_star, shift.train.View(), shift.test.View(),
+                             TaskShiftOptions(), &weights, RunContext()));
+  const std::vector<double>& mass = result.summary.mass_per_task;
+  std::printf("shuffled labels: P mass per task %.3f %.3f %.3f %.3f\n", mass[0], mass[1], mass[2],
+              mass[3]);
+  EXPECT_LT(*std::max_element(mass.begin(), mass.end()), 0.5);
+}
+
+// Label noise: one task, 50 % of the training labels replaced by another
+// action, a clean test task with the same rule.
+TEST(BehaviourTest, LabelNoiseGetsLowerWeights) {
+  std::mt19937_64 rng(99);
+  const MatrixRM rule = RandomStates(kA, kD, rng);
+  const int64_t N = 2000;
+  Data train{RandomStates(N, kD, rng), {}, {}, {}};
+  train.a = Label(rule, train.S);
+  std::vector<bool> corrupted(N);
+  std::uniform_int_distribution<int> other(1, kA - 1);
+  for (int64_t n = 0; n < N; ++n) {
+    corrupted[n] = n % 2 == 1;
+    if (corrupted[n]) train.a[n] = (train.a[n] + other(rng)) % kA;
+  }
+  Data test{RandomStates(300, kD, rng), {}, {}, {}};
+  test.a = Label(rule, test.S);
+  TrainPolicyOptions train_options;
+  train_options.steps = 300;
+  train_options.alpha = 0.5f;
+  ASSERT_OK_AND_ASSIGN(TrainPolicyResult theta_star,
+                       TrainPolicy(train.View(), kA, nullptr, train_options, RunContext()));
+  AdaptOptions options = TaskShiftOptions();
+  ImportanceWeights weights;
+  ASSERT_OK_AND_ASSIGN(AdaptResult result, Adapt(theta_star.policy, train.View(), test.View(),
+                                                 options, &weights, RunContext()));
+  double clean_mean = 0, corrupted_mean = 0;
+  std::vector<float> clean_P, corrupted_P;
+  for (int64_t n = 0; n < N; ++n) (corrupted[n] ? corrupted_P : clean_P).push_back(result.P[n]);
+  for (float x : clean_P) clean_mean += x / clean_P.size();
+  for (float x : corrupted_P) corrupted_mean += x / corrupted_P.size();
+  // AUROC: the probability that a random clean sample outweighs a random
+  // corrupted one (ties count half).
+  std::sort(corrupted_P.begin(), corrupted_P.end());
+  double wins = 0;
+  for (float x : clean_P) {
+    const auto lo = std::lower_bound(corrupted_P.begin(), corrupted_P.end(), x);
+    const auto hi = std::upper_bound(corrupted_P.begin(), corrupted_P.end(), x);
+    wins += (lo - corrupted_P.begin()) + 0.5 * (hi - lo);
+  }
+  const double auroc = wins / (double(clean_P.size()) * corrupted_P.size());
+  std::printf("label noise: mean P clean %.3g, corrupted %.3g (uniform %.3g), AUROC %.3f\n",
+              clean_mean, corrupted_mean, 1.0 / N, auroc);
+  EXPECT_LT(corrupted_mean, 0.5 * clean_mean);
+  EXPECT_GT(auroc, 0.8);
+}
+
+// The KL penalty and weight sharing raise the effective sample size.
+TEST(BehaviourTest, PenaltyAndSharingRaiseTheEffectiveSampleSize) {
+  const TaskShift shift = MakeTaskShift(false);
+  auto ess = [&](float kl_weight, WeightSharing sharing) {
+    AdaptOptions options = TaskShiftOptions();
+    options.kl_weight = kl_weight;
+    options.sharing = sharing;
+    ImportanceWeights weights;
+    absl::StatusOr<AdaptResult> result = Adapt(shift.theta_star, shift.train.View(),
+                                               shift.test.View(), options, &weights, RunContext());
+    EXPECT_OK(result);
+    return std::make_pair(result->final_progress.effective_sample_size, MatchingTaskMass(*result));
+  };
+  const auto plain = ess(0.0f, WeightSharing::kPerSample);
+  const auto penalised = ess(0.01f, WeightSharing::kPerSample);
+  const auto per_episode = ess(0.0f, WeightSharing::kPerEpisode);
+  const auto per_task = ess(0.0f, WeightSharing::kPerTask);
+  std::printf(
+      "ESS (matching-task mass): per sample %.0f (%.2f), + KL 0.01 %.0f (%.2f), "
+      "per episode %.0f (%.2f), per task %.0f (%.2f)\n",
+      plain.first, plain.second, penalised.first, penalised.second, per_episode.first,
+      per_episode.second, per_task.first, per_task.second);
+  EXPECT_GT(penalised.first, 1.2 * plain.first);
+  EXPECT_GT(per_episode.first, 1.2 * plain.first);
+  EXPECT_GT(per_task.first, 1.2 * plain.first);
+  // Sharing keeps finding the task.
+  EXPECT_GT(per_task.second, 0.7);
+  EXPECT_GT(per_episode.second, 0.7);
+}
+
+}  // namespace
+}  // namespace metaadapt::learning

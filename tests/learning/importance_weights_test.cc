@@ -1,0 +1,315 @@
+// Eqs. 5 to 8 (J, grad_P J, grad_p J), the penalty and the grouped weights:
+// the reference against finite differences, then the fast factored
+// GradientMatcher against the reference.
+#include "common/learning/importance_weights.h"
+
+#include <cmath>
+#include <random>
+#include <tuple>
+#include <vector>
+
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+
+#include "common/learning/kernels.h"
+#include "common/learning/reference.h"
+#include "tests/learning/synthetic.h"
+#include "tests/testing/status_matchers.h"
+
+namespace metaadapt::learning {
+namespace {
+
+using ::metaadapt::testing::StatusIs;
+using ::testing::ElementsAre;
+using ::testing::HasSubstr;
+using testing::RandomActions;
+using testing::RandomStates;
+
+double RelativeError(const Eigen::MatrixXd& x, const Eigen::MatrixXd& y) {
+  return (x - y).cwiseAbs().maxCoeff() / (1e-30 + y.cwiseAbs().maxCoeff());
+}
+
+// A random matching problem: D_train rows (S, a) at a random theta, g_test
+// the mean gradient of other random rows, random logits p.
+struct Problem {
+  int A, d;
+  MatrixRM S;
+  VectorI a;
+  SoftmaxPolicy policy;
+  MatrixRMd G;     // reference G at policy
+  VectorD g_test;  // reference g_test
+  MatrixRM R;      // fast residuals
+  VectorF g_test_f;
+};
+
+Problem MakeProblem(int64_t N, int d, int A, uint64_t seed) {
+  std::mt19937_64 rng(seed);
+  Problem problem{A,
+                  d,
+                  RandomStates(N, d, rng),
+                  RandomActions(N, A, rng),
+                  SoftmaxPolicy::Random(A, d, 0.3f, seed + 1),
+                  {},
+                  {},
+                  {},
+                  {}};
+  const MatrixRM S_test = RandomStates(9, d, rng);
+  const VectorI a_test = RandomActions(9, A, rng);
+  const VectorD theta = problem.policy.parameters().cast<double>();
+  problem.G = reference::PerSampleGradients(theta, A, d, problem.S, problem.a);
+  problem.g_test =
+      reference::PerSampleGradients(theta, A, d, S_test, a_test).colwise().mean().transpose();
+  problem.g_test_f = problem.g_test.cast<float>();
+  ComputeResiduals(problem.policy, problem.S, problem.a, &problem.R, nullptr);
+  return problem;
+}
+
+// Groups 0..G-1 of uneven sizes (row n in group (n * n) % G), with one
+// unused id G (no rows) to check that empty groups are harmless.
+std::vector<int32_t> UnevenGroups(int64_t N, int G) {
+  std::vector<int32_t> group(N);
+  for (int64_t n = 0; n < N; ++n) group[n] = static_cast<int32_t>((n * n + n / 3) % G);
+  return group;
+}
+
+VectorD RandomLogits(int64_t size, double scale, uint64_t seed) {
+  std::mt19937_64 rng(seed);
+  std::normal_distribution<double> normal(0.0, scale);
+  VectorD p(size);
+  for (int64_t i = 0; i < size; ++i) p[i] = normal(rng);
+  return p;
+}
+
+TEST(ReferenceTest, GradJWrtPMatchesFiniteDifferences) {  // Eq. 6
+  const Problem problem = MakeProblem(6, 4, 3, 11);
+  const VectorD P = reference::RowWeights(RandomLogits(6, 1.0, 1), 6, nullptr, nullptr);
+  const VectorD grad = reference::GradJWrtP(problem.G, P, problem.g_test);
+  const double h = 1e-6;
+  for (int n = 0; n < 6; ++n) {
+    VectorD plus = P, minus = P;
+    plus[n] += h;
+    minus[n] -= h;
+    const double fd = (reference::J(problem.G, plus, problem.g_test) -
+                       reference::J(problem.G, minus, problem.g_test)) /
+                      (2 * h);
+    EXPECT_NEAR(grad[n], fd, 1e-8 * (1 + std::abs(fd)));
+  }
+}
+
+TEST(ReferenceTest, GradKlWrtPMatchesFiniteDifferences) {
+  const VectorD P = reference::RowWeights(RandomLogits(7, 1.0, 2), 7, nullptr, nullptr);
+  const VectorD grad = reference::GradKlWrtP(P);
+  const double h = 1e-7;
+  for (int n = 0; n < 7; ++n) {
+    VectorD plus = P, minus = P;
+    plus[n] += h;
+    minus[n] -= h;
+    const double fd = (reference::KlToUniform(plus) - reference::KlToUniform(minus)) / (2 * h);
+    EXPECT_NEAR(grad[n], fd, 1e-6);
+  }
+}
+
+// grad_p (J + kl KL) through the explicit Jacobian, against central
+// differences in p: per sample and shared, with and without the penalty.
+class ReferenceLogitGradientTest : public ::testing::TestWithParam<std::tuple<bool, double>> {};
+
+TEST_P(ReferenceLogitGradientTest, MatchesFiniteDifferences) {
+  const auto [shared, kl_weight] = GetParam();
+  const int64_t N = 12;
+  const Problem problem = MakeProblem(N, 5, 4, 21);
+  const std::vector<int32_t> groups = UnevenGroups(N, 4);
+  std::vector<double> offset(N);
+  std::vector<int64_t> size(5, 0);
+  for (int64_t n = 0; n < N; ++n) ++size[groups[n]];
+  for (int64_t n = 0; n < N; ++n) offset[n] = -std::log(double(size[groups[n]]));
+  const int32_t* index = shared ? groups.data() : nullptr;
+  const double* off = shared ? offset.data() : nullptr;
+  const VectorD p = RandomLogits(shared ? 5 : N, 0.7, 3);
+  auto objective = [&](const VectorD& logits) {
+    const VectorD P = reference::RowWeights(logits, N, index, off);
+    return reference::J(problem.G, P, problem.g_test) + kl_weight * reference::KlToUniform(P);
+  };
+  const VectorD grad =
+      reference::GradObjectiveWrtLogits(problem.G, p, index, off, problem.g_test, kl_weight);
+  ASSERT_EQ(grad.size(), p.size());
+  const double h = 1e-6;
+  for (int64_t k = 0; k < p.size(); ++k) {
+    VectorD plus = p, minus = p;
+    plus[k] += h;
+    minus[k] -= h;
+    const double fd = (objective(plus) - objective(minus)) / (2 * h);
+    EXPECT_NEAR(grad[k], fd, 1e-8 + 1e-6 * std::abs(fd)) << "logit " << k;
+  }
+  if (shared) {
+    EXPECT_EQ(grad[4], 0.0);  // the empty group's logit does not move
+  }
+}
+
+INSTANTIATE_TEST_SUITE_P(Cases, ReferenceLogitGradientTest,
+                         ::testing::Combine(::testing::Bool(), ::testing::Values(0.0, 0.3)));
+
+TEST(ReferenceTest, GroupedWeightsSpreadEachGroupsMassEvenly) {
+  const std::vector<int32_t> groups = {0, 0, 0, 1, 2, 2};
+  const std::vector<double> offset = {-std::log(3.0), -std::log(3.0), -std::log(3.0), 0.0,
+                                      -std::log(2.0), -std::log(2.0)};
+  const VectorD p = (VectorD(3) << 0.5, -1.0, 2.0).finished();
+  const VectorD P = reference::RowWeights(p, 6, groups.data(), offset.data());
+  const VectorD q = (p.array().exp() / p.array().exp().sum()).matrix();  // softmax over groups
+  EXPECT_NEAR(P[0], q[0] / 3, 1e-12);
+  EXPECT_NEAR(P[3], q[1], 1e-12);
+  EXPECT_NEAR(P[5], q[2] / 2, 1e-12);
+  EXPECT_NEAR(P.sum(), 1.0, 1e-12);
+}
+
+// The fast matcher against the reference, every ISA, 1 and 2 threads.
+class GradientMatcherTest
+    : public ::testing::TestWithParam<std::tuple<int64_t, int, int, bool, float>> {};
+
+TEST_P(GradientMatcherTest, EqualsTheReference) {
+  const auto [N, d, A, shared, kl_weight] = GetParam();
+  const Problem problem = MakeProblem(N, d, A, N + d + A);
+  const int G = 5;
+  ASSERT_OK_AND_ASSIGN(WeightLayout layout, WeightLayout::Make(shared ? WeightSharing::kPerTask
+                                                                      : WeightSharing::kPerSample,
+                                                               UnevenGroups(N, G).data(), N));
+  const VectorD p = RandomLogits(layout.num_logits(), 0.5, 5);
+  const VectorF p_f = p.cast<float>();
+  std::vector<double> offset_d(N);
+  for (int64_t n = 0; n < N; ++n) offset_d[n] = layout.offset(n);
+  const int32_t* index = shared ? layout.group_of().data() : nullptr;
+  const double* offset = shared ? offset_d.data() : nullptr;
+
+  // Reference, in double. The N x N Jacobian only where it fits.
+  const VectorD P = reference::RowWeights(p, N, index, offset);
+  VectorD grad_P = reference::GradJWrtP(problem.G, P, problem.g_test);
+  if (kl_weight != 0.0f) grad_P += kl_weight * reference::GradKlWrtP(P);
+  VectorD grad_p;
+  if (N <= 600) {
+    grad_p = reference::WeightJacobian(P, layout.num_logits(), index).transpose() * grad_P;
+  } else {
+    const VectorD per_row = P.array() * (grad_P.array() - P.dot(grad_P));
+    grad_p = VectorD::Zero(layout.num_logits());
+    for (int64_t n = 0; n < N; ++n) grad_p[layout.index(n)] += per_row[n];
+  }
+  const double J = reference::J(problem.G, P, problem.g_test);
+  const double kl = reference::KlToUniform(P);
+  const VectorD GtP = problem.G.transpose() * P;
+
+  ThreadPool pool(1);
+  for (internal::Isa isa : {internal::Isa::kGeneric, internal::Isa::kAvx2Fma}) {
+    if (!internal::SetIsa(isa)) continue;
+    for (ThreadPool* threads : {static_cast<ThreadPool*>(nullptr), &pool}) {
+      SCOPED_TRACE(::testing::Message()
+                   << internal::IsaName(isa) << (threads ? " 2 threads" : " 1 thread"));
+      Workspace workspace;
+      GradientMatcher matcher(threads, &workspace);
+      matcher.Evaluate(problem.S, problem.R, problem.g_test_f, index,
+                       shared ? layout.offsets().data() : nullptr, p_f, kl_weight, true);
+      EXPECT_NEAR(matcher.J(), J, 1e-4 * J);
+      EXPECT_NEAR(matcher.kl(), kl, 1e-4 * (1e-3 + kl));
+      EXPECT_NEAR(matcher.objective(), J + kl_weight * kl, 1e-4 * (J + kl_weight * kl));
+      EXPECT_NEAR(matcher.effective_sample_size(), 1.0 / P.squaredNorm(), 1e-4 / P.squaredNorm());
+      EXPECT_LT(RelativeError(matcher.GtP().cast<double>(), GtP), 1e-4);
+      EXPECT_LT(RelativeError(matcher.P().cast<double>(), P), 1e-5);
+      EXPECT_LT(RelativeError(matcher.grad_P().cast<double>(), grad_P), 1e-4);
+      ASSERT_EQ(matcher.grad_p().size(), layout.num_logits());
+      EXPECT_LT(RelativeError(matcher.grad_p().cast<double>(), grad_p), 2e-3);
+    }
+  }
+  internal::SetIsa(internal::Isa::kAvx2Fma) || internal::SetIsa(internal::Isa::kGeneric);
+}
+
+INSTANTIATE_TEST_SUITE_P(Sizes, GradientMatcherTest,
+                         ::testing::Values(std::make_tuple(1, 3, 2, false, 0.0f),
+                                           std::make_tuple(7, 5, 3, false, 0.0f),
+                                           std::make_tuple(7, 5, 3, true, 0.2f),
+                                           std::make_tuple(31, 17, 5, false, 0.5f),
+                                           std::make_tuple(257, 8, 4, true, 0.0f),
+                                           std::make_tuple(600, 33, 5, false, 0.0f),
+                                           std::make_tuple(1025, 9, 10, true, 0.1f),
+                                           std::make_tuple(5000, 64, 5, false, 0.0f),
+                                           std::make_tuple(5000, 288, 5, true, 0.05f),
+                                           std::make_tuple(3001, 7, 1, false, 0.0f)));
+
+// The fast objective and its fast gradient agree with each other (float
+// central differences in p), grouped and with the penalty.
+TEST(GradientMatcherTest, FastGradientMatchesFastFiniteDifferences) {
+  const int64_t N = 40;
+  const Problem problem = MakeProblem(N, 6, 3, 77);
+  ASSERT_OK_AND_ASSIGN(WeightLayout layout, WeightLayout::Make(WeightSharing::kPerEpisode,
+                                                               UnevenGroups(N, 6).data(), N));
+  VectorF p = RandomLogits(layout.num_logits(), 1.0, 8).cast<float>();
+  Workspace workspace;
+  GradientMatcher matcher(nullptr, &workspace);
+  auto objective = [&](const VectorF& logits) {
+    matcher.Evaluate(problem.S, problem.R, problem.g_test_f, layout.group_of().data(),
+                     layout.offsets().data(), logits, 0.25f, false);
+    return matcher.objective();
+  };
+  matcher.Evaluate(problem.S, problem.R, problem.g_test_f, layout.group_of().data(),
+                   layout.offsets().data(), p, 0.25f, true);
+  const VectorF grad = matcher.grad_p();
+  const float h = 1e-2f;
+  for (int64_t k = 0; k < p.size(); ++k) {
+    VectorF plus = p, minus = p;
+    plus[k] += h;
+    minus[k] -= h;
+    const double fd = (objective(plus) - objective(minus)) / (2 * h);
+    EXPECT_NEAR(grad[k], fd, 1e-3 * (std::abs(fd) + grad.cwiseAbs().maxCoeff())) << "logit " << k;
+  }
+}
+
+TEST(GradientMatcherTest, IsBitwiseDeterministicAndThreadCountIndependent) {
+  const Problem problem = MakeProblem(5000, 40, 5, 9);
+  const VectorF p = RandomLogits(5000, 1.0, 10).cast<float>();
+  ThreadPool pool(1);
+  auto run = [&](ThreadPool* threads) {
+    Workspace workspace;
+    GradientMatcher matcher(threads, &workspace);
+    matcher.Evaluate(problem.S, problem.R, problem.g_test_f, nullptr, nullptr, p, 0.1f, true);
+    return std::make_tuple(matcher.J(), matcher.GtP(), VectorF(matcher.grad_P()), matcher.grad_p());
+  };
+  const auto first = run(&pool);
+  EXPECT_EQ(first, run(&pool));
+  EXPECT_EQ(first, run(nullptr));
+}
+
+TEST(WeightLayoutTest, SharedLayoutNeedsIdsAndRejectsNegativeOnes) {
+  EXPECT_THAT(WeightLayout::Make(WeightSharing::kPerEpisode, nullptr, 3).status(),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("episode ids")));
+  const std::vector<int32_t> ids = {0, -1, 2};
+  EXPECT_THAT(WeightLayout::Make(WeightSharing::kPerTask, ids.data(), 3).status(),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("row 1")));
+}
+
+TEST(WeightLayoutTest, SampleWeightsAreTheGroupSoftmaxOverGroupSizes) {
+  const std::vector<int32_t> ids = {2, 0, 0, 2, 2, 2};  // group 1 is empty
+  ASSERT_OK_AND_ASSIGN(WeightLayout layout,
+                       WeightLayout::Make(WeightSharing::kPerTask, ids.data(), 6));
+  EXPECT_EQ(layout.num_logits(), 3);
+  EXPECT_THAT(layout.group_sizes(), ElementsAre(2, 0, 4));
+  const VectorF p = (VectorF(3) << 1.0f, 5.0f, 0.0f).finished();
+  const VectorF P = SampleWeights(layout, p);
+  const double q0 = std::exp(1.0) / (std::exp(1.0) + 1.0);  // the empty group takes no mass
+  EXPECT_NEAR(P[1], q0 / 2, 1e-6);
+  EXPECT_NEAR(P[0], (1 - q0) / 4, 1e-6);
+  EXPECT_NEAR(P.sum(), 1.0f, 1e-6);
+  EXPECT_NEAR(EffectiveSampleSize(P), 1.0 / P.squaredNorm(), 1e-3);
+}
+
+TEST(SummarizeWeightsTest, ReportsMassPerTaskAndTheExtremes) {
+  const VectorF P = (VectorF(5) << 0.1f, 0.4f, 0.05f, 0.3f, 0.15f).finished();
+  const std::vector<int32_t> tasks = {0, 1, 0, 1, 2};
+  const WeightsSummary summary = SummarizeWeights(P, tasks.data(), nullptr, 2);
+  EXPECT_EQ(summary.num_samples, 5);
+  ASSERT_EQ(summary.mass_per_task.size(), 3u);
+  EXPECT_NEAR(summary.mass_per_task[0], 0.15, 1e-6);
+  EXPECT_NEAR(summary.mass_per_task[1], 0.7, 1e-6);
+  EXPECT_TRUE(summary.mass_per_episode.empty());
+  EXPECT_THAT(summary.lowest, ElementsAre(2, 0));
+  EXPECT_THAT(summary.highest, ElementsAre(1, 3));
+  EXPECT_NEAR(summary.effective_sample_size, 1.0 / P.squaredNorm(), 1e-4);
+}
+
+}  // namespace
+}  // namespace metaadapt::learning
