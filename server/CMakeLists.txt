@@ -1,8 +1,13 @@
 add_library(metaadapt_server_lib STATIC
   server.cc
+  jobs/dataset.cc
+  jobs/job_manager.cc
+  jobs/policy_store.cc
+  jobs/training_jobs.cc
   service/demonstration_service.cc
   service/episode_registry.cc
   service/record_session.cc
+  service/training_service.cc
   storage/schema.cc
   storage/sqlite.cc
   storage/store.cc
@@ -10,7 +15,7 @@ add_library(metaadapt_server_lib STATIC
 add_library(metaadapt::server_lib ALIAS metaadapt_server_lib)
 target_include_directories(metaadapt_server_lib PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(metaadapt_server_lib
-  PUBLIC metaadapt::common metaadapt::proto metaadapt::health_proto gRPC::grpc++
+  PUBLIC metaadapt::common metaadapt::learning metaadapt::proto metaadapt::health_proto gRPC::grpc++
          gRPC::grpc++_reflection SQLite::SQLite3 absl::synchronization absl::flat_hash_map
          absl::flat_hash_set absl::time Threads::Threads
   PRIVATE metaadapt::warnings)

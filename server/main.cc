@@ -18,6 +18,8 @@ ABSL_FLAG(std::string, sync, "normal",
           "SQLite synchronous level: normal (survives crashes) or full (also power loss)");
 ABSL_FLAG(int, max_message_bytes, 16 << 20, "largest accepted request, bytes");
 ABSL_FLAG(std::string, log_level, "info", "debug, info, warning or error");
+ABSL_FLAG(int, job_workers, 1, "training/adaptation jobs running at once");
+ABSL_FLAG(int, job_threads, 1, "helper threads per job for the learning kernels (plus the job's own)");
 ABSL_FLAG(std::string, port_file, "", "write the bound port to this file once serving");
 
 int main(int argc, char** argv) {
@@ -32,6 +34,12 @@ int main(int argc, char** argv) {
   options.db_path = absl::GetFlag(FLAGS_db);
   options.max_message_bytes = absl::GetFlag(FLAGS_max_message_bytes);
   options.port_file = absl::GetFlag(FLAGS_port_file);
+  options.jobs.workers = absl::GetFlag(FLAGS_job_workers);
+  options.jobs.compute_threads = absl::GetFlag(FLAGS_job_threads);
+  if (options.jobs.workers < 1 || options.jobs.compute_threads < 0) {
+    std::fprintf(stderr, "metaadapt-server: --job_workers must be >= 1 and --job_threads >= 0\n");
+    return 2;
+  }
   const std::string sync = absl::GetFlag(FLAGS_sync);
   if (sync == "normal") {
     options.sync = metaadapt::storage::Synchronous::kNormal;

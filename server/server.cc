@@ -24,6 +24,13 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
   ASSIGN_OR_RETURN(server->store_, storage::Store::Open(store_options));
   server->demonstrations_ = std::make_unique<service::DemonstrationServiceImpl>(
       server->store_.get(), options.demonstrations);
+  server->states_ = std::make_unique<jobs::FeatureStateSource>(server->store_.get());
+  server->policies_ = std::make_unique<jobs::PolicyStore>(server->store_.get());
+  server->jobs_ = std::make_unique<jobs::JobManager>(server->store_.get(), options.jobs);
+  RETURN_IF_ERROR(server->jobs_->Init());
+  jobs::TrainingDeps deps{server->store_.get(), server->states_.get(), server->policies_.get()};
+  server->training_ = std::make_unique<service::TrainingServiceImpl>(deps, server->jobs_.get());
+  server->models_ = std::make_unique<service::ModelServiceImpl>(deps);
 
   // Referencing the generated health descriptor links it in, so reflection
   // can describe grpc.health.v1.Health to grpcurl.
@@ -40,6 +47,8 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
   builder.AddChannelArgument(GRPC_ARG_HTTP2_STREAM_LOOKAHEAD_BYTES, 8 << 20);
   builder.SetMaxSendMessageSize(options.max_message_bytes);
   builder.RegisterService(server->demonstrations_.get());
+  builder.RegisterService(server->training_.get());
+  builder.RegisterService(server->models_.get());
   server->grpc_server_ = builder.BuildAndStart();
   if (server->grpc_server_ == nullptr || server->port_ == 0) {
     return absl::UnavailableError(absl::StrCat("listen: cannot bind '", options.listen, "'"));
@@ -71,12 +80,19 @@ void Server::Shutdown() {
     health->SetServingStatus(false);
   }
   demonstrations_->BeginShutdown(options_.shutdown_grace);
+  // Running jobs end as FAILED ("interrupted"); they publish nothing.
+  jobs_->Shutdown();
   grpc_server_->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(2));
   grpc_server_->Wait();
   absl::Status flushed = store_->Flush();
   if (!flushed.ok()) {
     METAADAPT_LOG(ERROR) << "a write failed since the server started: " << flushed;
   }
+  training_.reset();
+  models_.reset();
+  jobs_.reset();
+  policies_.reset();
+  states_.reset();
   demonstrations_.reset();
   store_.reset();  // joins the writer, checkpoints the WAL, closes the file
   METAADAPT_LOG(INFO) << "database closed";

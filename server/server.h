@@ -11,7 +11,11 @@
 
 #include "absl/status/statusor.h"
 #include "absl/time/time.h"
+#include "server/jobs/dataset.h"
+#include "server/jobs/job_manager.h"
+#include "server/jobs/policy_store.h"
 #include "server/service/demonstration_service.h"
+#include "server/service/training_service.h"
 #include "server/storage/store.h"
 
 namespace metaadapt {
@@ -32,6 +36,9 @@ struct ServerOptions {
   absl::Duration shutdown_grace = absl::Seconds(10);
   service::DemonstrationServiceOptions demonstrations;
   int max_batch_ops = 512;
+  // Training and adaptation jobs running at once, and the helper threads
+  // each job's kernels use besides its own.
+  jobs::JobManagerOptions jobs;
 };
 
 class Server {
@@ -53,6 +60,11 @@ class Server {
   int port_ = 0;
   std::unique_ptr<storage::Store> store_;
   std::unique_ptr<service::DemonstrationServiceImpl> demonstrations_;
+  std::unique_ptr<jobs::FeatureStateSource> states_;
+  std::unique_ptr<jobs::PolicyStore> policies_;
+  std::unique_ptr<jobs::JobManager> jobs_;
+  std::unique_ptr<service::TrainingServiceImpl> training_;
+  std::unique_ptr<service::ModelServiceImpl> models_;
   std::unique_ptr<grpc::Server> grpc_server_;
   absl::Mutex mu_;
   bool shut_down_ ABSL_GUARDED_BY(mu_) = false;

@@ -65,7 +65,43 @@ CREATE TABLE overrides(
 );
 )sql";
 
-constexpr std::array<const char*, 1> kMigrations = {kSchemaV1};
+// Version 2: training and adaptation jobs, versioned policies, and the
+// importance weights of each test task (PAPER.md section 3: p persists per
+// test task across iterations and trials).
+constexpr char kSchemaV2[] = R"sql(
+CREATE TABLE jobs(
+  id TEXT PRIMARY KEY,
+  task TEXT NOT NULL,               -- the target: a test task, or '' for the global policy
+  state INTEGER NOT NULL,           -- metaadapt.v1.JobState
+  job BLOB NOT NULL,                -- serialized metaadapt.v1.Job
+  create_time_ns INTEGER NOT NULL
+);
+CREATE INDEX jobs_by_task ON jobs(task);
+CREATE TABLE policies(
+  task TEXT NOT NULL,               -- '' for the global theta*
+  version INTEGER NOT NULL,
+  action_count INTEGER NOT NULL,
+  state_dim INTEGER NOT NULL,
+  parameters BLOB NOT NULL,         -- float32 theta, action_count * (state_dim + 1)
+  provenance BLOB NOT NULL,         -- serialized metaadapt.v1.PolicyProvenance
+  create_time_ns INTEGER NOT NULL,
+  PRIMARY KEY(task, version)
+);
+CREATE TABLE importance_weights(
+  task TEXT PRIMARY KEY,            -- the test task
+  job_id TEXT NOT NULL,
+  policy_version INTEGER NOT NULL,
+  sharing INTEGER NOT NULL,         -- metaadapt.v1.WeightSharing
+  logit_keys BLOB NOT NULL,         -- int64 per logit: step key, episode id or task id
+  logits BLOB NOT NULL,             -- float32 p, one per logit
+  row_keys BLOB NOT NULL,           -- int64 step key (episode id << 24 | index) per D_train row
+  row_logits BLOB NOT NULL,         -- float32 p of each row's logit
+  row_weights BLOB NOT NULL,        -- float32 P per row
+  update_time_ns INTEGER NOT NULL
+);
+)sql";
+
+constexpr std::array<const char*, 2> kMigrations = {kSchemaV1, kSchemaV2};
 
 }  // namespace
 

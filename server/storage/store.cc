@@ -241,6 +241,15 @@ void Store::AfterQueuedWrites(Done done) {
   Enqueue(WriteOp{[](Database&) { return absl::OkStatus(); }, std::move(done), 0});
 }
 
+void Store::Write(std::function<absl::Status(Database&)> apply, Done done) {
+  Enqueue(WriteOp{std::move(apply), std::move(done), 0});
+}
+
+absl::Status Store::Read(const std::function<absl::Status(Database&)>& read) {
+  ASSIGN_OR_RETURN(ReaderLease db, AcquireReader());
+  return read(*db);
+}
+
 absl::Status Store::Flush() {
   auto promise = std::make_shared<std::promise<absl::Status>>();
   std::future<absl::Status> future = promise->get_future();

@@ -133,6 +133,12 @@ class Store {
   // Calls done once every write queued before it has committed (a barrier;
   // writes commit in queue order).
   void AfterQueuedWrites(Done done);
+  // A write of another component (jobs, policies): `apply` runs on the
+  // writer thread inside a batch's transaction; `done` after the commit.
+  void Write(std::function<absl::Status(Database&)> apply, Done done);
+  // A read on a pooled reader connection, on the calling thread.
+  absl::Status Read(const std::function<absl::Status(Database&)>& read);
+
   // Blocks until every write queued before the call is committed. Returns the
   // first error of those writes, if any (the first write that failed since the
   // Store was opened; each write's own callback also reports its error).

@@ -217,6 +217,25 @@ const std::vector<Seed>& Seeds() {
          EXPECT_EQ(query("SELECT expert_action FROM steps WHERE episode_id = 7"), 4);
          EXPECT_EQ(query("SELECT COUNT(*) FROM overrides WHERE reason = 'on_grass'"), 1);
        }},
+      // Version 2: adds a job, a policy version and a task's importance weights.
+      {[](Database& db) {
+         return db.Exec(
+             "INSERT INTO tasks(id, name, split, action_count, labels, create_time_ns) "
+             "VALUES(4, 'seed-test', 2, 5, x'', 12);"
+             "INSERT INTO jobs(id, task, state, job, create_time_ns) "
+             "VALUES('job-1', 'seed-test', 3, x'0a056a6f622d31', 13);"
+             "INSERT INTO policies(task, version, action_count, state_dim, parameters, provenance, "
+             "create_time_ns) VALUES('', 1, 5, 2, x'0000803f', x'', 14);"
+             "INSERT INTO importance_weights(task, job_id, policy_version, sharing, logit_keys, "
+             "logits, row_keys, row_logits, row_weights, update_time_ns) "
+             "VALUES('seed-test', 'job-1', 1, 1, x'', x'', x'', x'', x'', 15);");
+       },
+       [](Database& db) {
+         auto query = [&](const char* sql) { return db.QueryInt(sql).value_or(-1000); };
+         EXPECT_EQ(query("SELECT state FROM jobs WHERE id = 'job-1'"), 3);
+         EXPECT_EQ(query("SELECT length(parameters) FROM policies WHERE task = '' AND version = 1"), 4);
+         EXPECT_EQ(query("SELECT policy_version FROM importance_weights WHERE task = 'seed-test'"), 1);
+       }},
   };
   return *seeds;
 }

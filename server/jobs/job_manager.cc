@@ -1,0 +1,283 @@
+#include "server/jobs/job_manager.h"
+
+#include <chrono>
+#include <cmath>
+#include <future>
+
+#include "absl/strings/str_cat.h"
+#include "common/log.h"
+#include "common/status.h"
+#include "server/jobs/policy_store.h"
+
+namespace metaadapt::jobs {
+namespace {
+
+int64_t NowNs() {
+  return std::chrono::duration_cast<std::chrono::nanoseconds>(
+             std::chrono::system_clock::now().time_since_epoch())
+      .count();
+}
+
+void SetTime(google::protobuf::Timestamp* t, int64_t ns) {
+  t->set_seconds(ns / 1000000000);
+  t->set_nanos(static_cast<int32_t>(ns % 1000000000));
+}
+
+}  // namespace
+
+bool IsFinal(v1::JobState state) {
+  return state == v1::JOB_STATE_SUCCEEDED || state == v1::JOB_STATE_FAILED ||
+         state == v1::JOB_STATE_CANCELLED;
+}
+
+bool JobContext::Report(const learning::Progress& progress) {
+  if (report_) report_(progress);
+  return !(cancel_ != nullptr && cancel_->load());
+}
+
+JobManager::JobManager(storage::Store* store, JobManagerOptions options)
+    : store_(store), options_(options) {
+  if (options_.compute_threads > 0) {
+    compute_ = std::make_unique<ThreadPool>(options_.compute_threads, "job-compute");
+  }
+  workers_ = std::make_unique<ThreadPool>(std::max(1, options_.workers), "job-worker");
+}
+
+JobManager::~JobManager() { Shutdown(); }
+
+absl::Status JobManager::Init() {
+  std::vector<v1::Job> interrupted;
+  RETURN_IF_ERROR(store_->Read([&](storage::Database& db) -> absl::Status {
+    ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare("SELECT job FROM jobs ORDER BY create_time_ns"));
+    absl::MutexLock lock(&mu_);
+    while (true) {
+      ASSIGN_OR_RETURN(bool row, q->Step());
+      if (!row) break;
+      auto entry = std::make_shared<Entry>();
+      const absl::string_view blob = q->ColumnBlob(0);
+      if (!entry->job.ParseFromArray(blob.data(), static_cast<int>(blob.size()))) {
+        return absl::DataLossError("jobs table: a row does not parse as metaadapt.v1.Job");
+      }
+      if (!IsFinal(entry->job.state())) {
+        entry->job.set_state(v1::JOB_STATE_FAILED);
+        entry->job.set_error("interrupted: the server stopped before the job finished; start it again");
+        entry->job.mutable_last_progress()->set_state(v1::JOB_STATE_FAILED);
+        entry->job.mutable_last_progress()->set_error(entry->job.error());
+        entry->job.mutable_last_progress()->set_error_code(static_cast<int>(absl::StatusCode::kAborted));
+        SetTime(entry->job.mutable_end_time(), NowNs());
+        interrupted.push_back(entry->job);
+      }
+      ++sequence_;
+      jobs_[entry->job.job_id()] = entry;
+    }
+    return absl::OkStatus();
+  }));
+  for (const v1::Job& job : interrupted) Persist(job);
+  return store_->Flush();
+}
+
+void JobManager::Persist(const v1::Job& job) {
+  auto copy = std::make_shared<v1::Job>(job);
+  store_->Write(
+      [copy](storage::Database& db) -> absl::Status {
+        ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(
+            "INSERT INTO jobs(id, task, state, job, create_time_ns) VALUES(?1, ?2, ?3, ?4, ?5) "
+            "ON CONFLICT(id) DO UPDATE SET state = ?3, job = ?4"));
+        q->BindText(1, copy->job_id());
+        q->BindText(2, copy->task());
+        q->BindInt(3, copy->state());
+        q->BindBlob(4, copy->SerializeAsString());
+        q->BindInt(5, copy->create_time().seconds() * 1000000000LL + copy->create_time().nanos());
+        return q->Run();
+      },
+      [copy](const absl::Status& status) {
+        if (!status.ok()) METAADAPT_LOG(ERROR) << "job " << copy->job_id() << " not saved: " << status;
+      });
+}
+
+absl::StatusOr<v1::Job> JobManager::Start(v1::Job job, Run run) {
+  std::shared_ptr<Entry> entry;
+  {
+    absl::MutexLock lock(&mu_);
+    if (shutting_down_) return absl::UnavailableError("server is shutting down");
+    if (auto it = busy_targets_.find(job.task()); it != busy_targets_.end()) {
+      return absl::AbortedError(absl::StrCat("job ", it->second, " is already writing ",
+                                             DescribeTarget(job.task()),
+                                             "; wait for it to end (WatchJob) or cancel it"));
+    }
+    const int64_t now = NowNs();
+    job.set_job_id(absl::StrCat(job.kind() == v1::JOB_KIND_ADAPT ? "adapt-" : "train-", now / 1000000,
+                                "-", ++sequence_));
+    job.set_state(v1::JOB_STATE_QUEUED);
+    SetTime(job.mutable_create_time(), now);
+    job.mutable_last_progress()->set_job_id(job.job_id());
+    job.mutable_last_progress()->set_state(v1::JOB_STATE_QUEUED);
+    entry = std::make_shared<Entry>();
+    entry->job = job;
+    jobs_[job.job_id()] = entry;
+    busy_targets_[job.task()] = job.job_id();
+    ++running_;
+  }
+  Persist(job);
+  workers_->Schedule([this, entry, run = std::move(run)] { Execute(entry, run); });
+  return job;
+}
+
+void JobManager::Execute(std::shared_ptr<Entry> entry, Run run) {
+  {
+    absl::MutexLock lock(&mu_);
+    if (entry->cancel.load()) {
+      // Cancelled while queued.
+    } else {
+      entry->job.set_state(v1::JOB_STATE_RUNNING);
+      entry->job.mutable_last_progress()->set_state(v1::JOB_STATE_RUNNING);
+      SetTime(entry->job.mutable_start_time(), NowNs());
+      Notify(*entry);
+    }
+  }
+  if (entry->cancel.load()) return Finish(entry, absl::CancelledError("cancelled before it started"));
+  Persist(entry->job);
+  JobContext context;
+  context.cancel_ = &entry->cancel;
+  context.compute_ = compute_.get();
+  context.job_id_ = entry->job.job_id();
+  context.report_ = [this, entry](const learning::Progress& p) {
+    v1::Job snapshot;
+    bool persist = false;
+    {
+      absl::MutexLock lock(&mu_);
+      v1::JobProgress* progress = entry->job.mutable_last_progress();
+      progress->set_iteration(p.iteration);
+      progress->set_iterations(p.iterations);
+      progress->set_j(p.J);
+      progress->set_weighted_train_loss(p.weighted_train_loss);
+      progress->set_test_loss(p.test_loss);
+      progress->set_test_accuracy(p.test_accuracy);
+      progress->set_effective_sample_size(p.effective_sample_size);
+      progress->set_elapsed_seconds(p.elapsed_seconds);
+      progress->set_seconds_left(p.iteration > 0 ? p.elapsed_seconds * (p.iterations - p.iteration) /
+                                                       static_cast<double>(p.iteration)
+                                                 : 0.0);
+      Notify(*entry);
+      const int64_t now = NowNs();
+      if (now - entry->last_persist_ns > 1000000000LL) {
+        entry->last_persist_ns = now;
+        snapshot = entry->job;
+        persist = true;
+      }
+    }
+    if (persist) Persist(snapshot);
+  };
+  // A run that published just as a cancel arrived succeeded: its policy
+  // stands and is reported.
+  Finish(entry, run(context));
+}
+
+void JobManager::Finish(const std::shared_ptr<Entry>& entry, const absl::StatusOr<int64_t>& result) {
+  v1::Job snapshot;
+  {
+    absl::MutexLock lock(&mu_);
+    v1::Job& job = entry->job;
+    v1::JobProgress* progress = job.mutable_last_progress();
+    if (result.ok()) {
+      job.set_state(v1::JOB_STATE_SUCCEEDED);
+      job.set_policy_version(*result);
+      progress->set_policy_version(*result);
+      progress->set_seconds_left(0);
+    } else if (entry->interrupted) {
+      job.set_state(v1::JOB_STATE_FAILED);
+      job.set_error("interrupted: the server shut down while the job ran; start it again");
+    } else if (absl::IsCancelled(result.status()) || entry->cancel.load()) {
+      job.set_state(v1::JOB_STATE_CANCELLED);
+      job.set_error(absl::StrCat("cancelled: ", result.status().message()));
+    } else {
+      job.set_state(v1::JOB_STATE_FAILED);
+      job.set_error(std::string(result.status().message()));
+    }
+    progress->set_state(job.state());
+    progress->set_error(job.error());
+    if (job.state() == v1::JOB_STATE_CANCELLED) {
+      progress->set_error_code(static_cast<int>(absl::StatusCode::kCancelled));
+    } else if (job.state() == v1::JOB_STATE_FAILED) {
+      progress->set_error_code(entry->interrupted ? static_cast<int>(absl::StatusCode::kAborted)
+                                                  : static_cast<int>(result.status().code()));
+    }
+    SetTime(job.mutable_end_time(), NowNs());
+    Notify(*entry);
+    entry->watchers.clear();
+    busy_targets_.erase(job.task());
+    --running_;
+    snapshot = job;
+  }
+  Persist(snapshot);
+  METAADAPT_LOG(INFO) << "job " << snapshot.job_id() << " " << v1::JobState_Name(snapshot.state())
+                      << (snapshot.error().empty() ? "" : ": ") << snapshot.error();
+}
+
+void JobManager::Notify(Entry& entry) {
+  for (auto& [token, watcher] : entry.watchers) watcher(entry.job.last_progress());
+}
+
+absl::StatusOr<v1::Job> JobManager::Get(const std::string& job_id) {
+  absl::MutexLock lock(&mu_);
+  auto it = jobs_.find(job_id);
+  if (it == jobs_.end()) return absl::NotFoundError(absl::StrCat("job '", job_id, "' not found"));
+  return it->second->job;
+}
+
+std::vector<v1::Job> JobManager::List(const std::string& task) {
+  std::vector<v1::Job> jobs;
+  absl::MutexLock lock(&mu_);
+  for (const auto& [id, entry] : jobs_) {
+    if (task.empty() || entry->job.task() == task) jobs.push_back(entry->job);
+  }
+  std::sort(jobs.begin(), jobs.end(), [](const v1::Job& a, const v1::Job& b) {
+    return std::make_pair(a.create_time().seconds(), a.create_time().nanos()) <
+           std::make_pair(b.create_time().seconds(), b.create_time().nanos());
+  });
+  return jobs;
+}
+
+absl::StatusOr<v1::Job> JobManager::Cancel(const std::string& job_id) {
+  absl::MutexLock lock(&mu_);
+  auto it = jobs_.find(job_id);
+  if (it == jobs_.end()) return absl::NotFoundError(absl::StrCat("job '", job_id, "' not found"));
+  if (!IsFinal(it->second->job.state())) it->second->cancel.store(true);
+  return it->second->job;
+}
+
+absl::StatusOr<int64_t> JobManager::Watch(const std::string& job_id, Watcher watcher) {
+  absl::MutexLock lock(&mu_);
+  auto it = jobs_.find(job_id);
+  if (it == jobs_.end()) return absl::NotFoundError(absl::StrCat("job '", job_id, "' not found"));
+  watcher(it->second->job.last_progress());
+  if (IsFinal(it->second->job.state())) return 0;
+  const int64_t token = next_token_++;
+  it->second->watchers[token] = std::move(watcher);
+  return token;
+}
+
+void JobManager::Unwatch(const std::string& job_id, int64_t token) {
+  absl::MutexLock lock(&mu_);
+  auto it = jobs_.find(job_id);
+  if (it != jobs_.end()) it->second->watchers.erase(token);
+}
+
+void JobManager::Shutdown() {
+  {
+    absl::MutexLock lock(&mu_);
+    if (shutting_down_) return;
+    shutting_down_ = true;
+    for (auto& [id, entry] : jobs_) {
+      if (IsFinal(entry->job.state())) continue;
+      entry->interrupted = true;
+      entry->cancel.store(true);
+    }
+    auto idle = [this]() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_) { return running_ == 0; };
+    mu_.AwaitWithTimeout(absl::Condition(&idle), absl::Seconds(30));
+  }
+  workers_.reset();
+  compute_.reset();
+}
+
+}  // namespace metaadapt::jobs

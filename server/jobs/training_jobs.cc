@@ -1,0 +1,425 @@
+#include "server/jobs/training_jobs.h"
+
+#include <chrono>
+#include <cstring>
+
+#include "absl/container/flat_hash_map.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_join.h"
+#include "common/log.h"
+#include "common/status.h"
+
+namespace metaadapt::jobs {
+namespace {
+
+learning::WeightSharing ToSharing(v1::WeightSharing s) {
+  switch (s) {
+    case v1::WEIGHT_SHARING_PER_EPISODE: return learning::WeightSharing::kPerEpisode;
+    case v1::WEIGHT_SHARING_PER_TASK: return learning::WeightSharing::kPerTask;
+    default: return learning::WeightSharing::kPerSample;
+  }
+}
+
+v1::WeightSharing Normalized(v1::WeightSharing s) {
+  return s == v1::WEIGHT_SHARING_UNSPECIFIED ? v1::WEIGHT_SHARING_PER_SAMPLE : s;
+}
+
+template <typename T>
+std::string Blob(const std::vector<T>& values) {
+  return std::string(reinterpret_cast<const char*>(values.data()), values.size() * sizeof(T));
+}
+
+template <typename T>
+std::vector<T> FromBlob(absl::string_view blob) {
+  std::vector<T> values(blob.size() / sizeof(T));
+  std::memcpy(values.data(), blob.data(), values.size() * sizeof(T));
+  return values;
+}
+
+std::string Names(const std::vector<storage::TaskRecord>& tasks) {
+  std::vector<std::string> names;
+  for (const auto& t : tasks) names.push_back(absl::StrCat("'", t.task.name(), "'"));
+  return absl::StrJoin(names, ", ");
+}
+
+absl::StatusOr<int> CommonActionCount(const std::vector<storage::TaskRecord>& tasks) {
+  int count = 0;
+  for (const auto& t : tasks) {
+    if (count != 0 && t.task.action_count() != count) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "train_tasks: task '", t.task.name(), "' has ", t.task.action_count(),
+          " actions, others ", count, "; one policy needs one action set"));
+    }
+    count = t.task.action_count();
+  }
+  return count;
+}
+
+v1::Policy MakePolicy(const std::string& task, const learning::SoftmaxPolicy& policy) {
+  v1::Policy out;
+  out.set_task(task);
+  out.set_action_count(policy.num_actions());
+  out.set_state_dim(policy.state_dim());
+  out.mutable_parameters()->Add(policy.parameters().data(),
+                                policy.parameters().data() + policy.parameters().size());
+  return out;
+}
+
+absl::StatusOr<learning::SoftmaxPolicy> FromProto(const v1::Policy& p) {
+  learning::VectorF theta(p.parameters_size());
+  std::memcpy(theta.data(), p.parameters().data(), p.parameters_size() * sizeof(float));
+  return learning::SoftmaxPolicy::FromParameters(p.action_count(), p.state_dim(), std::move(theta));
+}
+
+// Makes the stored weights and this D_train agree on what each logit
+// means: per sample, rows seen before keep their order and new rows come
+// after; shared, each group keeps its logit index. Returns false (start
+// fresh) if a row or group the weights knew is gone.
+bool AlignWithStoredWeights(const StoredWeights& stored, Dataset& train) {
+  const v1::WeightSharing sharing = Normalized(stored.sharing);
+  if (sharing == v1::WEIGHT_SHARING_PER_SAMPLE) {
+    absl::flat_hash_map<int64_t, int64_t> row_of;
+    for (int64_t i = 0; i < train.size(); ++i) row_of[train.row_keys[i]] = i;
+    std::vector<int64_t> order;
+    std::vector<bool> used(train.size(), false);
+    for (int64_t key : stored.logit_keys) {
+      auto it = row_of.find(key);
+      if (it == row_of.end()) return false;
+      order.push_back(it->second);
+      used[it->second] = true;
+    }
+    for (int64_t i = 0; i < train.size(); ++i) {
+      if (!used[i]) order.push_back(i);
+    }
+    train.Permute(order);
+    return true;
+  }
+  const bool by_episode = sharing == v1::WEIGHT_SHARING_PER_EPISODE;
+  std::vector<int64_t>& ids = by_episode ? train.episode_ids : train.task_ids;
+  std::vector<int32_t>& of = by_episode ? train.episode_of : train.task_of;
+  absl::flat_hash_map<int64_t, int32_t> index_of;
+  for (size_t i = 0; i < ids.size(); ++i) index_of[ids[i]] = static_cast<int32_t>(i);
+  std::vector<int64_t> new_ids;
+  std::vector<int32_t> remap(ids.size(), -1);
+  for (int64_t key : stored.logit_keys) {
+    auto it = index_of.find(key);
+    if (it == index_of.end()) return false;
+    remap[it->second] = static_cast<int32_t>(new_ids.size());
+    new_ids.push_back(key);
+  }
+  for (size_t i = 0; i < ids.size(); ++i) {
+    if (remap[i] < 0) {
+      remap[i] = static_cast<int32_t>(new_ids.size());
+      new_ids.push_back(ids[i]);
+    }
+  }
+  for (int32_t& g : of) g = remap[g];
+  if (!by_episode) {
+    std::vector<std::string> names(new_ids.size());
+    for (size_t i = 0; i < ids.size(); ++i) names[remap[i]] = train.task_names[i];
+    train.task_names = std::move(names);
+  }
+  ids = std::move(new_ids);
+  return true;
+}
+
+}  // namespace
+
+absl::StatusOr<learning::TrainPolicyOptions> ToOptions(const v1::TrainPolicyParameters& p) {
+  learning::TrainPolicyOptions o;
+  if (p.steps() < 0 || p.steps() > 10'000'000) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("parameters.steps: ", p.steps(), " is outside 0..10000000 (0: the default 3000)"));
+  }
+  if (p.steps() > 0) o.steps = p.steps();
+  if (p.alpha() != 0) o.alpha = p.alpha();
+  o.batch_size = p.batch_size();
+  o.init_stddev = p.init_stddev();
+  if (p.seed() != 0) o.seed = p.seed();
+  RETURN_IF_ERROR(Annotate(o.Validate(), "parameters"));
+  return o;
+}
+
+absl::StatusOr<learning::AdaptOptions> ToOptions(const v1::AdaptParameters& p, v1::AdaptMethod method) {
+  learning::AdaptOptions o;
+  switch (method) {
+    case v1::ADAPT_METHOD_UNSPECIFIED:
+    case v1::ADAPT_METHOD_WEIGHTED: o.method = learning::Method::kWeighted; break;
+    case v1::ADAPT_METHOD_DAGGER: o.method = learning::Method::kDagger; break;
+    case v1::ADAPT_METHOD_FINETUNE: o.method = learning::Method::kFinetune; break;
+    default: return absl::InvalidArgumentError("method: unknown adaptation method");
+  }
+  if (p.iterations() < 0 || p.iterations() > 10'000'000) {
+    return absl::InvalidArgumentError(absl::StrCat("parameters.iterations: ", p.iterations(),
+                                                   " is outside 0..10000000 (0: the default 4000)"));
+  }
+  if (p.iterations() > 0) o.iterations = p.iterations();
+  if (p.beta() != 0) o.beta = p.beta();
+  if (p.gamma() != 0) o.gamma = p.gamma();
+  if (p.inner_steps() < 0 || p.inner_steps() > 10000) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("parameters.inner_steps: ", p.inner_steps(), " is outside 0..10000"));
+  }
+  if (p.inner_steps() > 0) o.inner_steps = p.inner_steps();
+  if (p.inner_steps_zero()) o.inner_steps = 0;
+  o.scale_free_gamma = p.scale_free_gamma();
+  o.train_batch_size = p.train_batch_size();
+  o.test_batch_size = p.test_batch_size();
+  o.lambda = p.lambda();
+  o.kl_weight = p.kl_weight();
+  o.sharing = ToSharing(p.sharing());
+  if (p.seed() != 0) o.seed = p.seed();
+  RETURN_IF_ERROR(Annotate(o.Validate(), "parameters"));
+  return o;
+}
+
+absl::StatusOr<std::vector<storage::TaskRecord>> ResolveTrainTasks(
+    storage::Store& store, const google::protobuf::RepeatedPtrField<std::string>& names) {
+  std::vector<storage::TaskRecord> tasks;
+  if (names.empty()) {
+    for (const v1::Task& t : store.ListTasks(v1::SPLIT_TRAIN)) {
+      ASSIGN_OR_RETURN(storage::TaskRecord record, store.FindTask(t.name()));
+      tasks.push_back(std::move(record));
+    }
+    if (tasks.empty()) {
+      return absl::FailedPreconditionError(
+          "D_train is empty: there are no TRAIN tasks; create them and record demonstrations first");
+    }
+    return tasks;
+  }
+  for (const std::string& name : names) {
+    absl::StatusOr<storage::TaskRecord> record = store.FindTask(name);
+    if (!record.ok()) return Annotate(record.status(), "train_tasks");
+    if (record->task.split() != v1::SPLIT_TRAIN) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("train_tasks: '", name, "' is a TEST task; D_train takes TRAIN tasks only"));
+    }
+    tasks.push_back(*std::move(record));
+  }
+  return tasks;
+}
+
+absl::StatusOr<JobManager::Run> PrepareTrainPolicy(const TrainingDeps& deps,
+                                                   const v1::TrainPolicyRequest& request) {
+  ASSIGN_OR_RETURN(learning::TrainPolicyOptions options, ToOptions(request.parameters()));
+  ASSIGN_OR_RETURN(std::vector<storage::TaskRecord> tasks,
+                   ResolveTrainTasks(*deps.store, request.train_tasks()));
+  ASSIGN_OR_RETURN(int actions, CommonActionCount(tasks));
+  ASSIGN_OR_RETURN(int64_t rows, deps.states->Count(tasks));
+  if (rows == 0) {
+    return absl::FailedPreconditionError(absl::StrCat(
+        "D_train is empty: no labelled steps with feature-vector states on ", Names(tasks),
+        "; record expert demonstrations first (image episodes need the world model)"));
+  }
+  std::optional<v1::Policy> initial;
+  if (request.initial_version() < 0) {
+    return absl::InvalidArgumentError("initial_version: negative");
+  }
+  if (request.initial_version() > 0) {
+    absl::StatusOr<v1::Policy> p = deps.policies->Get("", request.initial_version(), true);
+    if (!p.ok()) return Annotate(p.status(), "initial_version");
+    initial = *std::move(p);
+  }
+  return JobManager::Run([deps, request, options, tasks, actions,
+                          initial](JobContext& context) -> absl::StatusOr<int64_t> {
+    ASSIGN_OR_RETURN(Dataset train, deps.states->Load(tasks));
+    if (train.size() == 0) return absl::FailedPreconditionError("D_train is empty");
+    std::optional<learning::SoftmaxPolicy> start;
+    if (initial.has_value()) {
+      ASSIGN_OR_RETURN(start, FromProto(*initial));
+      if (start->state_dim() != train.state_dim) {
+        return absl::InvalidArgumentError(absl::StrCat(
+            "initial_version: policy states have ", start->state_dim(), " values, D_train's ",
+            train.state_dim));
+      }
+    }
+    learning::RunContext run;
+    run.pool = context.compute();
+    run.cancel = context.cancel();
+    run.progress = [&context](const learning::Progress& p) { return context.Report(p); };
+    ASSIGN_OR_RETURN(learning::TrainPolicyResult result,
+                     learning::TrainPolicy(train.View(), actions, start ? &*start : nullptr, options, run));
+    if (context.cancel()->load()) return absl::CancelledError("cancel requested");
+    v1::Policy policy = MakePolicy("", result.policy);
+    v1::PolicyProvenance* p = policy.mutable_provenance();
+    p->set_job_id(context.job_id());
+    p->set_kind(v1::JOB_KIND_TRAIN_POLICY);
+    p->set_base_version(request.initial_version());
+    for (const std::string& name : train.task_names) p->add_train_tasks(name);
+    p->set_train_samples(train.size());
+    *p->mutable_train_parameters() = request.parameters();
+    p->set_final_train_loss(result.train.mean_loss);
+    return deps.policies->Publish(std::move(policy), nullptr);
+  });
+}
+
+absl::StatusOr<JobManager::Run> PrepareAdapt(const TrainingDeps& deps, const v1::AdaptRequest& request) {
+  ASSIGN_OR_RETURN(learning::AdaptOptions options, ToOptions(request.parameters(), request.method()));
+  absl::StatusOr<storage::TaskRecord> test_task = deps.store->FindTask(request.test_task());
+  if (!test_task.ok()) return Annotate(test_task.status(), "test_task");
+  if (test_task->task.split() != v1::SPLIT_TEST) {
+    return absl::InvalidArgumentError(absl::StrCat("test_task: '", request.test_task(),
+                                                   "' is a TRAIN task; adapt to a TEST task"));
+  }
+  if (request.base_version() < 0) return absl::InvalidArgumentError("base_version: negative");
+  absl::StatusOr<v1::Policy> base = deps.policies->Get("", request.base_version(), true);
+  if (!base.ok()) {
+    if (request.base_version() == 0 && absl::IsNotFound(base.status())) {
+      return absl::FailedPreconditionError(
+          "there is no global policy (theta*) yet: run TrainPolicy first");
+    }
+    return Annotate(base.status(), "base_version");
+  }
+  if (base->action_count() != test_task->task.action_count()) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "test_task: '", request.test_task(), "' has ", test_task->task.action_count(),
+        " actions, the base policy ", base->action_count()));
+  }
+  const bool needs_train = options.method != learning::Method::kFinetune;
+  std::vector<storage::TaskRecord> train_tasks;
+  if (needs_train || !request.train_tasks().empty()) {
+    ASSIGN_OR_RETURN(train_tasks, ResolveTrainTasks(*deps.store, request.train_tasks()));
+  }
+  ASSIGN_OR_RETURN(int64_t test_rows, deps.states->Count({*test_task}));
+  if (test_rows == 0) {
+    return absl::FailedPreconditionError(absl::StrCat(
+        "D_test is empty: no labelled steps with feature-vector states on '", request.test_task(),
+        "'; record a trial on it first"));
+  }
+  if (needs_train) {
+    ASSIGN_OR_RETURN(int64_t train_rows, deps.states->Count(train_tasks));
+    if (train_rows == 0) {
+      return absl::FailedPreconditionError(absl::StrCat(
+          "D_train is empty: no labelled steps with feature-vector states on ", Names(train_tasks),
+          "; record expert demonstrations first"));
+    }
+  }
+  const storage::TaskRecord test_record = *test_task;
+  const v1::Policy base_policy = *base;
+  return JobManager::Run([deps, request, options, test_record, train_tasks, needs_train,
+                          base_policy](JobContext& context) -> absl::StatusOr<int64_t> {
+    ASSIGN_OR_RETURN(learning::SoftmaxPolicy phi0, FromProto(base_policy));
+    ASSIGN_OR_RETURN(Dataset test, deps.states->Load({test_record}));
+    Dataset train;
+    if (needs_train) {
+      ASSIGN_OR_RETURN(train, deps.states->Load(train_tasks));
+    }
+    for (const Dataset* d : {&test, &train}) {
+      if (d->size() > 0 && d->state_dim != phi0.state_dim()) {
+        return absl::InvalidArgumentError(absl::StrCat(
+            "states whose dimensions disagree: the base policy takes ", phi0.state_dim(),
+            " values, ", d == &test ? "D_test has " : "D_train has ", d->state_dim));
+      }
+    }
+    // The task's importance weights persist across iterations and trials.
+    learning::ImportanceWeights weights;
+    weights.sharing = options.sharing;
+    const bool weighted = options.method == learning::Method::kWeighted;
+    if (weighted && !request.parameters().reset_weights()) {
+      absl::StatusOr<StoredWeights> stored = LoadWeights(*deps.store, test_record.task.name());
+      if (stored.ok() && Normalized(stored->sharing) == Normalized(request.parameters().sharing())) {
+        if (AlignWithStoredWeights(*stored, train)) {
+          weights.p = Eigen::Map<const learning::VectorF>(stored->logits.data(),
+                                                          static_cast<int64_t>(stored->logits.size()));
+        } else {
+          METAADAPT_LOG(INFO) << "weights of '" << test_record.task.name()
+                              << "' refer to training steps that are gone: starting from p = 0";
+        }
+      }
+    }
+    learning::RunContext run;
+    run.pool = context.compute();
+    run.cancel = context.cancel();
+    run.progress = [&context](const learning::Progress& p) { return context.Report(p); };
+    ASSIGN_OR_RETURN(learning::AdaptResult result,
+                     learning::Adapt(phi0, train.View(), test.View(), options,
+                                     weighted ? &weights : nullptr, run));
+    if (context.cancel()->load()) return absl::CancelledError("cancel requested");
+
+    v1::Policy policy = MakePolicy(test_record.task.name(), result.policy);
+    v1::PolicyProvenance* p = policy.mutable_provenance();
+    p->set_job_id(context.job_id());
+    p->set_kind(v1::JOB_KIND_ADAPT);
+    p->set_method(request.method() == v1::ADAPT_METHOD_UNSPECIFIED ? v1::ADAPT_METHOD_WEIGHTED
+                                                                   : request.method());
+    p->set_base_version(base_policy.version());
+    for (const std::string& name : train.task_names) p->add_train_tasks(name);
+    p->set_train_samples(train.size());
+    p->set_test_samples(test.size());
+    *p->mutable_adapt_parameters() = request.parameters();
+    p->set_final_train_loss(result.final_progress.weighted_train_loss);
+    p->set_final_test_loss(result.final_progress.test_loss);
+    p->set_final_test_accuracy(result.final_progress.test_accuracy);
+    p->set_effective_sample_size(result.final_progress.effective_sample_size);
+
+    std::function<absl::Status(storage::Database&, int64_t)> save_weights;
+    if (weighted) {
+      auto stored = std::make_shared<StoredWeights>();
+      stored->job_id = context.job_id();
+      stored->sharing = Normalized(request.parameters().sharing());
+      stored->logits.assign(weights.p.data(), weights.p.data() + weights.p.size());
+      stored->row_keys = train.row_keys;
+      stored->row_weights.assign(result.P.data(), result.P.data() + result.P.size());
+      stored->row_logits.resize(train.size());
+      for (int64_t i = 0; i < train.size(); ++i) {
+        int64_t logit = i;
+        if (stored->sharing == v1::WEIGHT_SHARING_PER_EPISODE) logit = train.episode_of[i];
+        if (stored->sharing == v1::WEIGHT_SHARING_PER_TASK) logit = train.task_of[i];
+        stored->row_logits[i] = logit < weights.p.size() ? weights.p[logit] : 0.0f;
+      }
+      stored->logit_keys = stored->sharing == v1::WEIGHT_SHARING_PER_SAMPLE ? train.row_keys
+                           : stored->sharing == v1::WEIGHT_SHARING_PER_EPISODE ? train.episode_ids
+                                                                                : train.task_ids;
+      const std::string task = test_record.task.name();
+      save_weights = [stored, task](storage::Database& db, int64_t version) -> absl::Status {
+        ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(
+            "INSERT OR REPLACE INTO importance_weights(task, job_id, policy_version, sharing, "
+            "logit_keys, logits, row_keys, row_logits, row_weights, update_time_ns) "
+            "VALUES(?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"));
+        q->BindText(1, task);
+        q->BindText(2, stored->job_id);
+        q->BindInt(3, version);
+        q->BindInt(4, stored->sharing);
+        q->BindBlob(5, Blob(stored->logit_keys));
+        q->BindBlob(6, Blob(stored->logits));
+        q->BindBlob(7, Blob(stored->row_keys));
+        q->BindBlob(8, Blob(stored->row_logits));
+        q->BindBlob(9, Blob(stored->row_weights));
+        q->BindInt(10, std::chrono::duration_cast<std::chrono::nanoseconds>(
+                           std::chrono::system_clock::now().time_since_epoch())
+                           .count());
+        return q->Run();
+      };
+    }
+    return deps.policies->Publish(std::move(policy), save_weights);
+  });
+}
+
+absl::StatusOr<StoredWeights> LoadWeights(storage::Store& store, const std::string& task) {
+  StoredWeights w;
+  bool found = false;
+  RETURN_IF_ERROR(store.Read([&](storage::Database& db) -> absl::Status {
+    ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(
+        "SELECT job_id, policy_version, sharing, logit_keys, logits, row_keys, row_logits, "
+        "row_weights FROM importance_weights WHERE task = ?"));
+    q->BindText(1, task);
+    ASSIGN_OR_RETURN(found, q->Step());
+    if (!found) return absl::OkStatus();
+    w.job_id = std::string(q->ColumnText(0));
+    w.policy_version = q->ColumnInt(1);
+    w.sharing = static_cast<v1::WeightSharing>(q->ColumnInt(2));
+    w.logit_keys = FromBlob<int64_t>(q->ColumnBlob(3));
+    w.logits = FromBlob<float>(q->ColumnBlob(4));
+    w.row_keys = FromBlob<int64_t>(q->ColumnBlob(5));
+    w.row_logits = FromBlob<float>(q->ColumnBlob(6));
+    w.row_weights = FromBlob<float>(q->ColumnBlob(7));
+    return absl::OkStatus();
+  }));
+  if (!found) {
+    return absl::NotFoundError(absl::StrCat("no importance weights for task '", task,
+                                            "' yet: run Adapt with the WEIGHTED method first"));
+  }
+  return w;
+}
+
+}  // namespace metaadapt::jobs

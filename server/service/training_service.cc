@@ -1,0 +1,342 @@
+#include "server/service/training_service.h"
+
+#include <algorithm>
+#include <deque>
+#include <numeric>
+
+#include "absl/container/flat_hash_map.h"
+#include "absl/strings/str_cat.h"
+#include "absl/synchronization/mutex.h"
+#include "common/status.h"
+#include "server/jobs/dataset.h"
+
+namespace metaadapt::service {
+namespace {
+
+grpc::ServerUnaryReactor* FinishNow(grpc::CallbackServerContext* context, const absl::Status& status) {
+  grpc::ServerUnaryReactor* reactor = context->DefaultReactor();
+  reactor->Finish(ToGrpcStatus(status));
+  return reactor;
+}
+
+// A server stream fed from another thread: Push() queues a message; while a
+// write is in flight only the newest non-final message is kept (progress
+// and policies supersede each other); a final message is always written and
+// then the stream finishes OK. on_done runs once, before the reactor is
+// deleted (unsubscribe there).
+template <typename T>
+class PushWriter final : public grpc::ServerWriteReactor<T> {
+ public:
+  explicit PushWriter(std::function<void()> on_done = nullptr) : on_done_(std::move(on_done)) {}
+
+  void set_on_done(std::function<void()> on_done) {
+    absl::MutexLock lock(&mu_);
+    on_done_ = std::move(on_done);
+  }
+
+  void Push(const T& message, bool final) {
+    absl::MutexLock lock(&mu_);
+    if (finished_ || final_queued_) return;
+    if (!pending_.empty() && !pending_final_.back()) {
+      pending_.back() = message;
+      pending_final_.back() = final;
+    } else {
+      pending_.push_back(message);
+      pending_final_.push_back(final);
+    }
+    final_queued_ = final;
+    WriteNextLocked();
+  }
+
+  void FinishWith(const absl::Status& status) {
+    absl::MutexLock lock(&mu_);
+    if (finished_) return;
+    error_ = status;
+    if (!writing_ && pending_.empty()) {
+      finished_ = true;
+      this->Finish(ToGrpcStatus(status));
+    }
+  }
+
+  void OnWriteDone(bool ok) override {
+    absl::MutexLock lock(&mu_);
+    writing_ = false;
+    if (!ok) {
+      if (!finished_) {
+        finished_ = true;
+        this->Finish(grpc::Status(grpc::StatusCode::CANCELLED, "client went away"));
+      }
+      return;
+    }
+    if (!pending_.empty()) return WriteNextLocked();
+    if (current_final_ || !error_.ok()) {
+      finished_ = true;
+      this->Finish(ToGrpcStatus(error_));
+    }
+  }
+
+  void OnCancel() override {
+    absl::MutexLock lock(&mu_);
+    if (!finished_ && !writing_) {
+      finished_ = true;
+      this->Finish(grpc::Status(grpc::StatusCode::CANCELLED, "cancelled by the client"));
+    }
+    cancelled_ = true;
+  }
+
+  void OnDone() override {
+    std::function<void()> on_done;
+    {
+      absl::MutexLock lock(&mu_);
+      on_done = std::move(on_done_);
+    }
+    if (on_done) on_done();
+    delete this;
+  }
+
+ private:
+  void WriteNextLocked() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_) {
+    if (writing_ || finished_ || pending_.empty()) return;
+    if (cancelled_) {
+      finished_ = true;
+      this->Finish(grpc::Status(grpc::StatusCode::CANCELLED, "cancelled by the client"));
+      return;
+    }
+    current_ = std::move(pending_.front());
+    current_final_ = pending_final_.front();
+    pending_.pop_front();
+    pending_final_.pop_front();
+    writing_ = true;
+    this->StartWrite(&current_);
+  }
+
+  absl::Mutex mu_;
+  std::function<void()> on_done_ ABSL_GUARDED_BY(mu_);
+  std::deque<T> pending_ ABSL_GUARDED_BY(mu_);
+  std::deque<bool> pending_final_ ABSL_GUARDED_BY(mu_);
+  T current_ ABSL_GUARDED_BY(mu_);
+  bool current_final_ ABSL_GUARDED_BY(mu_) = false;
+  bool writing_ ABSL_GUARDED_BY(mu_) = false;
+  bool final_queued_ ABSL_GUARDED_BY(mu_) = false;
+  bool finished_ ABSL_GUARDED_BY(mu_) = false;
+  bool cancelled_ ABSL_GUARDED_BY(mu_) = false;
+  absl::Status error_ ABSL_GUARDED_BY(mu_);
+};
+
+template <typename T>
+grpc::ServerWriteReactor<T>* Refuse(const absl::Status& status) {
+  auto* writer = new PushWriter<T>();
+  writer->FinishWith(status);
+  return writer;
+}
+
+// Streams a job's progress until it ends.
+grpc::ServerWriteReactor<v1::JobProgress>* WatchUntilEnd(jobs::JobManager* jobs, const std::string& id) {
+  auto* writer = new PushWriter<v1::JobProgress>();
+  absl::StatusOr<int64_t> token = jobs->Watch(id, [writer](const v1::JobProgress& progress) {
+    const bool final = jobs::IsFinal(progress.state());
+    writer->Push(progress, final);
+    if (final && progress.error_code() != 0) {
+      // The stream ends with the job's own status, after its final report.
+      writer->FinishWith(absl::Status(static_cast<absl::StatusCode>(progress.error_code()),
+                                      absl::StrCat("job ", progress.job_id(), ": ", progress.error())));
+    }
+  });
+  if (!token.ok()) {
+    writer->FinishWith(token.status());
+  } else if (*token != 0) {
+    writer->set_on_done([jobs, id, t = *token] { jobs->Unwatch(id, t); });
+  }
+  return writer;
+}
+
+}  // namespace
+
+grpc::ServerWriteReactor<v1::JobProgress>* TrainingServiceImpl::StartAndWatch(
+    v1::Job job, absl::StatusOr<jobs::JobManager::Run> run) {
+  if (!run.ok()) return Refuse<v1::JobProgress>(run.status());
+  absl::StatusOr<v1::Job> started = jobs_->Start(std::move(job), *std::move(run));
+  if (!started.ok()) return Refuse<v1::JobProgress>(started.status());
+  return WatchUntilEnd(jobs_, started->job_id());
+}
+
+grpc::ServerWriteReactor<v1::JobProgress>* TrainingServiceImpl::TrainPolicy(
+    grpc::CallbackServerContext* context, const v1::TrainPolicyRequest* request) {
+  v1::Job job;
+  job.set_kind(v1::JOB_KIND_TRAIN_POLICY);
+  job.set_task("");
+  *job.mutable_train_request() = *request;
+  return StartAndWatch(std::move(job), jobs::PrepareTrainPolicy(deps_, *request));
+}
+
+grpc::ServerWriteReactor<v1::JobProgress>* TrainingServiceImpl::Adapt(grpc::CallbackServerContext* context,
+                                                                      const v1::AdaptRequest* request) {
+  if (request->test_task().empty()) {
+    return Refuse<v1::JobProgress>(absl::InvalidArgumentError("test_task: empty"));
+  }
+  v1::Job job;
+  job.set_kind(v1::JOB_KIND_ADAPT);
+  job.set_task(request->test_task());
+  *job.mutable_adapt_request() = *request;
+  return StartAndWatch(std::move(job), jobs::PrepareAdapt(deps_, *request));
+}
+
+grpc::ServerUnaryReactor* TrainingServiceImpl::GetJob(grpc::CallbackServerContext* context,
+                                                      const v1::GetJobRequest* request, v1::Job* response) {
+  absl::StatusOr<v1::Job> job = jobs_->Get(request->job_id());
+  if (job.ok()) *response = *std::move(job);
+  return FinishNow(context, job.status());
+}
+
+grpc::ServerUnaryReactor* TrainingServiceImpl::ListJobs(grpc::CallbackServerContext* context,
+                                                        const v1::ListJobsRequest* request,
+                                                        v1::ListJobsResponse* response) {
+  for (v1::Job& job : jobs_->List(request->task())) *response->add_jobs() = std::move(job);
+  return FinishNow(context, absl::OkStatus());
+}
+
+grpc::ServerWriteReactor<v1::JobProgress>* TrainingServiceImpl::WatchJob(
+    grpc::CallbackServerContext* context, const v1::WatchJobRequest* request) {
+  return WatchUntilEnd(jobs_, request->job_id());
+}
+
+grpc::ServerUnaryReactor* TrainingServiceImpl::CancelJob(grpc::CallbackServerContext* context,
+                                                         const v1::CancelJobRequest* request,
+                                                         v1::Job* response) {
+  absl::StatusOr<v1::Job> job = jobs_->Cancel(request->job_id());
+  if (job.ok()) *response = *std::move(job);
+  return FinishNow(context, job.status());
+}
+
+grpc::ServerUnaryReactor* ModelServiceImpl::GetPolicy(grpc::CallbackServerContext* context,
+                                                      const v1::GetPolicyRequest* request,
+                                                      v1::Policy* response) {
+  if (request->version() < 0) return FinishNow(context, absl::InvalidArgumentError("version: negative"));
+  if (!request->task().empty() && !deps_.store->FindTask(request->task()).ok()) {
+    return FinishNow(context, absl::NotFoundError(absl::StrCat("task '", request->task(), "' not found")));
+  }
+  absl::StatusOr<v1::Policy> policy =
+      deps_.policies->Get(request->task(), request->version(), !request->metadata_only());
+  if (policy.ok()) *response = *std::move(policy);
+  return FinishNow(context, policy.status());
+}
+
+grpc::ServerUnaryReactor* ModelServiceImpl::ListPolicies(grpc::CallbackServerContext* context,
+                                                         const v1::ListPoliciesRequest* request,
+                                                         v1::ListPoliciesResponse* response) {
+  absl::StatusOr<std::vector<v1::Policy>> policies =
+      deps_.policies->List(request->task(), request->all_tasks());
+  if (policies.ok()) {
+    for (v1::Policy& p : *policies) *response->add_policies() = std::move(p);
+  }
+  return FinishNow(context, policies.status());
+}
+
+grpc::ServerWriteReactor<v1::Policy>* ModelServiceImpl::WatchPolicy(grpc::CallbackServerContext* context,
+                                                                    const v1::WatchPolicyRequest* request) {
+  if (!request->task().empty() && !deps_.store->FindTask(request->task()).ok()) {
+    return Refuse<v1::Policy>(absl::NotFoundError(absl::StrCat("task '", request->task(), "' not found")));
+  }
+  auto* writer = new PushWriter<v1::Policy>();
+  jobs::PolicyStore* policies = deps_.policies;
+  const int64_t token = policies->Watch(request->task(), [writer](const v1::Policy& policy) {
+    writer->Push(policy, /*final=*/false);
+  });
+  writer->set_on_done([policies, token] { policies->Unwatch(token); });
+  if (request->include_current()) {
+    absl::StatusOr<v1::Policy> current = policies->Get(request->task(), 0, true);
+    if (current.ok()) writer->Push(*current, false);
+  }
+  return writer;
+}
+
+grpc::ServerWriteReactor<v1::ImportanceWeightsChunk>* ModelServiceImpl::GetImportanceWeights(
+    grpc::CallbackServerContext* context, const v1::GetImportanceWeightsRequest* request) {
+  if (request->limit() < 0) {
+    return Refuse<v1::ImportanceWeightsChunk>(absl::InvalidArgumentError("limit: negative"));
+  }
+  if (request->audit_size() < 0 || request->audit_size() > 10000) {
+    return Refuse<v1::ImportanceWeightsChunk>(
+        absl::InvalidArgumentError("audit_size: outside 0..10000"));
+  }
+  if (!deps_.store->FindTask(request->test_task()).ok()) {
+    return Refuse<v1::ImportanceWeightsChunk>(
+        absl::NotFoundError(absl::StrCat("task '", request->test_task(), "' not found")));
+  }
+  absl::StatusOr<jobs::StoredWeights> weights = jobs::LoadWeights(*deps_.store, request->test_task());
+  if (!weights.ok()) return Refuse<v1::ImportanceWeightsChunk>(weights.status());
+  // Episode keys and task names of the rows' episodes.
+  absl::flat_hash_map<int64_t, std::pair<std::string, std::string>> episodes;
+  absl::Status read = deps_.store->Read([&](storage::Database& db) -> absl::Status {
+    ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(
+        "SELECT e.id, e.episode_key, t.name FROM episodes e JOIN tasks t ON e.task_id = t.id"));
+    while (true) {
+      ASSIGN_OR_RETURN(bool row, q->Step());
+      if (!row) break;
+      episodes[q->ColumnInt(0)] = {std::string(q->ColumnText(1)), std::string(q->ColumnText(2))};
+    }
+    return absl::OkStatus();
+  });
+  if (!read.ok()) return Refuse<v1::ImportanceWeightsChunk>(read);
+  const int64_t n = static_cast<int64_t>(weights->row_keys.size());
+  auto weight_of = [&](int64_t i) {
+    v1::ImportanceWeight w;
+    const int64_t key = weights->row_keys[i];
+    auto it = episodes.find(jobs::StepKeyEpisode(key));
+    if (it != episodes.end()) {
+      w.set_episode_id(it->second.first);
+      w.set_task(it->second.second);
+    }
+    w.set_step_index(jobs::StepKeyIndex(key));
+    w.set_p(weights->row_logits[i]);
+    w.set_weight(weights->row_weights[i]);
+    return w;
+  };
+  // A plain queue writer: every message is written, in order.
+  class QueueWriter final : public grpc::ServerWriteReactor<v1::ImportanceWeightsChunk> {
+   public:
+    explicit QueueWriter(std::vector<v1::ImportanceWeightsChunk> chunks) : chunks_(std::move(chunks)) {
+      Next();
+    }
+    void OnWriteDone(bool ok) override {
+      if (!ok) return Finish(grpc::Status(grpc::StatusCode::CANCELLED, "client went away"));
+      Next();
+    }
+    void OnDone() override { delete this; }
+
+   private:
+    void Next() {
+      if (next_ == chunks_.size()) return Finish(grpc::Status::OK);
+      StartWrite(&chunks_[next_++]);
+    }
+    std::vector<v1::ImportanceWeightsChunk> chunks_;
+    size_t next_ = 0;
+  };
+  std::vector<v1::ImportanceWeightsChunk> chunks;
+  const int64_t rows = request->limit() > 0 ? std::min(n, request->limit()) : n;
+  chunks.reserve(rows + 1);
+  for (int64_t i = 0; i < rows; ++i) *chunks.emplace_back().mutable_weight() = weight_of(i);
+  v1::WeightsSummary* summary = chunks.emplace_back().mutable_summary();
+  summary->set_samples(n);
+  summary->set_policy_version(weights->policy_version);
+  summary->set_job_id(weights->job_id);
+  double sum_sq = 0;
+  for (int64_t i = 0; i < n; ++i) {
+    const float w = weights->row_weights[i];
+    sum_sq += double{w} * w;
+    auto it = episodes.find(jobs::StepKeyEpisode(weights->row_keys[i]));
+    if (it != episodes.end()) (*summary->mutable_mass_per_task())[it->second.second] += w;
+  }
+  summary->set_effective_sample_size(sum_sq > 0 ? 1.0 / sum_sq : 0.0);
+  const int k = static_cast<int>(std::min<int64_t>(n, request->audit_size() > 0 ? request->audit_size() : 10));
+  std::vector<int64_t> order(n);
+  std::iota(order.begin(), order.end(), 0);
+  std::stable_sort(order.begin(), order.end(), [&](int64_t a, int64_t b) {
+    return weights->row_weights[a] < weights->row_weights[b];
+  });
+  for (int i = 0; i < k; ++i) *summary->add_lowest() = weight_of(order[i]);
+  for (int i = 0; i < k; ++i) *summary->add_highest() = weight_of(order[n - 1 - i]);
+  return new QueueWriter(std::move(chunks));
+}
+
+}  // namespace metaadapt::service

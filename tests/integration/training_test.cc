@@ -1,0 +1,385 @@
+// Policy training and importance-weighted adaptation over gRPC, against the
+// real server: feature-vector demonstrations recorded through the Recorder,
+// TrainPolicy, Adapt with each method, the policy fetched and pushed through
+// WatchPolicy, the importance weights read back, cancellation, one job per
+// target, a restart mid-job, and the bad requests of the issue.
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+
+#include <filesystem>
+#include <random>
+#include <thread>
+
+#include "client/lib/recorder.h"
+#include "metaadapt/v1/model.grpc.pb.h"
+#include "metaadapt/v1/training.grpc.pb.h"
+#include "tests/integration/integration_util.h"
+#include "tests/testing/server_process.h"
+#include "tests/testing/status_matchers.h"
+
+namespace metaadapt::testing {
+namespace {
+
+using ::testing::HasSubstr;
+
+constexpr int kDim = 6;
+constexpr int kActions = 5;
+
+// Task shift: inputs overlap, labelling rules differ. Rule r labels x with
+// the argmax of a fixed random linear map M_r x.
+int Label(int rule, const std::vector<float>& x) {
+  std::mt19937 rng(1000 + rule);
+  std::normal_distribution<float> n(0, 1);
+  int best = 0;
+  float best_score = -1e30f;
+  for (int a = 0; a < kActions; ++a) {
+    float score = 0;
+    for (int j = 0; j < kDim; ++j) score += n(rng) * x[j];
+    if (score > best_score) {
+      best_score = score;
+      best = a;
+    }
+  }
+  return best;
+}
+
+struct Result {
+  grpc::Status status;
+  std::vector<v1::JobProgress> progress;
+  v1::JobProgress last() const { return progress.empty() ? v1::JobProgress() : progress.back(); }
+};
+
+template <typename Reader>
+Result Drain(Reader& reader) {
+  Result r;
+  v1::JobProgress p;
+  while (reader->Read(&p)) r.progress.push_back(p);
+  r.status = reader->Finish();
+  return r;
+}
+
+class TrainingTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    dir_ = MakeTempDir("metaadapt-training");
+    server_ = std::make_unique<ServerProcess>(METAADAPT_SERVER_BINARY, dir_ + "/db.sqlite",
+                                              std::vector<std::string>{"--job_threads=1"});
+    ASSERT_OK(server_->Start());
+    Connect();
+  }
+  void TearDown() override {
+    server_.reset();
+    std::filesystem::remove_all(dir_);
+  }
+  void Connect() {
+    channel_ = grpc::CreateChannel(server_->address(), grpc::InsecureChannelCredentials());
+    demos_ = v1::DemonstrationService::NewStub(channel_);
+    training_ = v1::TrainingService::NewStub(channel_);
+    models_ = v1::ModelService::NewStub(channel_);
+  }
+
+  // Episodes of `rule` on `task`, `dim`-dimensional features.
+  void Record(const std::string& task, int rule, int episodes, int steps, uint64_t seed, int dim = kDim) {
+    client::RecorderOptions options;
+    options.target = server_->address();
+    auto recorder = client::Recorder::Create(options).value();
+    std::mt19937 rng(seed);
+    std::normal_distribution<float> n(0, 1);
+    for (int e = 0; e < episodes; ++e) {
+      v1::EpisodeStart start;
+      start.set_episode_id(absl::StrCat(task, "-", seed, "-", e));
+      start.set_task(task);
+      start.set_source(v1::SOURCE_EXPERT);
+      ASSERT_OK(recorder->StartEpisode(start));
+      for (int i = 0; i < steps; ++i) {
+        std::vector<float> x(dim);
+        for (float& v : x) v = n(rng);
+        v1::Step step;
+        step.set_episode_id(start.episode_id());
+        step.set_index(i);
+        for (float v : x) step.mutable_observation()->mutable_features()->add_values(v);
+        step.set_expert_action(Label(rule, x));
+        ASSERT_OK(recorder->AddStep(step));
+      }
+      ASSERT_OK(recorder->EndEpisode(start.episode_id()));
+    }
+    ASSERT_OK(recorder->Close(absl::Seconds(60)));
+  }
+
+  void SetUpTaskShift() {
+    ASSERT_TRUE(CreateTask(*demos_, "rule-a", v1::SPLIT_TRAIN).ok());
+    ASSERT_TRUE(CreateTask(*demos_, "rule-b", v1::SPLIT_TRAIN).ok());
+    ASSERT_TRUE(CreateTask(*demos_, "rule-c", v1::SPLIT_TRAIN).ok());
+    ASSERT_TRUE(CreateTask(*demos_, "test-a", v1::SPLIT_TEST).ok());
+    Record("rule-a", 0, 2, 200, 1);
+    Record("rule-b", 1, 2, 200, 2);
+    Record("rule-c", 2, 2, 200, 3);
+    Record("test-a", 0, 1, 150, 4);  // the test task follows rule a
+  }
+
+  Result Train(int64_t steps = 400) {
+    grpc::ClientContext context;
+    context.set_deadline(In(120));
+    v1::TrainPolicyRequest request;
+    request.mutable_parameters()->set_steps(steps);
+    request.mutable_parameters()->set_alpha(0.5f);
+    auto reader = training_->TrainPolicy(&context, request);
+    return Drain(reader);
+  }
+
+  v1::AdaptRequest AdaptRequest(v1::AdaptMethod method, int64_t iterations) {
+    v1::AdaptRequest request;
+    request.set_test_task("test-a");
+    request.set_method(method);
+    request.mutable_parameters()->set_iterations(iterations);
+    request.mutable_parameters()->set_beta(0.5f);
+    request.mutable_parameters()->set_scale_free_gamma(true);
+    request.mutable_parameters()->set_gamma(0.5f);
+    return request;
+  }
+
+  Result Adapt(const v1::AdaptRequest& request) {
+    grpc::ClientContext context;
+    context.set_deadline(In(300));
+    auto reader = training_->Adapt(&context, request);
+    return Drain(reader);
+  }
+
+  v1::Policy GetPolicy(const std::string& task, grpc::Status* status = nullptr) {
+    grpc::ClientContext context;
+    v1::GetPolicyRequest request;
+    request.set_task(task);
+    v1::Policy policy;
+    grpc::Status s = models_->GetPolicy(&context, request, &policy);
+    if (status != nullptr) *status = s;
+    return policy;
+  }
+
+  std::string dir_;
+  std::unique_ptr<ServerProcess> server_;
+  std::shared_ptr<grpc::Channel> channel_;
+  std::unique_ptr<v1::DemonstrationService::Stub> demos_;
+  std::unique_ptr<v1::TrainingService::Stub> training_;
+  std::unique_ptr<v1::ModelService::Stub> models_;
+};
+
+TEST_F(TrainingTest, TrainAdaptFetchWatchAndAuditTheWeights) {
+  SetUpTaskShift();
+  Result trained = Train();
+  ASSERT_TRUE(trained.status.ok()) << trained.status.error_message();
+  ASSERT_GE(trained.progress.size(), 2u);
+  EXPECT_EQ(trained.last().state(), v1::JOB_STATE_SUCCEEDED);
+  EXPECT_EQ(trained.last().policy_version(), 1);
+  v1::Policy theta = GetPolicy("");
+  EXPECT_EQ(theta.version(), 1);
+  EXPECT_EQ(theta.state_dim(), kDim);
+  EXPECT_EQ(theta.parameters_size(), kActions * (kDim + 1));
+  EXPECT_EQ(theta.provenance().train_samples(), 1200);
+  EXPECT_EQ(theta.provenance().kind(), v1::JOB_KIND_TRAIN_POLICY);
+
+  // A client watching the test task's policy hears of the adapted version.
+  grpc::ClientContext watch_context;
+  v1::WatchPolicyRequest watch;
+  watch.set_task("test-a");
+  auto watcher = models_->WatchPolicy(&watch_context, watch);
+  v1::Policy pushed;
+  std::thread watch_thread([&] { watcher->Read(&pushed); });
+
+  Result adapted = Adapt(AdaptRequest(v1::ADAPT_METHOD_WEIGHTED, 150));
+  ASSERT_TRUE(adapted.status.ok()) << adapted.status.error_message();
+  EXPECT_EQ(adapted.last().state(), v1::JOB_STATE_SUCCEEDED);
+  EXPECT_EQ(adapted.last().policy_version(), 1);
+  EXPECT_GT(adapted.last().effective_sample_size(), 0.0);
+  watch_thread.join();
+  watch_context.TryCancel();
+  EXPECT_EQ(pushed.task(), "test-a");
+  EXPECT_EQ(pushed.version(), 1);
+  EXPECT_EQ(pushed.parameters_size(), kActions * (kDim + 1));
+
+  v1::Policy phi = GetPolicy("test-a");
+  EXPECT_EQ(phi.provenance().method(), v1::ADAPT_METHOD_WEIGHTED);
+  EXPECT_EQ(phi.provenance().base_version(), 1);
+  EXPECT_EQ(phi.provenance().test_samples(), 150);
+  EXPECT_EQ(phi.provenance().train_samples(), 1200);
+
+  // The weights: one per training step, and the P mass on the task whose
+  // rule the test task follows far above its uniform share (1/3).
+  grpc::ClientContext weights_context;
+  v1::GetImportanceWeightsRequest wr;
+  wr.set_test_task("test-a");
+  auto reader = models_->GetImportanceWeights(&weights_context, wr);
+  v1::ImportanceWeightsChunk chunk;
+  int64_t rows = 0;
+  double total = 0;
+  v1::WeightsSummary summary;
+  while (reader->Read(&chunk)) {
+    if (chunk.has_weight()) {
+      ++rows;
+      total += chunk.weight().weight();
+      ASSERT_FALSE(chunk.weight().episode_id().empty());
+    } else {
+      summary = chunk.summary();
+    }
+  }
+  ASSERT_TRUE(reader->Finish().ok());
+  EXPECT_EQ(rows, 1200);
+  EXPECT_NEAR(total, 1.0, 1e-3);
+  EXPECT_EQ(summary.samples(), 1200);
+  EXPECT_EQ(summary.policy_version(), 1);
+  ASSERT_TRUE(summary.mass_per_task().contains("rule-a"));
+  EXPECT_GT(summary.mass_per_task().at("rule-a"), 0.6) << "uniform share is 0.33";
+  ASSERT_EQ(summary.highest_size(), 10);
+  EXPECT_EQ(summary.highest(0).task(), "rule-a");
+  EXPECT_GE(summary.highest(0).weight(), summary.lowest(0).weight());
+
+  // The baselines are methods of the same engine; each publishes a version.
+  std::map<std::string, double> accuracy;
+  accuracy["weighted"] = adapted.last().test_accuracy();
+  for (auto [method, name] : {std::pair{v1::ADAPT_METHOD_DAGGER, "dagger"},
+                              std::pair{v1::ADAPT_METHOD_FINETUNE, "finetune"}}) {
+    Result r = Adapt(AdaptRequest(method, 150));
+    ASSERT_TRUE(r.status.ok()) << name << ": " << r.status.error_message();
+    accuracy[name] = r.last().test_accuracy();
+  }
+  EXPECT_EQ(GetPolicy("test-a").version(), 3);
+  for (const auto& [name, acc] : accuracy) std::printf("D_test accuracy, %s: %.3f\n", name.c_str(), acc);
+  EXPECT_GT(accuracy["weighted"], accuracy["dagger"]);
+}
+
+TEST_F(TrainingTest, CancelledJobPublishesNothingAndSecondJobForATargetIsAborted) {
+  SetUpTaskShift();
+  ASSERT_TRUE(Train(100).status.ok());
+  grpc::ClientContext context;
+  auto reader = training_->Adapt(&context, AdaptRequest(v1::ADAPT_METHOD_WEIGHTED, 5'000'000));
+  v1::JobProgress first;
+  ASSERT_TRUE(reader->Read(&first));
+  const std::string job_id = first.job_id();
+  // One job per target.
+  Result second = Adapt(AdaptRequest(v1::ADAPT_METHOD_FINETUNE, 10));
+  EXPECT_THAT(second.status, StatusIs(absl::StatusCode::kAborted, HasSubstr(job_id)));
+  {
+    grpc::ClientContext cancel_context;
+    v1::CancelJobRequest cancel;
+    cancel.set_job_id(job_id);
+    v1::Job job;
+    ASSERT_TRUE(training_->CancelJob(&cancel_context, cancel, &job).ok());
+  }
+  Result rest = Drain(reader);
+  EXPECT_EQ(rest.status.error_code(), grpc::StatusCode::CANCELLED) << rest.status.error_message();
+  EXPECT_EQ(rest.last().state(), v1::JOB_STATE_CANCELLED);
+  grpc::Status status;
+  GetPolicy("test-a", &status);
+  EXPECT_THAT(status, StatusIs(absl::StatusCode::kNotFound, HasSubstr("test-a")));
+  // The target is free again.
+  EXPECT_TRUE(Adapt(AdaptRequest(v1::ADAPT_METHOD_FINETUNE, 10)).status.ok());
+}
+
+TEST_F(TrainingTest, JobsSurviveAsRecordsAndAnInterruptedOneShowsAsFailed) {
+  SetUpTaskShift();
+  ASSERT_TRUE(Train(100).status.ok());
+  std::string job_id;
+  {
+    grpc::ClientContext context;
+    auto reader = training_->Adapt(&context, AdaptRequest(v1::ADAPT_METHOD_WEIGHTED, 5'000'000));
+    v1::JobProgress p;
+    ASSERT_TRUE(reader->Read(&p));
+    job_id = p.job_id();
+    // The job outlives the caller's stream.
+    context.TryCancel();
+    (void)reader->Finish();
+  }
+  {
+    grpc::ClientContext context;
+    v1::GetJobRequest get;
+    get.set_job_id(job_id);
+    v1::Job job;
+    ASSERT_TRUE(training_->GetJob(&context, get, &job).ok());
+    EXPECT_TRUE(job.state() == v1::JOB_STATE_RUNNING || job.state() == v1::JOB_STATE_QUEUED);
+  }
+  server_->Kill();  // a crash mid-job
+  ASSERT_OK(server_->Start());
+  Connect();
+  grpc::ClientContext context;
+  v1::ListJobsRequest list;
+  v1::ListJobsResponse jobs;
+  ASSERT_TRUE(training_->ListJobs(&context, list, &jobs).ok());
+  ASSERT_EQ(jobs.jobs_size(), 2);
+  EXPECT_EQ(jobs.jobs(0).state(), v1::JOB_STATE_SUCCEEDED);
+  EXPECT_EQ(jobs.jobs(1).job_id(), job_id);
+  EXPECT_EQ(jobs.jobs(1).state(), v1::JOB_STATE_FAILED);
+  EXPECT_THAT(jobs.jobs(1).error(), HasSubstr("interrupted"));
+  grpc::Status status;
+  GetPolicy("test-a", &status);
+  EXPECT_EQ(status.error_code(), grpc::StatusCode::NOT_FOUND);
+  EXPECT_EQ(GetPolicy("").version(), 1);  // what was published before is intact
+}
+
+TEST_F(TrainingTest, BadRequestsGetClearStatuses) {
+  ASSERT_TRUE(CreateTask(*demos_, "rule-a", v1::SPLIT_TRAIN).ok());
+  ASSERT_TRUE(CreateTask(*demos_, "test-a", v1::SPLIT_TEST).ok());
+  // Nothing recorded yet.
+  EXPECT_THAT(Train().status, StatusIs(absl::StatusCode::kFailedPrecondition,
+                                       AllOf(HasSubstr("D_train is empty"), HasSubstr("record"))));
+  Record("rule-a", 0, 1, 100, 1);
+  EXPECT_THAT(Adapt(AdaptRequest(v1::ADAPT_METHOD_WEIGHTED, 10)).status,
+              StatusIs(absl::StatusCode::kFailedPrecondition, HasSubstr("TrainPolicy first")));
+  ASSERT_TRUE(Train(50).status.ok());
+  EXPECT_THAT(Adapt(AdaptRequest(v1::ADAPT_METHOD_WEIGHTED, 10)).status,
+              StatusIs(absl::StatusCode::kFailedPrecondition,
+                       AllOf(HasSubstr("D_test is empty"), HasSubstr("test-a"))));
+  Record("test-a", 0, 1, 50, 2);
+  v1::AdaptRequest unknown = AdaptRequest(v1::ADAPT_METHOD_WEIGHTED, 10);
+  unknown.set_test_task("nope");
+  EXPECT_THAT(Adapt(unknown).status, StatusIs(absl::StatusCode::kNotFound, HasSubstr("nope")));
+  v1::AdaptRequest train_as_test = AdaptRequest(v1::ADAPT_METHOD_WEIGHTED, 10);
+  train_as_test.set_test_task("rule-a");
+  EXPECT_THAT(Adapt(train_as_test).status,
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("TRAIN task")));
+  v1::AdaptRequest bad_gamma = AdaptRequest(v1::ADAPT_METHOD_WEIGHTED, 10);
+  bad_gamma.mutable_parameters()->set_gamma(-1);
+  EXPECT_THAT(Adapt(bad_gamma).status,
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("parameters: gamma")));
+  v1::AdaptRequest bad_version = AdaptRequest(v1::ADAPT_METHOD_WEIGHTED, 10);
+  bad_version.set_base_version(42);
+  EXPECT_THAT(Adapt(bad_version).status,
+              StatusIs(absl::StatusCode::kNotFound, HasSubstr("version 42")));
+  v1::AdaptRequest bad_tasks = AdaptRequest(v1::ADAPT_METHOD_WEIGHTED, 10);
+  bad_tasks.add_train_tasks("missing-task");
+  EXPECT_THAT(Adapt(bad_tasks).status,
+              StatusIs(absl::StatusCode::kNotFound, HasSubstr("missing-task")));
+  {
+    grpc::ClientContext context;
+    v1::TrainPolicyRequest request;
+    request.mutable_parameters()->set_steps(-5);
+    auto reader = training_->TrainPolicy(&context, request);
+    EXPECT_THAT(Drain(reader).status,
+                StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("parameters.steps")));
+  }
+  // States whose dimensions disagree.
+  ASSERT_TRUE(CreateTask(*demos_, "wide", v1::SPLIT_TRAIN).ok());
+  Record("wide", 0, 1, 20, 3, kDim + 2);
+  Result mixed = Train(10);
+  EXPECT_THAT(mixed.status, StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("dimensions disagree")));
+  EXPECT_EQ(mixed.last().state(), v1::JOB_STATE_FAILED);
+  {
+    grpc::ClientContext context;
+    v1::GetJobRequest get;
+    get.set_job_id("no-such-job");
+    v1::Job job;
+    EXPECT_THAT(training_->GetJob(&context, get, &job),
+                StatusIs(absl::StatusCode::kNotFound, HasSubstr("no-such-job")));
+  }
+  {
+    grpc::ClientContext context;
+    v1::GetImportanceWeightsRequest wr;
+    wr.set_test_task("test-a");
+    auto reader = models_->GetImportanceWeights(&context, wr);
+    v1::ImportanceWeightsChunk chunk;
+    while (reader->Read(&chunk)) {
+    }
+    EXPECT_THAT(reader->Finish(), StatusIs(absl::StatusCode::kNotFound, HasSubstr("WEIGHTED")));
+  }
+}
+
+}  // namespace
+}  // namespace metaadapt::testing
