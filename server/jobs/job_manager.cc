@@ -76,7 +76,7 @@ absl::Status JobManager::Init() {
   return store_->Flush();
 }
 
-void JobManager::Persist(const v1::Job& job) {
+void JobManager::Persist(const v1::Job& job, std::function<void(const absl::Status&)> done) {
   auto copy = std::make_shared<v1::Job>(job);
   store_->Write(
       [copy](storage::Database& db) -> absl::Status {
@@ -90,8 +90,9 @@ void JobManager::Persist(const v1::Job& job) {
         q->BindInt(5, copy->create_time().seconds() * 1000000000LL + copy->create_time().nanos());
         return q->Run();
       },
-      [copy](const absl::Status& status) {
+      [copy, done = std::move(done)](const absl::Status& status) {
         if (!status.ok()) METAADAPT_LOG(ERROR) << "job " << copy->job_id() << " not saved: " << status;
+        if (done) done(status);
       });
 }
 
@@ -118,7 +119,17 @@ absl::StatusOr<v1::Job> JobManager::Start(v1::Job job, Run run) {
     busy_targets_[job.task()] = job.job_id();
     ++running_;
   }
-  Persist(job);
+  // The job is durable before its id reaches the caller: a crash right
+  // after still lists it (as interrupted).
+  std::promise<absl::Status> saved;
+  Persist(job, [&saved](const absl::Status& status) { saved.set_value(status); });
+  if (absl::Status status = saved.get_future().get(); !status.ok()) {
+    absl::MutexLock lock(&mu_);
+    jobs_.erase(job.job_id());
+    busy_targets_.erase(job.task());
+    --running_;
+    return Annotate(status, "could not save the job");
+  }
   workers_->Schedule([this, entry, run = std::move(run)] { Execute(entry, run); });
   return job;
 }

@@ -100,7 +100,7 @@ class JobManager {
   void Execute(std::shared_ptr<Entry> entry, Run run) ABSL_LOCKS_EXCLUDED(mu_);
   void Finish(const std::shared_ptr<Entry>& entry, const absl::StatusOr<int64_t>& result)
       ABSL_LOCKS_EXCLUDED(mu_);
-  void Persist(const v1::Job& job);
+  void Persist(const v1::Job& job, std::function<void(const absl::Status&)> done = nullptr);
   void Notify(Entry& entry) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_);
 
   storage::Store* const store_;

@@ -34,9 +34,11 @@ class PushWriter final : public grpc::ServerWriteReactor<T> {
     on_done_ = std::move(on_done);
   }
 
-  void Push(const T& message, bool final) {
+  // final_status: the status the stream ends with after a final message.
+  void Push(const T& message, bool final, const absl::Status& final_status = absl::OkStatus()) {
     absl::MutexLock lock(&mu_);
     if (finished_ || final_queued_) return;
+    if (final) error_ = final_status;
     if (!pending_.empty() && !pending_final_.back()) {
       pending_.back() = message;
       pending_final_.back() = final;
@@ -135,12 +137,12 @@ grpc::ServerWriteReactor<v1::JobProgress>* WatchUntilEnd(jobs::JobManager* jobs,
   auto* writer = new PushWriter<v1::JobProgress>();
   absl::StatusOr<int64_t> token = jobs->Watch(id, [writer](const v1::JobProgress& progress) {
     const bool final = jobs::IsFinal(progress.state());
-    writer->Push(progress, final);
-    if (final && progress.error_code() != 0) {
-      // The stream ends with the job's own status, after its final report.
-      writer->FinishWith(absl::Status(static_cast<absl::StatusCode>(progress.error_code()),
-                                      absl::StrCat("job ", progress.job_id(), ": ", progress.error())));
-    }
+    // The stream ends with the job's own status, after its final report.
+    writer->Push(progress, final,
+                 progress.error_code() == 0
+                     ? absl::OkStatus()
+                     : absl::Status(static_cast<absl::StatusCode>(progress.error_code()),
+                                    absl::StrCat("job ", progress.job_id(), ": ", progress.error())));
   });
   if (!token.ok()) {
     writer->FinishWith(token.status());
