@@ -8,6 +8,7 @@
 
 #include <filesystem>
 #include <random>
+#include <set>
 #include <thread>
 
 #include "client/lib/recorder.h"
@@ -244,6 +245,99 @@ TEST_F(TrainingTest, TrainAdaptFetchWatchAndAuditTheWeights) {
   EXPECT_EQ(GetPolicy("test-a").version(), 3);
   for (const auto& [name, acc] : accuracy) std::printf("D_test accuracy, %s: %.3f\n", name.c_str(), acc);
   EXPECT_GT(accuracy["weighted"], accuracy["dagger"]);
+}
+
+// Label noise (PAPER.md section 6, claim 1): half of the training steps
+// carry a wrong label; the test task is clean. Through the real API, the
+// corrupted steps get less weight than the clean ones, P ranks clean above
+// corrupted far better than chance, and a KL penalty spreads P (a higher
+// effective sample size).
+TEST_F(TrainingTest, CorruptedDemonstrationsGetLessWeightAndThePenaltySpreadsIt) {
+  ASSERT_TRUE(CreateTask(*demos_, "noisy", v1::SPLIT_TRAIN).ok());
+  ASSERT_TRUE(CreateTask(*demos_, "clean-test", v1::SPLIT_TEST).ok());
+  std::set<std::pair<std::string, int64_t>> corrupted;
+  {
+    client::RecorderOptions options;
+    options.target = server_->address();
+    auto recorder = client::Recorder::Create(options).value();
+    std::mt19937 rng(7);
+    std::normal_distribution<float> n(0, 1);
+    std::uniform_int_distribution<int> other(1, kActions - 1);
+    for (int e = 0; e < 4; ++e) {
+      v1::EpisodeStart start;
+      start.set_episode_id(absl::StrCat("noisy-", e));
+      start.set_task("noisy");
+      start.set_source(v1::SOURCE_HUMAN);
+      ASSERT_OK(recorder->StartEpisode(start));
+      for (int i = 0; i < 200; ++i) {
+        std::vector<float> x(kDim);
+        for (float& v : x) v = n(rng);
+        int label = Label(0, x);
+        if ((i + e) % 2 == 0) {  // half the labels corrupted
+          label = (label + other(rng)) % kActions;
+          corrupted.insert({start.episode_id(), i});
+        }
+        v1::Step step;
+        step.set_episode_id(start.episode_id());
+        step.set_index(i);
+        for (float v : x) step.mutable_observation()->mutable_features()->add_values(v);
+        step.set_expert_action(label);
+        ASSERT_OK(recorder->AddStep(step));
+      }
+      ASSERT_OK(recorder->EndEpisode(start.episode_id()));
+    }
+    ASSERT_OK(recorder->Close(absl::Seconds(60)));
+  }
+  Record("clean-test", 0, 1, 200, 8);
+  ASSERT_TRUE(Train(300).status.ok());
+
+  auto adapt = [&](float kl_weight) {
+    v1::AdaptRequest request = AdaptRequest(v1::ADAPT_METHOD_WEIGHTED, 150);
+    request.set_test_task("clean-test");
+    request.mutable_parameters()->set_kl_weight(kl_weight);
+    request.mutable_parameters()->set_reset_weights(true);
+    Result r = Adapt(request);
+    EXPECT_TRUE(r.status.ok()) << r.status.error_message();
+    return r.last().effective_sample_size();
+  };
+  const double ess_plain = adapt(0.0f);
+
+  grpc::ClientContext context;
+  v1::GetImportanceWeightsRequest wr;
+  wr.set_test_task("clean-test");
+  auto reader = models_->GetImportanceWeights(&context, wr);
+  v1::ImportanceWeightsChunk chunk;
+  std::vector<std::pair<float, bool>> weights;  // (P, clean)
+  while (reader->Read(&chunk)) {
+    if (!chunk.has_weight()) continue;
+    const bool bad = corrupted.contains({chunk.weight().episode_id(), chunk.weight().step_index()});
+    weights.push_back({chunk.weight().weight(), !bad});
+  }
+  ASSERT_TRUE(reader->Finish().ok());
+  ASSERT_EQ(weights.size(), 800u);
+  double clean_sum = 0, bad_sum = 0;
+  int clean_n = 0, bad_n = 0;
+  for (auto [w, clean] : weights) {
+    (clean ? clean_sum : bad_sum) += w;
+    (clean ? clean_n : bad_n) += 1;
+  }
+  ASSERT_EQ(bad_n, 400);
+  EXPECT_LT(bad_sum / bad_n, 0.5 * clean_sum / clean_n);
+  // AUROC: the chance that a clean step outweighs a corrupted one.
+  std::sort(weights.begin(), weights.end());
+  double rank_sum = 0;
+  for (size_t i = 0; i < weights.size(); ++i) {
+    if (weights[i].second) rank_sum += static_cast<double>(i + 1);
+  }
+  const double auroc = (rank_sum - clean_n * (clean_n + 1) / 2.0) / (double(clean_n) * bad_n);
+  std::printf("label noise through the API: mean P clean %.3g, corrupted %.3g, AUROC %.3f\n",
+              clean_sum / clean_n, bad_sum / bad_n, auroc);
+  EXPECT_GT(auroc, 0.8);
+
+  const double ess_penalised = adapt(0.05f);
+  std::printf("effective sample size: %.1f plain, %.1f with a KL penalty of 0.05\n", ess_plain,
+              ess_penalised);
+  EXPECT_GT(ess_penalised, 2.0 * ess_plain);
 }
 
 TEST_F(TrainingTest, CancelledJobPublishesNothingAndSecondJobForATargetIsAborted) {
