@@ -17,3 +17,8 @@ target_link_libraries(metaadapt_common
 if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/learning/CMakeLists.txt)
   add_subdirectory(learning)
 endif()
+
+# The world model's neural-network layers (VAE and MDN-RNN building blocks).
+if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/world_model/CMakeLists.txt)
+  add_subdirectory(world_model)
+endif()
