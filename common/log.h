@@ -34,6 +34,13 @@ class LogMessage {
   std::ostringstream stream_;
 };
 
+// METAADAPT_LOG is an expression, not an if/else, so that `if (x) METAADAPT_LOG(INFO) << y;`
+// needs no braces. `&` binds looser than `<<`: the whole line is streamed
+// first, then discarded as void.
+struct LogVoidify {
+  void operator&(std::ostream&) {}
+};
+
 }  // namespace metaadapt
 
 #define METAADAPT_LOG_LEVEL_DEBUG ::metaadapt::LogLevel::kDebug
@@ -41,9 +48,10 @@ class LogMessage {
 #define METAADAPT_LOG_LEVEL_WARNING ::metaadapt::LogLevel::kWarning
 #define METAADAPT_LOG_LEVEL_ERROR ::metaadapt::LogLevel::kError
 
-#define METAADAPT_LOG(severity)                                              \
-  if (METAADAPT_LOG_LEVEL_##severity < ::metaadapt::GetLogLevel()) {         \
-  } else                                                                     \
-    ::metaadapt::LogMessage(METAADAPT_LOG_LEVEL_##severity, __FILE__, __LINE__).stream()
+#define METAADAPT_LOG(severity)                                                 \
+  (METAADAPT_LOG_LEVEL_##severity < ::metaadapt::GetLogLevel())                 \
+      ? (void)0                                                                 \
+      : ::metaadapt::LogVoidify() &                                             \
+            ::metaadapt::LogMessage(METAADAPT_LOG_LEVEL_##severity, __FILE__, __LINE__).stream()
 
 #endif  // METAADAPT_COMMON_LOG_H_

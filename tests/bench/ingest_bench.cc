@@ -24,6 +24,7 @@
 
 #include <grpcpp/grpcpp.h>
 
+#include "absl/strings/str_cat.h"
 #include "absl/synchronization/mutex.h"
 
 #include "client/lib/recorder.h"
@@ -156,7 +157,7 @@ EndToEnd EndToEndRate(const std::string& dir, const Frames& frames, int total, i
       int sent = 0;
       for (int e = 0; sent < per_client; ++e) {
         v1::EpisodeStart episode;
-        episode.set_episode_id("c" + std::to_string(c) + "-e" + std::to_string(e));
+        episode.set_episode_id(absl::StrCat("c", c, "-e", e));
         episode.set_task("bench");
         episode.set_source(v1::SOURCE_EXPERT);
         if (!recorder.StartEpisode(episode).ok()) std::abort();
