@@ -1,0 +1,19 @@
+# The world model's neural-network layers (PAPER.md section 1): Conv2d,
+# ConvTranspose2d, Dense, activations, LSTM with BPTT, the MDN and VAE
+# losses, and the VAE's shape arithmetic. Eigen GEMMs, float32, threads
+# from common/thread_pool.h. No gRPC, no storage.
+add_library(metaadapt_world_model STATIC
+  activation.cc
+  architecture.cc
+  conv.cc
+  dense.cc
+  gradient_check.cc
+  losses.cc
+  lstm.cc
+  tensor.cc
+)
+add_library(metaadapt::world_model ALIAS metaadapt_world_model)
+target_include_directories(metaadapt_world_model PUBLIC ${PROJECT_SOURCE_DIR})
+target_link_libraries(metaadapt_world_model
+  PUBLIC metaadapt::learning metaadapt::common Eigen3::Eigen absl::status absl::statusor absl::strings
+  PRIVATE metaadapt::warnings)
