@@ -6,8 +6,9 @@
 # The main job, until the experiment runner lands: start metaadapt-server,
 # record synthetic episodes (64x64 PNG frames, expert labels, overrides)
 # through the real API with the client library's Recorder, record one expert
-# lap of each car-racing train task with metaadapt-sim, print the server's
-# stats, and stop the server cleanly with SIGTERM.
+# lap of each car-racing train task with metaadapt-sim, train theta* and
+# adapt it to a test task with each method (TrainingService), print the
+# server's stats, and stop the server cleanly with SIGTERM.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 deploy/install_deps.sh
@@ -37,6 +38,8 @@ echo "quickstart: metaadapt-server on $address, database $db"
 echo "quickstart: one expert lap on each car-racing train task, recorded through the same API"
 "$bin/client/sim/metaadapt-sim" record-expert --server="$address" --split=train --episodes=1 \
   --episode_prefix="quickstart-$(date +%s)-" --progress_seconds=0
+echo "quickstart: theta* and its adaptation to a test task (synthetic feature-vector demonstrations)"
+"$bin/client/tools/metaadapt-ctl" adapt-demo --server="$address"
 echo "quickstart: server stats"
 "$bin/client/tools/metaadapt-ctl" stats --server="$address"
 

@@ -5,6 +5,9 @@
 //   metaadapt-ctl demo   --server=... [--episodes=3 --steps=200]
 //   metaadapt-ctl stats  --server=...
 //   metaadapt-ctl tasks  --server=...
+//   metaadapt-ctl adapt-demo --server=...   train theta* and adapt it to a
+//        test task on synthetic feature-vector demonstrations (task shift),
+//        printing the job progress and where the importance weights went
 #include <cstdio>
 #include <string>
 
@@ -20,6 +23,10 @@
 #include "client/lib/synthetic.h"
 #include "common/status.h"
 #include "metaadapt/v1/demonstration.grpc.pb.h"
+#include "metaadapt/v1/model.grpc.pb.h"
+#include "metaadapt/v1/training.grpc.pb.h"
+
+#include <random>
 
 ABSL_FLAG(std::string, server, "127.0.0.1:50051", "metaadapt-server address");
 ABSL_FLAG(int, timeout_s, 30, "wait: seconds to wait for the server");
@@ -119,6 +126,137 @@ absl::Status Stats(const std::string& target) {
   return absl::OkStatus();
 }
 
+// Three TRAIN tasks whose inputs overlap but whose labelling rules differ,
+// and a TEST task that follows the first rule (PAPER.md section 6, claim 1's
+// setting without the noise): the weights should find the first task.
+int RuleLabel(int rule, const std::vector<float>& x) {
+  std::mt19937 rng(1000 + rule);
+  std::normal_distribution<float> n(0, 1);
+  int best = 0;
+  float best_score = -1e30f;
+  for (int a = 0; a < 5; ++a) {
+    float score = 0;
+    for (float v : x) score += n(rng) * v;
+    if (score > best_score) {
+      best_score = score;
+      best = a;
+    }
+  }
+  return best;
+}
+
+absl::Status AdaptDemo(const std::string& target) {
+  auto channel = grpc::CreateChannel(target, grpc::InsecureChannelCredentials());
+  auto demos = v1::DemonstrationService::NewStub(channel);
+  auto training = v1::TrainingService::NewStub(channel);
+  auto models = v1::ModelService::NewStub(channel);
+  const std::string run = absl::StrCat(absl::ToUnixMillis(absl::Now()));
+  const std::vector<std::string> train = {"rule-0-" + run, "rule-1-" + run, "rule-2-" + run};
+  const std::string test = "follows-rule-0-" + run;
+  for (const std::string& name : train) RETURN_IF_ERROR(EnsureTask(*demos, name, v1::SPLIT_TRAIN));
+  RETURN_IF_ERROR(EnsureTask(*demos, test, v1::SPLIT_TEST));
+  client::RecorderOptions options;
+  options.target = target;
+  ASSIGN_OR_RETURN(std::unique_ptr<client::Recorder> recorder, client::Recorder::Create(options));
+  std::mt19937 rng(42);
+  std::normal_distribution<float> n(0, 1);
+  auto record = [&](const std::string& task, int rule, int steps) -> absl::Status {
+    v1::EpisodeStart start;
+    start.set_episode_id(task + "-ep");
+    start.set_task(task);
+    start.set_source(v1::SOURCE_EXPERT);
+    RETURN_IF_ERROR(recorder->StartEpisode(start));
+    for (int i = 0; i < steps; ++i) {
+      std::vector<float> x(8);
+      for (float& v : x) v = n(rng);
+      v1::Step step;
+      step.set_episode_id(start.episode_id());
+      step.set_index(i);
+      for (float v : x) step.mutable_observation()->mutable_features()->add_values(v);
+      step.set_expert_action(RuleLabel(rule, x));
+      RETURN_IF_ERROR(recorder->AddStep(std::move(step)));
+    }
+    return recorder->EndEpisode(start.episode_id());
+  };
+  for (int r = 0; r < 3; ++r) RETURN_IF_ERROR(record(train[r], r, 400));
+  RETURN_IF_ERROR(record(test, 0, 150));
+  RETURN_IF_ERROR(recorder->Close(absl::Seconds(60)));
+  std::printf("recorded 3 x 400 training steps (three labelling rules) and 150 test steps (rule 0)\n");
+
+  auto follow = [](auto& reader, const char* what) -> absl::StatusOr<v1::JobProgress> {
+    v1::JobProgress p, last;
+    while (reader->Read(&p)) {
+      const bool fresh = p.iteration() != last.iteration();
+      last = p;
+      if (fresh && p.iteration() > 0 && p.iteration() % 100 == 0) {
+        std::printf("  %s %s: iteration %lld/%lld, train loss %.3f, test loss %.3f, ESS %.1f\n", what,
+                    p.job_id().c_str(), static_cast<long long>(p.iteration()),
+                    static_cast<long long>(p.iterations()), p.weighted_train_loss(), p.test_loss(),
+                    p.effective_sample_size());
+      }
+    }
+    RETURN_IF_ERROR(FromGrpcStatus(reader->Finish()));
+    return last;
+  };
+  {
+    grpc::ClientContext context;
+    v1::TrainPolicyRequest request;
+    for (const std::string& name : train) request.add_train_tasks(name);
+    request.mutable_parameters()->set_steps(500);
+    request.mutable_parameters()->set_alpha(0.5f);
+    auto reader = training->TrainPolicy(&context, request);
+    ASSIGN_OR_RETURN(v1::JobProgress done, follow(reader, "TrainPolicy"));
+    std::printf("theta*: global policy version %lld\n", static_cast<long long>(done.policy_version()));
+  }
+  // The paper's method as published, then with a KL penalty that keeps P
+  // spread (beyond the paper): without it P can collapse onto a few
+  // samples and the policy step then follows those alone.
+  struct Run {
+    v1::AdaptMethod method;
+    const char* name;
+    float kl_weight;
+  };
+  for (const Run& r : {Run{v1::ADAPT_METHOD_DAGGER, "DAGGER", 0}, Run{v1::ADAPT_METHOD_FINETUNE, "FINETUNE", 0},
+                       Run{v1::ADAPT_METHOD_WEIGHTED, "WEIGHTED", 0},
+                       Run{v1::ADAPT_METHOD_WEIGHTED, "WEIGHTED+KL", 0.05f}}) {
+    const v1::AdaptMethod method = r.method;
+    const char* name = r.name;
+    grpc::ClientContext context;
+    v1::AdaptRequest request;
+    request.set_test_task(test);
+    request.set_method(method);
+    for (const std::string& t : train) request.add_train_tasks(t);
+    request.mutable_parameters()->set_iterations(300);
+    request.mutable_parameters()->set_beta(0.5f);
+    request.mutable_parameters()->set_gamma(0.05f);  // the paper's gamma, times N
+    request.mutable_parameters()->set_scale_free_gamma(true);
+    request.mutable_parameters()->set_kl_weight(r.kl_weight);
+    request.mutable_parameters()->set_reset_weights(true);
+    auto reader = training->Adapt(&context, request);
+    ASSIGN_OR_RETURN(v1::JobProgress done, follow(reader, name));
+    std::printf("%-11s -> policy version %lld of '%s': D_test accuracy %.3f, ESS %.1f\n", name,
+                static_cast<long long>(done.policy_version()), test.c_str(), done.test_accuracy(),
+                done.effective_sample_size());
+  }
+  grpc::ClientContext context;
+  v1::GetImportanceWeightsRequest request;
+  request.set_test_task(test);
+  request.set_limit(1);
+  auto reader = models->GetImportanceWeights(&context, request);
+  v1::ImportanceWeightsChunk chunk;
+  while (reader->Read(&chunk)) {
+    if (!chunk.has_summary()) continue;
+    std::printf("importance weights of the last run over %lld training steps, ESS %.1f:\n",
+                static_cast<long long>(chunk.summary().samples()), chunk.summary().effective_sample_size());
+    for (const std::string& name : train) {
+      const auto& mass = chunk.summary().mass_per_task();
+      std::printf("  P mass on %-24s %.3f (uniform share 0.333)\n", name.c_str(),
+                  mass.contains(name) ? mass.at(name) : 0.0);
+    }
+  }
+  return FromGrpcStatus(reader->Finish());
+}
+
 absl::Status Tasks(const std::string& target) {
   auto stub = v1::DemonstrationService::NewStub(
       grpc::CreateChannel(target, grpc::InsecureChannelCredentials()));
@@ -133,10 +271,10 @@ absl::Status Tasks(const std::string& target) {
 }  // namespace metaadapt
 
 int main(int argc, char** argv) {
-  absl::SetProgramUsageMessage("metaadapt-ctl wait|demo|stats|tasks --server=HOST:PORT");
+  absl::SetProgramUsageMessage("metaadapt-ctl wait|demo|adapt-demo|stats|tasks --server=HOST:PORT");
   std::vector<char*> args = absl::ParseCommandLine(argc, argv);
   if (args.size() != 2) {
-    std::fprintf(stderr, "usage: metaadapt-ctl wait|demo|stats|tasks --server=HOST:PORT\n");
+    std::fprintf(stderr, "usage: metaadapt-ctl wait|demo|adapt-demo|stats|tasks --server=HOST:PORT\n");
     return 2;
   }
   const std::string command = args[1];
@@ -148,6 +286,8 @@ int main(int argc, char** argv) {
     status = metaadapt::Demo(server, absl::GetFlag(FLAGS_episodes), absl::GetFlag(FLAGS_steps));
   } else if (command == "stats") {
     status = metaadapt::Stats(server);
+  } else if (command == "adapt-demo") {
+    status = metaadapt::AdaptDemo(server);
   } else if (command == "tasks") {
     status = metaadapt::Tasks(server);
   } else {
