@@ -7,24 +7,10 @@
 #include "absl/strings/str_cat.h"
 #include "common/log.h"
 #include "common/status.h"
+#include "common/time.h"
 #include "server/jobs/policy_store.h"
 
 namespace metaadapt::jobs {
-namespace {
-
-int64_t NowNs() {
-  return std::chrono::duration_cast<std::chrono::nanoseconds>(
-             std::chrono::system_clock::now().time_since_epoch())
-      .count();
-}
-
-void SetTime(google::protobuf::Timestamp* t, int64_t ns) {
-  t->set_seconds(ns / 1000000000);
-  t->set_nanos(static_cast<int32_t>(ns % 1000000000));
-}
-
-}  // namespace
-
 bool IsFinal(v1::JobState state) {
   return state == v1::JOB_STATE_SUCCEEDED || state == v1::JOB_STATE_FAILED ||
          state == v1::JOB_STATE_CANCELLED;
@@ -64,7 +50,7 @@ absl::Status JobManager::Init() {
         entry->job.mutable_last_progress()->set_state(v1::JOB_STATE_FAILED);
         entry->job.mutable_last_progress()->set_error(entry->job.error());
         entry->job.mutable_last_progress()->set_error_code(static_cast<int>(absl::StatusCode::kAborted));
-        SetTime(entry->job.mutable_end_time(), NowNs());
+        *entry->job.mutable_end_time() = ToTimestamp(NowNs());
         interrupted.push_back(entry->job);
       }
       ++sequence_;
@@ -110,7 +96,7 @@ absl::StatusOr<v1::Job> JobManager::Start(v1::Job job, Run run) {
     job.set_job_id(absl::StrCat(job.kind() == v1::JOB_KIND_ADAPT ? "adapt-" : "train-", now / 1000000,
                                 "-", ++sequence_));
     job.set_state(v1::JOB_STATE_QUEUED);
-    SetTime(job.mutable_create_time(), now);
+    *job.mutable_create_time() = ToTimestamp(now);
     job.mutable_last_progress()->set_job_id(job.job_id());
     job.mutable_last_progress()->set_state(v1::JOB_STATE_QUEUED);
     entry = std::make_shared<Entry>();
@@ -142,7 +128,7 @@ void JobManager::Execute(std::shared_ptr<Entry> entry, Run run) {
     } else {
       entry->job.set_state(v1::JOB_STATE_RUNNING);
       entry->job.mutable_last_progress()->set_state(v1::JOB_STATE_RUNNING);
-      SetTime(entry->job.mutable_start_time(), NowNs());
+      *entry->job.mutable_start_time() = ToTimestamp(NowNs());
       Notify(*entry);
     }
   }
@@ -213,7 +199,7 @@ void JobManager::Finish(const std::shared_ptr<Entry>& entry, const absl::StatusO
       progress->set_error_code(entry->interrupted ? static_cast<int>(absl::StatusCode::kAborted)
                                                   : static_cast<int>(result.status().code()));
     }
-    SetTime(job.mutable_end_time(), NowNs());
+    *job.mutable_end_time() = ToTimestamp(NowNs());
     Notify(*entry);
     entry->watchers.clear();
     busy_targets_.erase(job.task());

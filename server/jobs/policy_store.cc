@@ -6,15 +6,10 @@
 
 #include "absl/strings/str_cat.h"
 #include "common/status.h"
+#include "common/time.h"
 
 namespace metaadapt::jobs {
 namespace {
-
-int64_t NowNs() {
-  return std::chrono::duration_cast<std::chrono::nanoseconds>(
-             std::chrono::system_clock::now().time_since_epoch())
-      .count();
-}
 
 void FromRow(storage::Statement& q, bool with_parameters, v1::Policy* policy) {
   policy->set_task(std::string(q.ColumnText(0)));

@@ -256,17 +256,7 @@ absl::Status ValidateNewTask(const v1::Task& task, const RecordLimits& limits) {
     return absl::InvalidArgumentError(
         absl::StrCat("task.action_count: ", task.action_count(), " is outside 2..256"));
   }
-  if (static_cast<int>(task.labels_size()) > limits.max_labels) {
-    return absl::InvalidArgumentError(absl::StrCat("task.labels: ", task.labels_size(),
-                                                   " labels; at most ", limits.max_labels));
-  }
-  for (const auto& [key, value] : task.labels()) {
-    if (key.empty() || static_cast<int>(key.size() + value.size()) > limits.max_label_bytes) {
-      return absl::InvalidArgumentError(absl::StrCat(
-          "task.labels: keys must be non-empty and key plus value at most ", limits.max_label_bytes,
-          " bytes"));
-    }
-  }
+  RETURN_IF_ERROR(ValidateLabels("task.labels", task.labels(), limits));
   return absl::OkStatus();
 }
 

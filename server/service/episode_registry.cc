@@ -4,6 +4,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "common/status.h"
+#include "common/time.h"
 #include "google/protobuf/util/message_differencer.h"
 
 namespace metaadapt::service {
@@ -73,12 +74,6 @@ absl::Status SameStart(const v1::EpisodeStart& existing, const v1::EpisodeStart&
     return mismatch("labels", "that differ", "others");
   }
   return absl::OkStatus();
-}
-
-int64_t NowNs() {
-  return std::chrono::duration_cast<std::chrono::nanoseconds>(
-             std::chrono::system_clock::now().time_since_epoch())
-      .count();
 }
 
 }  // namespace

@@ -49,6 +49,8 @@ uint64_t StepContentHash(const v1::Step& step) {
   return h.Finish();
 }
 
+}  // namespace
+
 absl::Status ValidateLabels(absl::string_view field,
                             const google::protobuf::Map<std::string, std::string>& labels,
                             const RecordLimits& limits) {
@@ -65,6 +67,8 @@ absl::Status ValidateLabels(absl::string_view field,
   }
   return absl::OkStatus();
 }
+
+namespace {
 
 absl::Status ValidateAction(absl::string_view field, int32_t action, const EpisodeState& state,
                             int64_t index) {

@@ -168,6 +168,11 @@ class RecordSession : public std::enable_shared_from_this<RecordSession> {
 // Field checks shared with unary RPCs.
 absl::Status ValidateEpisodeId(absl::string_view field, absl::string_view episode_id);
 absl::Status ValidateTaskName(absl::string_view field, absl::string_view name);
+// At most limits.max_labels labels, keys non-empty, key plus value at most
+// limits.max_label_bytes; errors name `field`.
+absl::Status ValidateLabels(absl::string_view field,
+                            const google::protobuf::Map<std::string, std::string>& labels,
+                            const RecordLimits& limits);
 
 }  // namespace metaadapt::service
 

@@ -10,22 +10,10 @@
 #include "common/log.h"
 #include "common/observation.h"
 #include "common/status.h"
+#include "common/time.h"
 
 namespace metaadapt::storage {
 namespace {
-
-int64_t NowNs() {
-  return std::chrono::duration_cast<std::chrono::nanoseconds>(
-             std::chrono::system_clock::now().time_since_epoch())
-      .count();
-}
-
-google::protobuf::Timestamp ToTimestamp(int64_t ns) {
-  google::protobuf::Timestamp t;
-  t.set_seconds(ns / 1000000000);
-  t.set_nanos(static_cast<int32_t>(ns % 1000000000));
-  return t;
-}
 
 std::string SerializeLabels(const google::protobuf::Map<std::string, std::string>& labels) {
   v1::Task holder;  // any message with a labels map; only the map is kept
