@@ -55,4 +55,20 @@ v1::Step SyntheticPngStep(const std::string& episode_id, uint64_t seed, int64_t 
   return out;
 }
 
+int SyntheticRuleLabel(int rule, const std::vector<float>& x, int actions) {
+  std::mt19937 rng(1000 + rule);
+  std::normal_distribution<float> n(0, 1);
+  int best = 0;
+  float best_score = -1e30f;
+  for (int a = 0; a < actions; ++a) {
+    float score = 0;
+    for (float v : x) score += n(rng) * v;
+    if (score > best_score) {
+      best_score = score;
+      best = a;
+    }
+  }
+  return best;
+}
+
 }  // namespace metaadapt::client

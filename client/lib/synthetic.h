@@ -7,6 +7,7 @@
 
 #include <cstdint>
 #include <string>
+#include <vector>
 
 #include <opencv2/core.hpp>
 
@@ -24,6 +25,12 @@ SyntheticScene RenderSyntheticScene(uint64_t seed, int64_t step, int size = 64);
 
 // A ready-to-send step with a PNG observation of RenderSyntheticScene.
 v1::Step SyntheticPngStep(const std::string& episode_id, uint64_t seed, int64_t step, int size = 64);
+
+// Task shift (PAPER.md section 6): labelling rule `rule` maps a feature
+// vector x to the argmax over `actions` of M_rule x, M_rule a fixed random
+// matrix (seeded by the rule). Rules overlap in their inputs and differ in
+// their labels: tasks made from different rules look alike and disagree.
+int SyntheticRuleLabel(int rule, const std::vector<float>& x, int actions = 5);
 
 }  // namespace metaadapt::client
 

@@ -129,22 +129,6 @@ absl::Status Stats(const std::string& target) {
 // Three TRAIN tasks whose inputs overlap but whose labelling rules differ,
 // and a TEST task that follows the first rule (PAPER.md section 6, claim 1's
 // setting without the noise): the weights should find the first task.
-int RuleLabel(int rule, const std::vector<float>& x) {
-  std::mt19937 rng(1000 + rule);
-  std::normal_distribution<float> n(0, 1);
-  int best = 0;
-  float best_score = -1e30f;
-  for (int a = 0; a < 5; ++a) {
-    float score = 0;
-    for (float v : x) score += n(rng) * v;
-    if (score > best_score) {
-      best_score = score;
-      best = a;
-    }
-  }
-  return best;
-}
-
 absl::Status AdaptDemo(const std::string& target) {
   auto channel = grpc::CreateChannel(target, grpc::InsecureChannelCredentials());
   auto demos = v1::DemonstrationService::NewStub(channel);
@@ -173,7 +157,7 @@ absl::Status AdaptDemo(const std::string& target) {
       step.set_episode_id(start.episode_id());
       step.set_index(i);
       for (float v : x) step.mutable_observation()->mutable_features()->add_values(v);
-      step.set_expert_action(RuleLabel(rule, x));
+      step.set_expert_action(client::SyntheticRuleLabel(rule, x));
       RETURN_IF_ERROR(recorder->AddStep(std::move(step)));
     }
     return recorder->EndEpisode(start.episode_id());

@@ -7,6 +7,7 @@
 #include "absl/strings/str_cat.h"
 #include "common/log.h"
 #include "common/status.h"
+#include "server/service/reactors.h"
 
 namespace metaadapt::service {
 
@@ -241,12 +242,6 @@ class ReadStepsReactor final : public grpc::ServerWriteReactor<v1::Step> {
   size_t position_ = 0;
 };
 
-grpc::ServerUnaryReactor* FinishNow(grpc::CallbackServerContext* context, const absl::Status& status) {
-  grpc::ServerUnaryReactor* reactor = context->DefaultReactor();
-  reactor->Finish(ToGrpcStatus(status));
-  return reactor;
-}
-
 absl::Status ValidateNewTask(const v1::Task& task, const RecordLimits& limits) {
   RETURN_IF_ERROR(ValidateTaskName("task.name", task.name()));
   if (task.split() != v1::SPLIT_TRAIN && task.split() != v1::SPLIT_TEST) {
@@ -380,12 +375,7 @@ grpc::ServerUnaryReactor* DemonstrationServiceImpl::GetEpisode(grpc::CallbackSer
 grpc::ServerWriteReactor<v1::Step>* DemonstrationServiceImpl::ReadSteps(
     grpc::CallbackServerContext* context, const v1::ReadStepsRequest* request) {
   if (absl::Status s = ValidateEpisodeId("episode_id", request->episode_id()); !s.ok()) {
-    class Refuse final : public grpc::ServerWriteReactor<v1::Step> {
-     public:
-      explicit Refuse(const absl::Status& s) { Finish(ToGrpcStatus(s)); }
-      void OnDone() override { delete this; }
-    };
-    return new Refuse(s);
+    return new RefusedWriter<v1::Step>(s);
   }
   return new ReadStepsReactor(store_, *request);
 }

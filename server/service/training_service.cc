@@ -8,16 +8,11 @@
 #include "absl/strings/str_cat.h"
 #include "absl/synchronization/mutex.h"
 #include "common/status.h"
+#include "server/service/reactors.h"
 #include "server/jobs/dataset.h"
 
 namespace metaadapt::service {
 namespace {
-
-grpc::ServerUnaryReactor* FinishNow(grpc::CallbackServerContext* context, const absl::Status& status) {
-  grpc::ServerUnaryReactor* reactor = context->DefaultReactor();
-  reactor->Finish(ToGrpcStatus(status));
-  return reactor;
-}
 
 // A server stream fed from another thread: Push() queues a message; while a
 // write is in flight only the newest non-final message is kept (progress
@@ -127,9 +122,7 @@ class PushWriter final : public grpc::ServerWriteReactor<T> {
 
 template <typename T>
 grpc::ServerWriteReactor<T>* Refuse(const absl::Status& status) {
-  auto* writer = new PushWriter<T>();
-  writer->FinishWith(status);
-  return writer;
+  return new RefusedWriter<T>(status);
 }
 
 // Streams a job's progress until it ends.
@@ -267,15 +260,18 @@ grpc::ServerWriteReactor<v1::ImportanceWeightsChunk>* ModelServiceImpl::GetImpor
   }
   absl::StatusOr<jobs::StoredWeights> weights = jobs::LoadWeights(*deps_.store, request->test_task());
   if (!weights.ok()) return Refuse<v1::ImportanceWeightsChunk>(weights.status());
-  // Episode keys and task names of the rows' episodes.
+  // Episode keys and task names of the episodes the rows come from (not of
+  // every episode in the file).
   absl::flat_hash_map<int64_t, std::pair<std::string, std::string>> episodes;
+  for (int64_t key : weights->row_keys) episodes[jobs::StepKeyEpisode(key)];
   absl::Status read = deps_.store->Read([&](storage::Database& db) -> absl::Status {
     ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(
-        "SELECT e.id, e.episode_key, t.name FROM episodes e JOIN tasks t ON e.task_id = t.id"));
-    while (true) {
+        "SELECT e.episode_key, t.name FROM episodes e JOIN tasks t ON e.task_id = t.id WHERE e.id = ?"));
+    for (auto& [id, names] : episodes) {
+      q->Reset();
+      q->BindInt(1, id);
       ASSIGN_OR_RETURN(bool row, q->Step());
-      if (!row) break;
-      episodes[q->ColumnInt(0)] = {std::string(q->ColumnText(1)), std::string(q->ColumnText(2))};
+      if (row) names = {std::string(q->ColumnText(0)), std::string(q->ColumnText(1))};
     }
     return absl::OkStatus();
   });
@@ -284,11 +280,9 @@ grpc::ServerWriteReactor<v1::ImportanceWeightsChunk>* ModelServiceImpl::GetImpor
   auto weight_of = [&](int64_t i) {
     v1::ImportanceWeight w;
     const int64_t key = weights->row_keys[i];
-    auto it = episodes.find(jobs::StepKeyEpisode(key));
-    if (it != episodes.end()) {
-      w.set_episode_id(it->second.first);
-      w.set_task(it->second.second);
-    }
+    const auto& names = episodes.at(jobs::StepKeyEpisode(key));
+    w.set_episode_id(names.first);
+    w.set_task(names.second);
     w.set_step_index(jobs::StepKeyIndex(key));
     w.set_p(weights->row_logits[i]);
     w.set_weight(weights->row_weights[i]);
@@ -326,8 +320,8 @@ grpc::ServerWriteReactor<v1::ImportanceWeightsChunk>* ModelServiceImpl::GetImpor
   for (int64_t i = 0; i < n; ++i) {
     const float w = weights->row_weights[i];
     sum_sq += double{w} * w;
-    auto it = episodes.find(jobs::StepKeyEpisode(weights->row_keys[i]));
-    if (it != episodes.end()) (*summary->mutable_mass_per_task())[it->second.second] += w;
+    const std::string& task = episodes.at(jobs::StepKeyEpisode(weights->row_keys[i])).second;
+    if (!task.empty()) (*summary->mutable_mass_per_task())[task] += w;
   }
   summary->set_effective_sample_size(sum_sq > 0 ? 1.0 / sum_sq : 0.0);
   const int k = static_cast<int>(std::min<int64_t>(n, request->audit_size() > 0 ? request->audit_size() : 10));

@@ -12,6 +12,7 @@
 #include <thread>
 
 #include "client/lib/recorder.h"
+#include "client/lib/synthetic.h"
 #include "metaadapt/v1/model.grpc.pb.h"
 #include "metaadapt/v1/training.grpc.pb.h"
 #include "tests/integration/integration_util.h"
@@ -26,23 +27,8 @@ using ::testing::HasSubstr;
 constexpr int kDim = 6;
 constexpr int kActions = 5;
 
-// Task shift: inputs overlap, labelling rules differ. Rule r labels x with
-// the argmax of a fixed random linear map M_r x.
-int Label(int rule, const std::vector<float>& x) {
-  std::mt19937 rng(1000 + rule);
-  std::normal_distribution<float> n(0, 1);
-  int best = 0;
-  float best_score = -1e30f;
-  for (int a = 0; a < kActions; ++a) {
-    float score = 0;
-    for (int j = 0; j < kDim; ++j) score += n(rng) * x[j];
-    if (score > best_score) {
-      best_score = score;
-      best = a;
-    }
-  }
-  return best;
-}
+// Task shift: inputs overlap, labelling rules differ (SyntheticRuleLabel).
+int Label(int rule, const std::vector<float>& x) { return client::SyntheticRuleLabel(rule, x, kActions); }
 
 struct Result {
   grpc::Status status;
