@@ -7,7 +7,10 @@
 #include <cstdint>
 #include <functional>
 #include <string>
+#include <random>
 #include <vector>
+
+#include "common/world_model/tensor.h"
 
 namespace metaadapt::world_model {
 
@@ -27,6 +30,16 @@ struct GradientError {
 // Compares analytic a (float) with numeric b entry by entry.
 GradientError CompareGradients(const float* analytic, const std::vector<double>& numeric,
                                double atol, double rtol);
+
+// rows x cols of uniform values in [lo, hi), drawn from rng: the inputs of
+// the gradient checks.
+inline MatrixRM RandomMatrix(int64_t rows, int64_t cols, std::mt19937& rng, float lo = -1.0f,
+                             float hi = 1.0f) {
+  std::uniform_real_distribution<float> u(lo, hi);
+  MatrixRM m(rows, cols);
+  for (int64_t i = 0; i < m.size(); ++i) m.data()[i] = u(rng);
+  return m;
+}
 
 }  // namespace metaadapt::world_model
 

@@ -16,10 +16,7 @@ namespace {
 using ::metaadapt::testing::StatusIs;
 
 MatrixRM Random(int64_t rows, int64_t cols, std::mt19937& rng, float lo = -1.0f, float hi = 1.0f) {
-  std::uniform_real_distribution<float> u(lo, hi);
-  MatrixRM m(rows, cols);
-  for (int64_t i = 0; i < m.size(); ++i) m.data()[i] = u(rng);
-  return m;
+  return RandomMatrix(rows, cols, rng, lo, hi);
 }
 
 double Dot(const ConstMatrixRef& a, const MatrixRM& b) {
