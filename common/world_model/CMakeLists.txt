@@ -1,7 +1,8 @@
 # The world model's neural-network layers (PAPER.md section 1): Conv2d,
 # ConvTranspose2d, Dense, activations, LSTM with BPTT, the MDN and VAE
-# losses, and the VAE's shape arithmetic. Eigen GEMMs, float32, threads
-# from common/thread_pool.h. No gRPC, no storage.
+# losses, and the VAE's shape arithmetic; the VAE and MDN-RNN models, their
+# training loops, preprocessing and the protobuf form (world_model.h).
+# Eigen GEMMs, float32, threads from common/thread_pool.h. No storage.
 add_library(metaadapt_world_model STATIC
   activation.cc
   architecture.cc
@@ -10,7 +11,11 @@ add_library(metaadapt_world_model STATIC
   gradient_check.cc
   losses.cc
   lstm.cc
+  mdn_rnn.cc
   tensor.cc
+  training.cc
+  vae.cc
+  world_model.cc
 )
 add_library(metaadapt::world_model ALIAS metaadapt_world_model)
 target_include_directories(metaadapt_world_model PUBLIC ${PROJECT_SOURCE_DIR})

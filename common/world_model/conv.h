@@ -53,6 +53,8 @@ class Conv2d {
   const MatrixRM& Forward(const ConstMatrixRef& x);
   void Backward(const ConstMatrixRef& x, const ConstMatrixRef& dy, bool input_grad = true);
   const MatrixRM& dx() const { return dx_; }
+  // The last Forward's output (what it returned).
+  const MatrixRM& y() const { return y_; }
 
   const Shape3& input() const { return options_.input; }
   const Shape3& output() const { return output_; }
@@ -93,6 +95,8 @@ class ConvTranspose2d {
   const MatrixRM& Forward(const ConstMatrixRef& x);
   void Backward(const ConstMatrixRef& x, const ConstMatrixRef& dy, bool input_grad = true);
   const MatrixRM& dx() const { return dx_; }
+  // The last Forward's output (what it returned).
+  const MatrixRM& y() const { return y_; }
 
   const Shape3& input() const { return options_.input; }
   const Shape3& output() const { return output_; }

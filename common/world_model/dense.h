@@ -32,6 +32,8 @@ class Dense {
   const MatrixRM& Forward(const ConstMatrixRef& x);
   void Backward(const ConstMatrixRef& x, const ConstMatrixRef& dy, bool input_grad = true);
   const MatrixRM& dx() const { return dx_; }
+  // The last Forward's output (what it returned).
+  const MatrixRM& y() const { return y_; }
 
   const DenseOptions& options() const { return options_; }
   VectorF& parameters() { return parameters_; }

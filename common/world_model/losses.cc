@@ -85,22 +85,22 @@ float MdnNegativeLogLikelihood(const ConstMatrixRef& head, const ConstMatrixRef&
   return total * scale;
 }
 
-float ReconstructionLoss(const ConstMatrixRef& x_hat, const ConstMatrixRef& x, MatrixRM* d_x_hat) {
+double ReconstructionLoss(const ConstMatrixRef& x_hat, const ConstMatrixRef& x, MatrixRM* d_x_hat) {
   METAADAPT_WM_CHECK(x_hat.rows() == x.rows() && x_hat.cols() == x.cols(),
                      "reconstruction: x_hat and x must have one shape");
   const int64_t n = x.rows();
   const float inv_n = 1.0f / static_cast<float>(n);
   Resize(d_x_hat, n, x.cols());
-  float total = 0.0f;
+  double total = 0.0;  // summed in double: the loss is a sum of ~10^4 terms per frame
   for (int64_t r = 0; r < n; ++r) {
     const auto e = (x_hat.row(r) - x.row(r)).array();
-    total += e.square().sum();
+    total += e.square().template cast<double>().sum();
     if (d_x_hat != nullptr) d_x_hat->row(r) = (2.0f * inv_n) * e.matrix();
   }
-  return total * inv_n;
+  return total / static_cast<double>(n);
 }
 
-float KlFreeBitsLoss(const ConstMatrixRef& mu, const ConstMatrixRef& logvar, float free_bits,
+double KlFreeBitsLoss(const ConstMatrixRef& mu, const ConstMatrixRef& logvar, float free_bits,
                      MatrixRM* d_mu, MatrixRM* d_logvar) {
   METAADAPT_WM_CHECK(mu.rows() == logvar.rows() && mu.cols() == logvar.cols(),
                      "KL: mu and logvar must have one shape");
@@ -108,7 +108,7 @@ float KlFreeBitsLoss(const ConstMatrixRef& mu, const ConstMatrixRef& logvar, flo
   const float inv_n = 1.0f / static_cast<float>(n);
   Resize(d_mu, n, mu.cols());
   Resize(d_logvar, n, mu.cols());
-  float total = 0.0f;
+  double total = 0.0;
   for (int64_t r = 0; r < n; ++r) {
     const auto m = mu.row(r).array();
     const auto lv = logvar.row(r).array();
@@ -132,7 +132,7 @@ float KlFreeBitsLoss(const ConstMatrixRef& mu, const ConstMatrixRef& logvar, flo
       }
     }
   }
-  return total * inv_n;
+  return total / static_cast<double>(n);
 }
 
 void Reparameterize(const ConstMatrixRef& mu, const ConstMatrixRef& logvar,

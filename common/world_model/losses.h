@@ -45,10 +45,10 @@ float MdnNegativeLogLikelihood(const ConstMatrixRef& head, const ConstMatrixRef&
                                int components, MatrixRM* d_head, ThreadPool* pool = nullptr);
 
 // x_hat, x: N x D; d_x_hat = 2 (x_hat - x) / N.
-float ReconstructionLoss(const ConstMatrixRef& x_hat, const ConstMatrixRef& x, MatrixRM* d_x_hat);
+double ReconstructionLoss(const ConstMatrixRef& x_hat, const ConstMatrixRef& x, MatrixRM* d_x_hat);
 
 // mu, logvar: N x Z. Sets d_mu, d_logvar (N x Z).
-float KlFreeBitsLoss(const ConstMatrixRef& mu, const ConstMatrixRef& logvar, float free_bits,
+double KlFreeBitsLoss(const ConstMatrixRef& mu, const ConstMatrixRef& logvar, float free_bits,
                      MatrixRM* d_mu, MatrixRM* d_logvar);
 
 // z = mu + exp(logvar / 2) .* eps; all N x Z.
