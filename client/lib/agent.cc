@@ -1,0 +1,142 @@
+#include "client/lib/agent.h"
+
+#include <chrono>
+#include <utility>
+
+#include "absl/strings/str_cat.h"
+#include "common/hash.h"
+#include "common/status.h"
+
+namespace metaadapt::client {
+
+absl::StatusOr<std::unique_ptr<Agent>> Agent::Create(const v1::WorldModel& world_model,
+                                                     const v1::Policy& policy, ThreadPool* pool) {
+  ASSIGN_OR_RETURN(world_model::WorldModel model,
+                   world_model::WorldModel::FromProto(world_model, pool));
+  if (policy.state_dim() != model.state_dim()) {
+    return absl::FailedPreconditionError(absl::StrCat(
+        "policy version ", policy.version(), " takes states of ", policy.state_dim(),
+        " values; world model version ", world_model.version(), " makes ", model.state_dim()));
+  }
+  const int64_t trained_on = policy.provenance().world_model_version();
+  if (trained_on != 0 && world_model.version() != 0 && trained_on != world_model.version()) {
+    return absl::FailedPreconditionError(absl::StrCat(
+        "policy version ", policy.version(), " was trained on world model version ", trained_on,
+        ", not ", world_model.version()));
+  }
+  if (model.rnn() != nullptr && model.rnn()->architecture().actions != policy.action_count()) {
+    return absl::FailedPreconditionError(absl::StrCat(
+        "policy has ", policy.action_count(), " actions; the world model's M takes ",
+        model.rnn()->architecture().actions));
+  }
+  learning::VectorF theta(policy.parameters_size());
+  for (int i = 0; i < policy.parameters_size(); ++i) theta[i] = policy.parameters(i);
+  ASSIGN_OR_RETURN(learning::SoftmaxPolicy c,
+                   learning::SoftmaxPolicy::FromParameters(policy.action_count(), policy.state_dim(),
+                                                           std::move(theta)));
+  return std::unique_ptr<Agent>(
+      new Agent(std::move(model), std::move(c), world_model.version(), policy.version()));
+}
+
+Agent::Agent(world_model::WorldModel model, learning::SoftmaxPolicy policy, int64_t wm_version,
+             int64_t policy_version)
+    : model_(std::move(model)),
+      policy_(std::move(policy)),
+      world_model_version_(wm_version),
+      policy_version_(policy_version) {
+  chw_.resize(static_cast<size_t>(model_.input().size()));
+  x_.resize(1, model_.input().size());
+  if (world_model::MdnRnn* rnn = model_.rnn()) {
+    h_.resize(1, rnn->architecture().hidden);
+    c_.resize(1, rnn->architecture().hidden);
+    input_.resize(1, rnn->input_size());
+  }
+  state_.resize(model_.state_dim());
+  probs_.resize(1, policy_.num_actions());
+  Reset();
+}
+
+void Agent::Reset() {
+  h_.setZero();
+  c_.setZero();
+  pending_action_ = -1;
+}
+
+void Agent::Advance(int action) {
+  world_model::MdnRnn* rnn = model_.rnn();
+  if (rnn == nullptr) return;
+  // h_t from [mu_t, onehot(a_t)]: mu_t is the head of the last state.
+  rnn->MakeInput(state_.data(), action, input_.data());
+  rnn->Step(input_, h_, c_);
+}
+
+absl::StatusOr<int> Agent::Act(const cv::Mat& rgb) {
+  if (pending_action_ >= 0) Advance(pending_action_);
+  pending_action_ = -1;
+  RETURN_IF_ERROR(model_.Preprocess(rgb, chw_.data()));
+  constexpr float kScale = 1.0f / 255.0f;
+  for (size_t i = 0; i < chw_.size(); ++i) x_.data()[i] = static_cast<float>(chw_[i]) * kScale;
+  world_model::Vae& vae = model_.vae();
+  vae.Encode(x_);
+  const int z = vae.latent();
+  state_.head(z) = vae.mu().row(0).transpose();
+  if (model_.rnn() != nullptr) state_.tail(h_.cols()) = h_.row(0).transpose();
+  policy_.Probabilities(learning::ConstMatrixRMMap(state_.data(), 1, state_.size()), &probs_);
+  const int action = policy_.Act(state_);
+  pending_action_ = action;
+  return action;
+}
+
+void Agent::Observe(int executed_action) {
+  if (pending_action_ < 0) return;  // no Act since the last Observe
+  pending_action_ = -1;
+  Advance(executed_action);
+}
+
+absl::StatusOr<v1::WorldModel> FetchWorldModel(v1::ModelService::Stub& stub, int64_t version,
+                                               std::string* sheet_png, int64_t timeout_ms) {
+  grpc::ClientContext context;
+  context.set_deadline(std::chrono::system_clock::now() + std::chrono::milliseconds(timeout_ms));
+  v1::GetWorldModelRequest request;
+  request.set_version(version);
+  request.set_include_reconstruction_sheet(sheet_png != nullptr);
+  std::unique_ptr<grpc::ClientReader<v1::WorldModelChunk>> reader = stub.GetWorldModel(&context, request);
+  v1::WorldModelChunk chunk;
+  std::string bytes;
+  int64_t expected = -1;
+  uint64_t expected_hash = 0;
+  while (reader->Read(&chunk)) {
+    if (chunk.has_header()) {
+      expected = chunk.serialized_bytes();
+      expected_hash = chunk.serialized_xxh64();
+      bytes.reserve(static_cast<size_t>(expected));
+    }
+    bytes.append(chunk.data());
+    if (sheet_png != nullptr && !chunk.reconstruction_sheet_png().empty()) {
+      *sheet_png = chunk.reconstruction_sheet_png();
+    }
+  }
+  RETURN_IF_ERROR(FromGrpcStatus(reader->Finish()));
+  if (expected < 0 || static_cast<int64_t>(bytes.size()) != expected || Hash64(bytes) != expected_hash) {
+    return absl::DataLossError(absl::StrCat("world model: received ", bytes.size(),
+                                            " bytes, the server announced ", expected,
+                                            " (or the hash differs)"));
+  }
+  v1::WorldModel model;
+  if (!model.ParseFromString(bytes)) return absl::DataLossError("world model: does not parse");
+  return model;
+}
+
+absl::StatusOr<v1::Policy> FetchPolicy(v1::ModelService::Stub& stub, const std::string& task,
+                                       int64_t version, int64_t timeout_ms) {
+  grpc::ClientContext context;
+  context.set_deadline(std::chrono::system_clock::now() + std::chrono::milliseconds(timeout_ms));
+  v1::GetPolicyRequest request;
+  request.set_task(task);
+  request.set_version(version);
+  v1::Policy policy;
+  RETURN_IF_ERROR(FromGrpcStatus(stub.GetPolicy(&context, request, &policy)));
+  return policy;
+}
+
+}  // namespace metaadapt::client
