@@ -3,7 +3,10 @@ add_library(metaadapt_server_lib STATIC
   jobs/dataset.cc
   jobs/job_manager.cc
   jobs/policy_store.cc
+  jobs/state_cache.cc
   jobs/training_jobs.cc
+  jobs/world_model_jobs.cc
+  jobs/world_model_store.cc
   service/demonstration_service.cc
   service/episode_registry.cc
   service/record_session.cc
@@ -15,7 +18,7 @@ add_library(metaadapt_server_lib STATIC
 add_library(metaadapt::server_lib ALIAS metaadapt_server_lib)
 target_include_directories(metaadapt_server_lib PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(metaadapt_server_lib
-  PUBLIC metaadapt::common metaadapt::learning metaadapt::proto metaadapt::health_proto gRPC::grpc++
+  PUBLIC metaadapt::common metaadapt::learning metaadapt::world_model metaadapt::proto metaadapt::health_proto gRPC::grpc++
          gRPC::grpc++_reflection SQLite::SQLite3 absl::synchronization absl::flat_hash_map
          absl::flat_hash_set absl::time Threads::Threads
   PRIVATE metaadapt::warnings)

@@ -28,7 +28,12 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
   server->policies_ = std::make_unique<jobs::PolicyStore>(server->store_.get());
   server->jobs_ = std::make_unique<jobs::JobManager>(server->store_.get(), options.jobs);
   RETURN_IF_ERROR(server->jobs_->Init());
-  jobs::TrainingDeps deps{server->store_.get(), server->states_.get(), server->policies_.get()};
+  server->world_models_ =
+      std::make_unique<jobs::WorldModelStore>(server->store_.get(), server->jobs_->compute());
+  server->state_cache_ =
+      std::make_unique<jobs::StateCache>(server->store_.get(), server->world_models_.get());
+  jobs::TrainingDeps deps{server->store_.get(), server->states_.get(), server->policies_.get(),
+                          server->world_models_.get(), server->state_cache_.get()};
   server->training_ = std::make_unique<service::TrainingServiceImpl>(deps, server->jobs_.get());
   server->models_ = std::make_unique<service::ModelServiceImpl>(deps);
 
@@ -91,6 +96,8 @@ void Server::Shutdown() {
   training_.reset();
   models_.reset();
   jobs_.reset();
+  state_cache_.reset();
+  world_models_.reset();
   policies_.reset();
   states_.reset();
   demonstrations_.reset();

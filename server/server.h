@@ -14,6 +14,8 @@
 #include "server/jobs/dataset.h"
 #include "server/jobs/job_manager.h"
 #include "server/jobs/policy_store.h"
+#include "server/jobs/state_cache.h"
+#include "server/jobs/world_model_store.h"
 #include "server/service/demonstration_service.h"
 #include "server/service/training_service.h"
 #include "server/storage/store.h"
@@ -63,6 +65,8 @@ class Server {
   std::unique_ptr<jobs::FeatureStateSource> states_;
   std::unique_ptr<jobs::PolicyStore> policies_;
   std::unique_ptr<jobs::JobManager> jobs_;
+  std::unique_ptr<jobs::WorldModelStore> world_models_;
+  std::unique_ptr<jobs::StateCache> state_cache_;  // uses world_models_
   std::unique_ptr<service::TrainingServiceImpl> training_;
   std::unique_ptr<service::ModelServiceImpl> models_;
   std::unique_ptr<grpc::Server> grpc_server_;

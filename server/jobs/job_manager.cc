@@ -17,9 +17,37 @@ bool IsFinal(v1::JobState state) {
 }
 
 bool JobContext::Report(const learning::Progress& progress) {
-  if (report_) report_(progress);
+  if (report_) report_(progress, nullptr);
   return !(cancel_ != nullptr && cancel_->load());
 }
+
+bool JobContext::Report(const learning::Progress& progress, const v1::WorldModelProgress& world_model) {
+  if (report_) report_(progress, &world_model);
+  return !(cancel_ != nullptr && cancel_->load());
+}
+
+namespace {
+
+// What a job writes: one job at a time per target. World models are their
+// own target (no task name can start with '#').
+std::string TargetOf(const v1::Job& job) {
+  return job.kind() == v1::JOB_KIND_TRAIN_WORLD_MODEL ? std::string("#world-model") : job.task();
+}
+
+std::string DescribeJobTarget(const v1::Job& job) {
+  return job.kind() == v1::JOB_KIND_TRAIN_WORLD_MODEL ? std::string("the world model")
+                                                      : DescribeTarget(job.task());
+}
+
+const char* JobIdPrefix(v1::JobKind kind) {
+  switch (kind) {
+    case v1::JOB_KIND_ADAPT: return "adapt-";
+    case v1::JOB_KIND_TRAIN_WORLD_MODEL: return "world-model-";
+    default: return "train-";
+  }
+}
+
+}  // namespace
 
 JobManager::JobManager(storage::Store* store, JobManagerOptions options)
     : store_(store), options_(options) {
@@ -87,13 +115,13 @@ absl::StatusOr<v1::Job> JobManager::Start(v1::Job job, Run run) {
   {
     absl::MutexLock lock(&mu_);
     if (shutting_down_) return absl::UnavailableError("server is shutting down");
-    if (auto it = busy_targets_.find(job.task()); it != busy_targets_.end()) {
+    if (auto it = busy_targets_.find(TargetOf(job)); it != busy_targets_.end()) {
       return absl::AbortedError(absl::StrCat("job ", it->second, " is already writing ",
-                                             DescribeTarget(job.task()),
+                                             DescribeJobTarget(job),
                                              "; wait for it to end (WatchJob) or cancel it"));
     }
     const int64_t now = NowNs();
-    job.set_job_id(absl::StrCat(job.kind() == v1::JOB_KIND_ADAPT ? "adapt-" : "train-", now / 1000000,
+    job.set_job_id(absl::StrCat(JobIdPrefix(job.kind()), now / 1000000,
                                 "-", ++sequence_));
     job.set_state(v1::JOB_STATE_QUEUED);
     *job.mutable_create_time() = ToTimestamp(now);
@@ -102,7 +130,7 @@ absl::StatusOr<v1::Job> JobManager::Start(v1::Job job, Run run) {
     entry = std::make_shared<Entry>();
     entry->job = job;
     jobs_[job.job_id()] = entry;
-    busy_targets_[job.task()] = job.job_id();
+    busy_targets_[TargetOf(job)] = job.job_id();
     ++running_;
   }
   // The job is durable before its id reaches the caller: a crash right
@@ -112,7 +140,7 @@ absl::StatusOr<v1::Job> JobManager::Start(v1::Job job, Run run) {
   if (absl::Status status = saved.get_future().get(); !status.ok()) {
     absl::MutexLock lock(&mu_);
     jobs_.erase(job.job_id());
-    busy_targets_.erase(job.task());
+    busy_targets_.erase(TargetOf(job));
     --running_;
     return Annotate(status, "could not save the job");
   }
@@ -138,7 +166,7 @@ void JobManager::Execute(std::shared_ptr<Entry> entry, Run run) {
   context.cancel_ = &entry->cancel;
   context.compute_ = compute_.get();
   context.job_id_ = entry->job.job_id();
-  context.report_ = [this, entry](const learning::Progress& p) {
+  context.report_ = [this, entry](const learning::Progress& p, const v1::WorldModelProgress* wm) {
     v1::Job snapshot;
     bool persist = false;
     {
@@ -152,6 +180,7 @@ void JobManager::Execute(std::shared_ptr<Entry> entry, Run run) {
       progress->set_test_accuracy(p.test_accuracy);
       progress->set_effective_sample_size(p.effective_sample_size);
       progress->set_elapsed_seconds(p.elapsed_seconds);
+      if (wm != nullptr) *progress->mutable_world_model() = *wm;
       progress->set_seconds_left(p.iteration > 0 ? p.elapsed_seconds * (p.iterations - p.iteration) /
                                                        static_cast<double>(p.iteration)
                                                  : 0.0);
@@ -178,8 +207,13 @@ void JobManager::Finish(const std::shared_ptr<Entry>& entry, const absl::StatusO
     v1::JobProgress* progress = job.mutable_last_progress();
     if (result.ok()) {
       job.set_state(v1::JOB_STATE_SUCCEEDED);
-      job.set_policy_version(*result);
-      progress->set_policy_version(*result);
+      if (job.kind() == v1::JOB_KIND_TRAIN_WORLD_MODEL) {
+        job.set_world_model_version(*result);
+        progress->set_world_model_version(*result);
+      } else {
+        job.set_policy_version(*result);
+        progress->set_policy_version(*result);
+      }
       progress->set_seconds_left(0);
     } else if (entry->interrupted) {
       job.set_state(v1::JOB_STATE_FAILED);
@@ -202,7 +236,7 @@ void JobManager::Finish(const std::shared_ptr<Entry>& entry, const absl::StatusO
     *job.mutable_end_time() = ToTimestamp(NowNs());
     Notify(*entry);
     entry->watchers.clear();
-    busy_targets_.erase(job.task());
+    busy_targets_.erase(TargetOf(job));
     --running_;
     snapshot = job;
   }

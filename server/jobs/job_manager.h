@@ -46,10 +46,13 @@ class JobContext {
   const std::string& job_id() const { return job_id_; }
   // Reports progress; returns false once cancellation was requested.
   bool Report(const learning::Progress& progress);
+  // A TrainWorldModel job's report: the phase's figures, plus iteration
+  // counts and elapsed time in `progress`.
+  bool Report(const learning::Progress& progress, const v1::WorldModelProgress& world_model);
 
  private:
   friend class JobManager;
-  std::function<void(const learning::Progress&)> report_;
+  std::function<void(const learning::Progress&, const v1::WorldModelProgress*)> report_;
   const std::atomic<bool>* cancel_ = nullptr;
   ThreadPool* compute_ = nullptr;
   std::string job_id_;
@@ -62,7 +65,8 @@ struct JobManagerOptions {
 
 class JobManager {
  public:
-  // The run function returns the published policy version.
+  // The run function returns the published policy version (the world-model
+  // version for JOB_KIND_TRAIN_WORLD_MODEL).
   using Run = std::function<absl::StatusOr<int64_t>(JobContext&)>;
   using Watcher = std::function<void(const v1::JobProgress&)>;
 
@@ -84,6 +88,10 @@ class JobManager {
   // report was sent and nothing more will come).
   absl::StatusOr<int64_t> Watch(const std::string& job_id, Watcher watcher) ABSL_LOCKS_EXCLUDED(mu_);
   void Unwatch(const std::string& job_id, int64_t token) ABSL_LOCKS_EXCLUDED(mu_);
+
+  // The helper threads of the jobs' kernels (null if none); also used by
+  // the world models the server loads.
+  ThreadPool* compute() const { return compute_.get(); }
 
   // Cancels everything and waits (server shutdown).
   void Shutdown() ABSL_LOCKS_EXCLUDED(mu_);

@@ -8,6 +8,8 @@
 #include "absl/strings/str_join.h"
 #include "common/log.h"
 #include "common/status.h"
+#include "server/jobs/state_cache.h"
+#include "server/jobs/world_model_store.h"
 
 namespace metaadapt::jobs {
 namespace {
@@ -123,6 +125,67 @@ bool AlignWithStoredWeights(const StoredWeights& stored, Dataset& train) {
   return true;
 }
 
+// The states a job trains on, and which world model made them (0: the
+// recorded feature vectors).
+struct StateChoice {
+  std::shared_ptr<StateSource> source;
+  int64_t world_model_version = 0;
+  std::string Describe() const {
+    return world_model_version == 0
+               ? std::string("feature-vector states")
+               : absl::StrCat("states of world model version ", world_model_version,
+                              " (image steps of its frame size)");
+  }
+};
+
+absl::StatusOr<StateChoice> WorldModelStates(const TrainingDeps& deps, int64_t version,
+                                             absl::string_view field) {
+  if (deps.world_models == nullptr || deps.state_cache == nullptr) {
+    return absl::UnimplementedError("this server has no world-model store");
+  }
+  absl::StatusOr<v1::WorldModel> header = deps.world_models->GetHeader(version);
+  if (!header.ok()) {
+    if (version == 0 && absl::IsNotFound(header.status())) {
+      return absl::FailedPreconditionError("no world model yet: run TrainWorldModel first");
+    }
+    return Annotate(header.status(), field);
+  }
+  StateChoice choice;
+  choice.world_model_version = header->version();
+  choice.source = std::make_shared<WorldModelStateSource>(deps.store, deps.state_cache, *header);
+  return choice;
+}
+
+StateChoice FeatureStates(const TrainingDeps& deps) {
+  StateChoice choice;
+  choice.source = std::shared_ptr<StateSource>(deps.states, [](StateSource*) {});  // not owned
+  return choice;
+}
+
+// TrainPolicy's choice (TrainPolicyRequest.states): AUTO takes the feature
+// vectors if the tasks have labelled ones, else the latest world model's
+// states if it has any for them.
+absl::StatusOr<StateChoice> ChooseStates(const TrainingDeps& deps, const v1::TrainPolicyRequest& request,
+                                         const std::vector<storage::TaskRecord>& tasks) {
+  switch (request.states()) {
+    case v1::STATE_INPUT_FEATURES:
+      return FeatureStates(deps);
+    case v1::STATE_INPUT_WORLD_MODEL:
+      return WorldModelStates(deps, request.world_model_version(), "world_model_version");
+    case v1::STATE_INPUT_AUTO: {
+      StateChoice features = FeatureStates(deps);
+      ASSIGN_OR_RETURN(int64_t rows, features.source->Count(tasks));
+      if (rows > 0 || deps.world_models == nullptr) return features;
+      ASSIGN_OR_RETURN(int64_t latest, deps.world_models->LatestVersion());
+      if (latest == 0) return features;
+      ASSIGN_OR_RETURN(StateChoice wm, WorldModelStates(deps, latest, "world_model_version"));
+      return wm;
+    }
+    default:
+      return absl::InvalidArgumentError(absl::StrCat("states: unknown StateInput ", request.states()));
+  }
+}
+
 }  // namespace
 
 absl::StatusOr<learning::TrainPolicyOptions> ToOptions(const v1::TrainPolicyParameters& p) {
@@ -205,11 +268,15 @@ absl::StatusOr<JobManager::Run> PrepareTrainPolicy(const TrainingDeps& deps,
   ASSIGN_OR_RETURN(std::vector<storage::TaskRecord> tasks,
                    ResolveTrainTasks(*deps.store, request.train_tasks()));
   ASSIGN_OR_RETURN(int actions, CommonActionCount(tasks));
-  ASSIGN_OR_RETURN(int64_t rows, deps.states->Count(tasks));
+  if (request.world_model_version() < 0) {
+    return absl::InvalidArgumentError("world_model_version: negative");
+  }
+  ASSIGN_OR_RETURN(StateChoice states, ChooseStates(deps, request, tasks));
+  ASSIGN_OR_RETURN(int64_t rows, states.source->Count(tasks));
   if (rows == 0) {
     return absl::FailedPreconditionError(absl::StrCat(
-        "D_train is empty: no labelled steps with feature-vector states on ", Names(tasks),
-        "; record expert demonstrations first (image episodes need the world model)"));
+        "D_train is empty: no labelled steps with ", states.Describe(), " on ", Names(tasks),
+        "; record expert demonstrations first (image episodes need a world model: TrainWorldModel)"));
   }
   std::optional<v1::Policy> initial;
   if (request.initial_version() < 0) {
@@ -220,9 +287,9 @@ absl::StatusOr<JobManager::Run> PrepareTrainPolicy(const TrainingDeps& deps,
     if (!p.ok()) return Annotate(p.status(), "initial_version");
     initial = *std::move(p);
   }
-  return JobManager::Run([deps, request, options, tasks, actions,
-                          initial](JobContext& context) -> absl::StatusOr<int64_t> {
-    ASSIGN_OR_RETURN(Dataset train, deps.states->Load(tasks));
+  return JobManager::Run([deps, request, options, tasks, actions, initial,
+                          states](JobContext& context) -> absl::StatusOr<int64_t> {
+    ASSIGN_OR_RETURN(Dataset train, states.source->Load(tasks));
     if (train.size() == 0) return absl::FailedPreconditionError("D_train is empty");
     std::optional<learning::SoftmaxPolicy> start;
     if (initial.has_value()) {
@@ -249,6 +316,7 @@ absl::StatusOr<JobManager::Run> PrepareTrainPolicy(const TrainingDeps& deps,
     p->set_train_samples(train.size());
     *p->mutable_train_parameters() = request.parameters();
     p->set_final_train_loss(result.train.mean_loss);
+    p->set_world_model_version(states.world_model_version);
     return deps.policies->Publish(std::move(policy), nullptr);
   });
 }
@@ -280,29 +348,34 @@ absl::StatusOr<JobManager::Run> PrepareAdapt(const TrainingDeps& deps, const v1:
   if (needs_train || !request.train_tasks().empty()) {
     ASSIGN_OR_RETURN(train_tasks, ResolveTrainTasks(*deps.store, request.train_tasks()));
   }
-  ASSIGN_OR_RETURN(int64_t test_rows, deps.states->Count({*test_task}));
+  // The base policy's states: those of the world model it was trained on.
+  StateChoice states = FeatureStates(deps);
+  if (const int64_t wm = base->provenance().world_model_version(); wm > 0) {
+    ASSIGN_OR_RETURN(states, WorldModelStates(deps, wm, "base_version's world model"));
+  }
+  ASSIGN_OR_RETURN(int64_t test_rows, states.source->Count({*test_task}));
   if (test_rows == 0) {
     return absl::FailedPreconditionError(absl::StrCat(
-        "D_test is empty: no labelled steps with feature-vector states on '", request.test_task(),
+        "D_test is empty: no labelled steps with ", states.Describe(), " on '", request.test_task(),
         "'; record a trial on it first"));
   }
   if (needs_train) {
-    ASSIGN_OR_RETURN(int64_t train_rows, deps.states->Count(train_tasks));
+    ASSIGN_OR_RETURN(int64_t train_rows, states.source->Count(train_tasks));
     if (train_rows == 0) {
       return absl::FailedPreconditionError(absl::StrCat(
-          "D_train is empty: no labelled steps with feature-vector states on ", Names(train_tasks),
+          "D_train is empty: no labelled steps with ", states.Describe(), " on ", Names(train_tasks),
           "; record expert demonstrations first"));
     }
   }
   const storage::TaskRecord test_record = *test_task;
   const v1::Policy base_policy = *base;
-  return JobManager::Run([deps, request, options, test_record, train_tasks, needs_train,
-                          base_policy](JobContext& context) -> absl::StatusOr<int64_t> {
+  return JobManager::Run([deps, request, options, test_record, train_tasks, needs_train, base_policy,
+                          states](JobContext& context) -> absl::StatusOr<int64_t> {
     ASSIGN_OR_RETURN(learning::SoftmaxPolicy phi0, FromProto(base_policy));
-    ASSIGN_OR_RETURN(Dataset test, deps.states->Load({test_record}));
+    ASSIGN_OR_RETURN(Dataset test, states.source->Load({test_record}));
     Dataset train;
     if (needs_train) {
-      ASSIGN_OR_RETURN(train, deps.states->Load(train_tasks));
+      ASSIGN_OR_RETURN(train, states.source->Load(train_tasks));
     }
     for (const Dataset* d : {&test, &train}) {
       if (d->size() > 0 && d->state_dim != phi0.state_dim()) {
@@ -351,6 +424,7 @@ absl::StatusOr<JobManager::Run> PrepareAdapt(const TrainingDeps& deps, const v1:
     p->set_final_test_loss(result.final_progress.test_loss);
     p->set_final_test_accuracy(result.final_progress.test_accuracy);
     p->set_effective_sample_size(result.final_progress.effective_sample_size);
+    p->set_world_model_version(states.world_model_version);
 
     std::function<absl::Status(storage::Database&, int64_t)> save_weights;
     if (weighted) {

@@ -22,10 +22,15 @@
 
 namespace metaadapt::jobs {
 
+class StateCache;
+class WorldModelStore;
+
 struct TrainingDeps {
   storage::Store* store = nullptr;
-  StateSource* states = nullptr;
+  StateSource* states = nullptr;  // feature vectors
   PolicyStore* policies = nullptr;
+  WorldModelStore* world_models = nullptr;
+  StateCache* state_cache = nullptr;  // world-model states of image steps
 };
 
 // The paper's defaults where a field is zero; INVALID_ARGUMENT naming

@@ -10,6 +10,10 @@
 #include "common/status.h"
 #include "server/service/reactors.h"
 #include "server/jobs/dataset.h"
+#include "server/jobs/state_cache.h"
+#include "server/jobs/world_model_jobs.h"
+#include "server/jobs/world_model_store.h"
+#include "common/hash.h"
 
 namespace metaadapt::service {
 namespace {
@@ -176,6 +180,15 @@ grpc::ServerWriteReactor<v1::JobProgress>* TrainingServiceImpl::Adapt(grpc::Call
   return StartAndWatch(std::move(job), jobs::PrepareAdapt(deps_, *request));
 }
 
+grpc::ServerWriteReactor<v1::JobProgress>* TrainingServiceImpl::TrainWorldModel(
+    grpc::CallbackServerContext* context, const v1::TrainWorldModelRequest* request) {
+  v1::Job job;
+  job.set_kind(v1::JOB_KIND_TRAIN_WORLD_MODEL);
+  job.set_task("");
+  *job.mutable_train_world_model_request() = *request;
+  return StartAndWatch(std::move(job), jobs::PrepareTrainWorldModel(deps_, *request));
+}
+
 grpc::ServerUnaryReactor* TrainingServiceImpl::GetJob(grpc::CallbackServerContext* context,
                                                       const v1::GetJobRequest* request, v1::Job* response) {
   absl::StatusOr<v1::Job> job = jobs_->Get(request->job_id());
@@ -288,26 +301,6 @@ grpc::ServerWriteReactor<v1::ImportanceWeightsChunk>* ModelServiceImpl::GetImpor
     w.set_weight(weights->row_weights[i]);
     return w;
   };
-  // A plain queue writer: every message is written, in order.
-  class QueueWriter final : public grpc::ServerWriteReactor<v1::ImportanceWeightsChunk> {
-   public:
-    explicit QueueWriter(std::vector<v1::ImportanceWeightsChunk> chunks) : chunks_(std::move(chunks)) {
-      Next();
-    }
-    void OnWriteDone(bool ok) override {
-      if (!ok) return Finish(grpc::Status(grpc::StatusCode::CANCELLED, "client went away"));
-      Next();
-    }
-    void OnDone() override { delete this; }
-
-   private:
-    void Next() {
-      if (next_ == chunks_.size()) return Finish(grpc::Status::OK);
-      StartWrite(&chunks_[next_++]);
-    }
-    std::vector<v1::ImportanceWeightsChunk> chunks_;
-    size_t next_ = 0;
-  };
   std::vector<v1::ImportanceWeightsChunk> chunks;
   const int64_t rows = request->limit() > 0 ? std::min(n, request->limit()) : n;
   chunks.reserve(rows + 1);
@@ -332,7 +325,130 @@ grpc::ServerWriteReactor<v1::ImportanceWeightsChunk>* ModelServiceImpl::GetImpor
   });
   for (int i = 0; i < k; ++i) *summary->add_lowest() = weight_of(order[i]);
   for (int i = 0; i < k; ++i) *summary->add_highest() = weight_of(order[n - 1 - i]);
-  return new QueueWriter(std::move(chunks));
+  return new QueueWriter<v1::ImportanceWeightsChunk>(std::move(chunks));
+}
+
+namespace {
+
+// GetWorldModel's data chunks: well under gRPC's default 4 MB message limit.
+constexpr size_t kWorldModelChunkBytes = 1 << 20;
+// ReadStates' states per message.
+constexpr int kStatesPerChunk = 256;
+
+}  // namespace
+
+grpc::ServerWriteReactor<v1::WorldModelChunk>* ModelServiceImpl::GetWorldModel(
+    grpc::CallbackServerContext* context, const v1::GetWorldModelRequest* request) {
+  if (request->version() < 0) {
+    return Refuse<v1::WorldModelChunk>(absl::InvalidArgumentError("version: negative"));
+  }
+  if (deps_.world_models == nullptr) {
+    return Refuse<v1::WorldModelChunk>(absl::UnimplementedError("this server has no world-model store"));
+  }
+  std::vector<v1::WorldModelChunk> chunks;
+  if (request->metadata_only()) {
+    absl::StatusOr<v1::WorldModel> header = deps_.world_models->GetHeader(request->version());
+    if (!header.ok()) return Refuse<v1::WorldModelChunk>(header.status());
+    *chunks.emplace_back().mutable_header() = *std::move(header);
+    return new QueueWriter<v1::WorldModelChunk>(std::move(chunks));
+  }
+  absl::StatusOr<jobs::SerializedWorldModel> model = deps_.world_models->GetSerialized(request->version());
+  if (!model.ok()) return Refuse<v1::WorldModelChunk>(model.status());
+  v1::WorldModelChunk& first = chunks.emplace_back();
+  *first.mutable_header() = model->header;
+  first.set_serialized_bytes(static_cast<int64_t>(model->bytes.size()));
+  first.set_serialized_xxh64(model->xxh64);
+  for (size_t at = 0; at < model->bytes.size(); at += kWorldModelChunkBytes) {
+    v1::WorldModelChunk& chunk = at == 0 ? first : chunks.emplace_back();
+    chunk.set_data(model->bytes.substr(at, kWorldModelChunkBytes));
+  }
+  if (request->include_reconstruction_sheet()) {
+    absl::StatusOr<std::string> sheet = deps_.world_models->GetSheet(model->header.version());
+    if (!sheet.ok()) return Refuse<v1::WorldModelChunk>(sheet.status());
+    chunks.emplace_back().set_reconstruction_sheet_png(*std::move(sheet));
+  }
+  return new QueueWriter<v1::WorldModelChunk>(std::move(chunks));
+}
+
+grpc::ServerUnaryReactor* ModelServiceImpl::ListWorldModels(grpc::CallbackServerContext* context,
+                                                            const v1::ListWorldModelsRequest* request,
+                                                            v1::ListWorldModelsResponse* response) {
+  if (deps_.world_models == nullptr) {
+    return FinishNow(context, absl::UnimplementedError("this server has no world-model store"));
+  }
+  absl::StatusOr<std::vector<v1::WorldModel>> models = deps_.world_models->List();
+  if (models.ok()) {
+    for (v1::WorldModel& m : *models) *response->add_world_models() = std::move(m);
+  }
+  return FinishNow(context, models.status());
+}
+
+grpc::ServerWriteReactor<v1::StatesChunk>* ModelServiceImpl::ReadStates(
+    grpc::CallbackServerContext* context, const v1::ReadStatesRequest* request) {
+  if (request->world_model_version() < 0 || request->start_index() < 0 || request->limit() < 0) {
+    return Refuse<v1::StatesChunk>(absl::InvalidArgumentError(
+        request->world_model_version() < 0 ? "world_model_version: negative"
+        : request->start_index() < 0       ? "start_index: negative"
+                                           : "limit: negative"));
+  }
+  if (deps_.world_models == nullptr || deps_.state_cache == nullptr) {
+    return Refuse<v1::StatesChunk>(absl::UnimplementedError("this server has no world-model store"));
+  }
+  absl::StatusOr<v1::WorldModel> header = deps_.world_models->GetHeader(request->world_model_version());
+  if (!header.ok()) return Refuse<v1::StatesChunk>(header.status());
+  int64_t id = 0, kind = 0, width = 0, height = 0;
+  absl::Status read = deps_.store->Read([&](storage::Database& db) -> absl::Status {
+    ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(
+        "SELECT id, IFNULL(obs_kind, 0), IFNULL(obs_width, 0), IFNULL(obs_height, 0) FROM episodes "
+        "WHERE episode_key = ?"));
+    q->BindText(1, request->episode_id());
+    ASSIGN_OR_RETURN(bool row, q->Step());
+    if (row) {
+      id = q->ColumnInt(0);
+      kind = q->ColumnInt(1);
+      width = q->ColumnInt(2);
+      height = q->ColumnInt(3);
+    }
+    return absl::OkStatus();
+  });
+  if (!read.ok()) return Refuse<v1::StatesChunk>(read);
+  if (id == 0) {
+    return Refuse<v1::StatesChunk>(
+        absl::NotFoundError(absl::StrCat("episode '", request->episode_id(), "' not found")));
+  }
+  if (kind == static_cast<int64_t>(storage::ObsKind::kFeatures) || kind == 0) {
+    return Refuse<v1::StatesChunk>(absl::FailedPreconditionError(absl::StrCat(
+        "episode '", request->episode_id(), "' has no frames (",
+        kind == 0 ? "no steps yet" : "feature vectors", "): only image steps have world-model states")));
+  }
+  const v1::Preprocessing& pre = header->preprocessing();
+  if (width != pre.frame_width() || height != pre.frame_height()) {
+    return Refuse<v1::StatesChunk>(absl::FailedPreconditionError(absl::StrCat(
+        "episode '", request->episode_id(), "' has frames of ", width, "x", height,
+        "; world model version ", header->version(), " takes ", pre.frame_width(), "x",
+        pre.frame_height())));
+  }
+  // Missing states are computed on the cache's worker, not here.
+  auto* writer = new QueueWriter<v1::StatesChunk>();
+  jobs::StateCache* cache = deps_.state_cache;
+  const int64_t version = header->version();
+  const int64_t from = request->start_index();
+  const int64_t limit = request->limit();
+  cache->EnsureAsync(version, {id}, [writer, cache, version, id, from, limit](
+                                        absl::StatusOr<jobs::EnsureReport> report) {
+    if (!report.ok()) return writer->Start({}, report.status());
+    absl::StatusOr<std::vector<jobs::StateCache::Row>> rows = cache->Read(version, id, from, limit);
+    if (!rows.ok()) return writer->Start({}, rows.status());
+    std::vector<v1::StatesChunk> chunks;
+    for (size_t i = 0; i < rows->size(); ++i) {
+      if (i % kStatesPerChunk == 0) chunks.emplace_back().set_world_model_version(version);
+      v1::StepState* state = chunks.back().add_states();
+      state->set_step_index((*rows)[i].index);
+      state->mutable_state()->Add((*rows)[i].state.begin(), (*rows)[i].state.end());
+    }
+    writer->Start(std::move(chunks), absl::OkStatus());
+  });
+  return writer;
 }
 
 }  // namespace metaadapt::service

@@ -34,6 +34,8 @@ class TrainingServiceImpl final : public v1::TrainingService::CallbackService {
                                                       const v1::WatchJobRequest* request) override;
   grpc::ServerUnaryReactor* CancelJob(grpc::CallbackServerContext* context,
                                       const v1::CancelJobRequest* request, v1::Job* response) override;
+  grpc::ServerWriteReactor<v1::JobProgress>* TrainWorldModel(
+      grpc::CallbackServerContext* context, const v1::TrainWorldModelRequest* request) override;
 
  private:
   grpc::ServerWriteReactor<v1::JobProgress>* StartAndWatch(v1::Job job,
@@ -55,6 +57,16 @@ class ModelServiceImpl final : public v1::ModelService::CallbackService {
                                                     const v1::WatchPolicyRequest* request) override;
   grpc::ServerWriteReactor<v1::ImportanceWeightsChunk>* GetImportanceWeights(
       grpc::CallbackServerContext* context, const v1::GetImportanceWeightsRequest* request) override;
+  // Chunks of the serialised model (WorldModelChunk), read on the RPC
+  // thread (a SQLite read; no computation).
+  grpc::ServerWriteReactor<v1::WorldModelChunk>* GetWorldModel(
+      grpc::CallbackServerContext* context, const v1::GetWorldModelRequest* request) override;
+  grpc::ServerUnaryReactor* ListWorldModels(grpc::CallbackServerContext* context,
+                                            const v1::ListWorldModelsRequest* request,
+                                            v1::ListWorldModelsResponse* response) override;
+  // Computes missing states on the state cache's worker, then streams.
+  grpc::ServerWriteReactor<v1::StatesChunk>* ReadStates(
+      grpc::CallbackServerContext* context, const v1::ReadStatesRequest* request) override;
 
  private:
   const jobs::TrainingDeps deps_;

@@ -101,7 +101,30 @@ CREATE TABLE importance_weights(
 );
 )sql";
 
-constexpr std::array<const char*, 2> kMigrations = {kSchemaV1, kSchemaV2};
+// Version 3: world models (PAPER.md section 1) and the states they give
+// every stored step, cached per world-model version.
+constexpr char kSchemaV3[] = R"sql(
+CREATE TABLE world_models(
+  version INTEGER PRIMARY KEY,      -- 1, 2, 3, ...
+  job_id TEXT NOT NULL,
+  state_dim INTEGER NOT NULL,
+  header BLOB NOT NULL,             -- serialized metaadapt.v1.WorldModel without parameters
+  model BLOB NOT NULL,              -- serialized metaadapt.v1.WorldModel, parameters included
+  model_xxh64 INTEGER NOT NULL,     -- XXH64 of model, as GetWorldModel announces it
+  reconstruction_sheet BLOB,        -- PNG: frames beside their decodings
+  create_time_ns INTEGER NOT NULL
+);
+CREATE TABLE step_states(
+  world_model_version INTEGER NOT NULL REFERENCES world_models(version) ON DELETE CASCADE,
+  episode_id INTEGER NOT NULL REFERENCES episodes(id) ON DELETE CASCADE,
+  idx INTEGER NOT NULL,
+  state BLOB NOT NULL,              -- float32 s, state_dim values
+  PRIMARY KEY(world_model_version, episode_id, idx)
+) WITHOUT ROWID;
+CREATE INDEX step_states_by_episode ON step_states(episode_id);
+)sql";
+
+constexpr std::array<const char*, 3> kMigrations = {kSchemaV1, kSchemaV2, kSchemaV3};
 
 }  // namespace
 

@@ -8,3 +8,6 @@ metaadapt_test(record_test SOURCES record_test.cc
 add_dependencies(record_test metaadapt-server)
 metaadapt_test(training_test SOURCES training_test.cc LIBS metaadapt::client_lib metaadapt::proto)
 add_dependencies(training_test metaadapt-server)
+metaadapt_test(world_model_integration_test SOURCES world_model_test.cc
+  LIBS metaadapt::client_lib metaadapt::proto)
+add_dependencies(world_model_integration_test metaadapt-server)

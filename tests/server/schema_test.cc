@@ -236,6 +236,24 @@ const std::vector<Seed>& Seeds() {
          EXPECT_EQ(query("SELECT length(parameters) FROM policies WHERE task = '' AND version = 1"), 4);
          EXPECT_EQ(query("SELECT policy_version FROM importance_weights WHERE task = 'seed-test'"), 1);
        }},
+      // Version 3: adds a world model and a cached state of the version-1
+      // seed's step.
+      {[](Database& db) {
+         return db.Exec(
+             "INSERT INTO tasks(id, name, split, action_count, labels, create_time_ns) "
+             "VALUES(5, 'seed-wm-task', 1, 5, x'', 16);"
+             "INSERT INTO episodes(id, episode_key, task_id, trial, source, policy_version, "
+             "labels, start_time_ns) VALUES(8, 'seed-wm-episode', 5, 0, 1, 0, x'', 17);"
+             "INSERT INTO world_models(version, job_id, state_dim, header, model, model_xxh64, "
+             "reconstruction_sheet, create_time_ns) VALUES(1, 'job-2', 2, x'', x'0801', 5, NULL, 18);"
+             "INSERT INTO step_states(world_model_version, episode_id, idx, state) "
+             "VALUES(1, 8, 0, x'0000803f0000803f');");
+       },
+       [](Database& db) {
+         auto query = [&](const char* sql) { return db.QueryInt(sql).value_or(-1000); };
+         EXPECT_EQ(query("SELECT state_dim FROM world_models WHERE version = 1"), 2);
+         EXPECT_EQ(query("SELECT length(state) FROM step_states WHERE episode_id = 8"), 8);
+       }},
   };
   return *seeds;
 }

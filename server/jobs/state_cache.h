@@ -1,0 +1,98 @@
+// The states s = [z, h] of stored image steps under a world-model version
+// (PAPER.md section 1), computed in batches and cached in SQLite
+// (step_states), so that TrainPolicy and Adapt work on image episodes as on
+// feature-vector ones.
+//
+// An episode's states are computed whole (V over its frames in batches, M
+// step by step: WorldModel::EpisodeStates, the Agent's arithmetic) and only
+// the missing rows are inserted, so an episode that grew since its last
+// computation gets the states of its new steps, and cached ones never
+// change. Episodes of feature vectors, or with frames of a size the model
+// does not take, have no states: they are skipped and reported.
+//
+// Thread safety: all methods are thread safe; computations are serialised
+// (one at a time: each uses the compute pool fully). EnsureAsync runs on
+// the cache's own worker thread, never on the caller's (RPC threads).
+#ifndef METAADAPT_SERVER_JOBS_STATE_CACHE_H_
+#define METAADAPT_SERVER_JOBS_STATE_CACHE_H_
+
+#include <atomic>
+#include <cstdint>
+#include <functional>
+#include <string>
+#include <vector>
+
+#include "absl/status/statusor.h"
+#include "absl/synchronization/mutex.h"
+#include "common/thread_pool.h"
+#include "server/jobs/dataset.h"
+#include "server/jobs/world_model_store.h"
+#include "server/storage/store.h"
+
+namespace metaadapt::jobs {
+
+struct EnsureReport {
+  int64_t episodes = 0;          // episodes looked at
+  int64_t computed_steps = 0;    // states computed now
+  int64_t cached_steps = 0;      // states that were already there
+  std::vector<std::string> skipped;  // "episode 'k': reason", one per skipped episode
+};
+
+class StateCache {
+ public:
+  StateCache(storage::Store* store, WorldModelStore* models);
+  ~StateCache();  // waits for background work
+
+  // Called after each episode with (episodes done, episodes, frames/s);
+  // returns false to stop (CANCELLED).
+  using Progress = std::function<bool(int64_t, int64_t, double)>;
+
+  // Computes the missing states of `episode_ids` (episodes.id) under
+  // `version` (an existing version, not 0).
+  absl::StatusOr<EnsureReport> Ensure(int64_t version, const std::vector<int64_t>& episode_ids,
+                                      const Progress& progress = {}) ABSL_LOCKS_EXCLUDED(mu_);
+  // ... of every episode in the store.
+  absl::StatusOr<EnsureReport> EnsureAll(int64_t version, const Progress& progress = {});
+  // Ensure on the cache's worker thread; `done` runs there.
+  void EnsureAsync(int64_t version, std::vector<int64_t> episode_ids,
+                   std::function<void(absl::StatusOr<EnsureReport>)> done);
+
+  // Cached states of one episode, steps [from, from + limit) (limit 0: all).
+  struct Row {
+    int64_t index = 0;
+    std::vector<float> state;
+  };
+  absl::StatusOr<std::vector<Row>> Read(int64_t version, int64_t episode_id, int64_t from,
+                                        int64_t limit);
+
+ private:
+  // The episode's missing states; adds to report.
+  absl::Status EnsureEpisode(LoadedModel& model, int64_t episode_id, EnsureReport& report,
+                             int64_t* frames) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_);
+
+  storage::Store* const store_;
+  WorldModelStore* const models_;
+  absl::Mutex mu_;  // one computation at a time
+  ThreadPool background_;
+};
+
+// States from a world model's cache: the labelled image steps of the tasks
+// (episodes whose frames the model takes), states computed first if
+// missing.
+class WorldModelStateSource : public StateSource {
+ public:
+  WorldModelStateSource(storage::Store* store, StateCache* cache, v1::WorldModel header)
+      : store_(store), cache_(cache), header_(std::move(header)) {}
+  absl::StatusOr<Dataset> Load(const std::vector<storage::TaskRecord>& tasks) override;
+  absl::StatusOr<int64_t> Count(const std::vector<storage::TaskRecord>& tasks) override;
+  int64_t version() const { return header_.version(); }
+
+ private:
+  storage::Store* const store_;
+  StateCache* const cache_;
+  const v1::WorldModel header_;
+};
+
+}  // namespace metaadapt::jobs
+
+#endif  // METAADAPT_SERVER_JOBS_STATE_CACHE_H_
