@@ -22,8 +22,6 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
   store_options.synchronous = options.sync;
   store_options.max_batch_ops = options.max_batch_ops;
   ASSIGN_OR_RETURN(server->store_, storage::Store::Open(store_options));
-  server->demonstrations_ = std::make_unique<service::DemonstrationServiceImpl>(
-      server->store_.get(), options.demonstrations);
   server->states_ = std::make_unique<jobs::FeatureStateSource>(server->store_.get());
   server->policies_ = std::make_unique<jobs::PolicyStore>(server->store_.get());
   server->jobs_ = std::make_unique<jobs::JobManager>(server->store_.get(), options.jobs);
@@ -32,6 +30,13 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
       std::make_unique<jobs::WorldModelStore>(server->store_.get(), server->jobs_->compute());
   server->state_cache_ =
       std::make_unique<jobs::StateCache>(server->store_.get(), server->world_models_.get());
+  // Episodes recorded after a world model get their states in the
+  // background, as soon as they end.
+  service::DemonstrationServiceOptions demonstrations = options.demonstrations;
+  jobs::StateCache* cache = server->state_cache_.get();
+  demonstrations.on_episode_ended = [cache](int64_t episode_id) { cache->OnEpisodeEnded(episode_id); };
+  server->demonstrations_ =
+      std::make_unique<service::DemonstrationServiceImpl>(server->store_.get(), demonstrations);
   jobs::TrainingDeps deps{server->store_.get(), server->states_.get(), server->policies_.get(),
                           server->world_models_.get(), server->state_cache_.get()};
   server->training_ = std::make_unique<service::TrainingServiceImpl>(deps, server->jobs_.get());

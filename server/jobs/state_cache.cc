@@ -176,6 +176,18 @@ void StateCache::EnsureAsync(int64_t version, std::vector<int64_t> episode_ids,
   });
 }
 
+void StateCache::OnEpisodeEnded(int64_t episode_id) {
+  background_.Schedule([this, episode_id] {
+    absl::StatusOr<int64_t> latest = models_->LatestVersion();
+    if (!latest.ok() || *latest == 0) return;
+    absl::StatusOr<EnsureReport> report = Ensure(*latest, {episode_id});
+    if (!report.ok()) {
+      METAADAPT_LOG(WARNING) << "states of episode " << episode_id << " under world model " << *latest
+                             << ": " << report.status();
+    }
+  });
+}
+
 absl::StatusOr<std::vector<StateCache::Row>> StateCache::Read(int64_t version, int64_t episode_id,
                                                               int64_t from, int64_t limit) {
   std::vector<Row> rows;

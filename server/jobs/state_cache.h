@@ -57,6 +57,10 @@ class StateCache {
   void EnsureAsync(int64_t version, std::vector<int64_t> episode_ids,
                    std::function<void(absl::StatusOr<EnsureReport>)> done);
 
+  // Queues the episode's states under the latest world model (if any) on
+  // the worker; returns at once (called on the store's writer thread).
+  void OnEpisodeEnded(int64_t episode_id);
+
   // Cached states of one episode, steps [from, from + limit) (limit 0: all).
   struct Row {
     int64_t index = 0;

@@ -29,6 +29,7 @@ class RecordReactor final : public grpc::ServerBidiReactor<v1::RecordRequest, v1
         session_(std::make_shared<RecordSession>(service->store_, &service->registry_,
                                                  service->ingest_pool_.get(),
                                                  service->options_.limits)) {
+    session_->set_on_episode_ended(service->options_.on_episode_ended);
     session_->SetSink(this);
   }
 

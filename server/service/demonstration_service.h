@@ -9,6 +9,7 @@
 #ifndef METAADAPT_SERVER_SERVICE_DEMONSTRATION_SERVICE_H_
 #define METAADAPT_SERVER_SERVICE_DEMONSTRATION_SERVICE_H_
 
+#include <functional>
 #include <memory>
 
 #include "absl/base/thread_annotations.h"
@@ -32,6 +33,10 @@ struct DemonstrationServiceOptions {
   int max_pending_writes_per_stream = 2048;
   // Threads that decode and check incoming frames (0: one per core).
   int ingest_threads = 0;
+  // Called with episodes.id once an episode's end is durable, on the
+  // store's writer thread: must be quick (the server queues the episode's
+  // world-model states, server/jobs/state_cache.h).
+  std::function<void(int64_t)> on_episode_ended;
 };
 
 class DemonstrationServiceImpl final : public v1::DemonstrationService::CallbackService {

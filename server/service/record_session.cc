@@ -597,7 +597,10 @@ absl::Status RecordSession::ApplyEnd(const v1::EpisodeEnd& end) {
     return absl::OkStatus();
   }
   store_->EndEpisode(state->id, end.step_count(),
-                     AfterWrite(state, [](EpisodeState& s) { s.ended = true; }));
+                     AfterWrite(state, [ended = on_episode_ended_](EpisodeState& s) {
+                       s.ended = true;
+                       if (ended) ended(s.id);
+                     }));
   return absl::OkStatus();
 }
 

@@ -73,6 +73,10 @@ class RecordSession : public std::enable_shared_from_this<RecordSession> {
       : store_(store), registry_(registry), pool_(pool), limits_(limits) {}
   ~RecordSession();
 
+  // Called with episodes.id when an episode's end commits (writer thread).
+  // Set before the first Submit.
+  void set_on_episode_ended(std::function<void(int64_t)> f) { on_episode_ended_ = std::move(f); }
+
   // Sets or clears (nullptr) the sink. Clearing waits for a running
   // callback to return; after it, no callback reaches the old sink.
   void SetSink(Sink* sink) ABSL_LOCKS_EXCLUDED(mu_);
@@ -149,6 +153,7 @@ class RecordSession : public std::enable_shared_from_this<RecordSession> {
   EpisodeRegistry* const registry_;
   ThreadPool* const pool_;
   const RecordLimits limits_;
+  std::function<void(int64_t)> on_episode_ended_;
   std::atomic<int> pending_{0};
   std::atomic<int> in_flight_{0};
   int64_t next_seq_ = 0;  // the submitting thread only

@@ -9,5 +9,5 @@ add_dependencies(record_test metaadapt-server)
 metaadapt_test(training_test SOURCES training_test.cc LIBS metaadapt::client_lib metaadapt::proto)
 add_dependencies(training_test metaadapt-server)
 metaadapt_test(world_model_integration_test SOURCES world_model_test.cc
-  LIBS metaadapt::client_lib metaadapt::proto)
+  LIBS metaadapt::client_lib metaadapt::proto metaadapt::server_lib)
 add_dependencies(world_model_integration_test metaadapt-server)

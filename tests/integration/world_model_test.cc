@@ -9,6 +9,7 @@
 
 #include <filesystem>
 #include <set>
+#include <thread>
 
 #include <opencv2/imgcodecs.hpp>
 
@@ -19,6 +20,7 @@
 #include "metaadapt/v1/model.grpc.pb.h"
 #include "metaadapt/v1/training.grpc.pb.h"
 #include "tests/integration/integration_util.h"
+#include "server/storage/sqlite.h"
 #include "tests/testing/server_process.h"
 #include "tests/testing/status_matchers.h"
 
@@ -272,6 +274,22 @@ TEST_F(WorldModelTest, StepsRecordedLaterAndAfterARestartGetTheirStates) {
   SetUpTasks();
   ASSERT_TRUE(TrainWorldModel().status.ok());
   Record("track-a", 1, 25, 9);  // after the model was published
+  // The server computes its states in the background once it ends; read
+  // the file directly, so that ReadStates (which would compute them) is
+  // not what makes them appear. Bounded: 100 polls of 100 ms.
+  storage::OpenOptions read_only;
+  read_only.read_only = true;
+  ASSERT_OK_AND_ASSIGN(std::unique_ptr<storage::Database> db,
+                       storage::Database::Open(dir_ + "/db.sqlite", read_only));
+  int64_t cached = 0;
+  for (int i = 0; i < 100 && cached < 25; ++i) {
+    ASSERT_OK_AND_ASSIGN(cached, db->QueryInt(
+        "SELECT COUNT(*) FROM step_states WHERE episode_id = "
+        "(SELECT id FROM episodes WHERE episode_key = 'track-a-9-0')"));
+    if (cached < 25) std::this_thread::sleep_for(std::chrono::milliseconds(100));
+  }
+  EXPECT_EQ(cached, 25);
+  db.reset();
   std::vector<v1::StepState> states;
   ASSERT_TRUE(ReadStates("track-a-9-0", 1, &states).ok());
   EXPECT_EQ(states.size(), 25u);
