@@ -8,6 +8,12 @@
 //   metaadapt-ctl adapt-demo --server=...   train theta* and adapt it to a
 //        test task on synthetic feature-vector demonstrations (task shift),
 //        printing the job progress and where the importance weights went
+//   metaadapt-ctl train-world-model --server=... [--tasks=a,b] [--vae_epochs=N
+//        --mdn_epochs=N --max_frames=N]   TrainWorldModel, progress per epoch
+//   metaadapt-ctl world-model --server=... [--version=0] [--sheet=out.png]
+//        the world model's header (JSON) and its reconstruction sheet
+//   metaadapt-ctl train-policy --server=... [--tasks=a,b] [--policy_steps=N]
+//        TrainPolicy (theta*) on the states AUTO picks
 #include <cstdio>
 #include <string>
 
@@ -18,7 +24,9 @@
 #include "absl/flags/parse.h"
 #include "absl/flags/usage.h"
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_split.h"
 #include "absl/time/clock.h"
+#include "client/lib/agent.h"
 #include "client/lib/recorder.h"
 #include "client/lib/synthetic.h"
 #include "common/status.h"
@@ -26,12 +34,21 @@
 #include "metaadapt/v1/model.grpc.pb.h"
 #include "metaadapt/v1/training.grpc.pb.h"
 
+#include <fstream>
 #include <random>
 
 ABSL_FLAG(std::string, server, "127.0.0.1:50051", "metaadapt-server address");
 ABSL_FLAG(int, timeout_s, 30, "wait: seconds to wait for the server");
 ABSL_FLAG(int, episodes, 3, "demo: episodes to record per task");
 ABSL_FLAG(int, steps, 200, "demo: steps per episode");
+ABSL_FLAG(std::string, tasks, "", "train-world-model, train-policy: comma-separated tasks (empty: every TRAIN task)");
+ABSL_FLAG(int, vae_epochs, 0, "train-world-model: V epochs (0: the server's default, 10)");
+ABSL_FLAG(int, mdn_epochs, 0, "train-world-model: M epochs (0: the server's default, 20)");
+ABSL_FLAG(int64_t, max_frames, 0, "train-world-model: train V on at most this many frames (0: default)");
+ABSL_FLAG(bool, model_free, false, "train-world-model: s = z only (no M)");
+ABSL_FLAG(int64_t, version, 0, "world-model: version (0: the latest)");
+ABSL_FLAG(std::string, sheet, "", "world-model: write the reconstruction sheet PNG here");
+ABSL_FLAG(int64_t, policy_steps, 0, "train-policy: SGD steps (0: the server's default, 3000)");
 
 namespace metaadapt {
 namespace {
@@ -251,14 +268,102 @@ absl::Status Tasks(const std::string& target) {
   return absl::OkStatus();
 }
 
+std::vector<std::string> TaskList() {
+  std::vector<std::string> out;
+  for (absl::string_view t : absl::StrSplit(absl::GetFlag(FLAGS_tasks), ',', absl::SkipEmpty())) {
+    out.emplace_back(t);
+  }
+  return out;
+}
+
+absl::Status TrainWorldModel(const std::string& target) {
+  auto training = v1::TrainingService::NewStub(grpc::CreateChannel(target, grpc::InsecureChannelCredentials()));
+  grpc::ClientContext context;
+  v1::TrainWorldModelRequest request;
+  for (const std::string& t : TaskList()) request.add_tasks(t);
+  v1::WorldModelParameters* p = request.mutable_parameters();
+  p->set_vae_epochs(absl::GetFlag(FLAGS_vae_epochs));
+  p->set_mdn_epochs(absl::GetFlag(FLAGS_mdn_epochs));
+  p->set_max_frames(absl::GetFlag(FLAGS_max_frames));
+  if (absl::GetFlag(FLAGS_model_free)) p->set_state_kind(v1::STATE_KIND_Z);
+  auto reader = training->TrainWorldModel(&context, request);
+  v1::JobProgress progress, last;
+  std::string last_key;
+  while (reader->Read(&progress)) {
+    const v1::WorldModelProgress& wm = progress.world_model();
+    const std::string key = absl::StrCat(wm.phase(), "/", wm.epoch());
+    if (key != last_key && !last_key.empty() && last.world_model().phase() != "frames") {
+      const v1::WorldModelProgress& w = last.world_model();
+      if (w.phase() == "vae") {
+        std::printf("  %s V epoch %d/%d: reconstruction %.2f + KL %.2f per frame, %.0f frames/s\n",
+                    last.job_id().c_str(), w.epoch(), w.epochs(), w.reconstruction_loss(), w.kl_loss(),
+                    w.items_per_second());
+      } else if (w.phase() == "mdn_rnn") {
+        std::printf("  %s M epoch %d/%d: NLL %.3f per latent dimension, %.0f transitions/s\n",
+                    last.job_id().c_str(), w.epoch(), w.epochs(), w.loss(), w.items_per_second());
+      }
+    }
+    if (key != last_key && wm.phase() == "states" && last.world_model().phase() != "states") {
+      std::printf("  %s computing the states of the stored steps\n", progress.job_id().c_str());
+    }
+    last_key = key;
+    last = progress;
+  }
+  RETURN_IF_ERROR(FromGrpcStatus(reader->Finish()));
+  std::printf("world model version %lld (%.0f s)\n", static_cast<long long>(last.world_model_version()),
+              last.elapsed_seconds());
+  return absl::OkStatus();
+}
+
+absl::Status WorldModel(const std::string& target) {
+  auto models = v1::ModelService::NewStub(grpc::CreateChannel(target, grpc::InsecureChannelCredentials()));
+  const std::string sheet_path = absl::GetFlag(FLAGS_sheet);
+  std::string sheet;
+  ASSIGN_OR_RETURN(v1::WorldModel model, client::FetchWorldModel(*models, absl::GetFlag(FLAGS_version),
+                                                                 sheet_path.empty() ? nullptr : &sheet));
+  int64_t parameters = 0;
+  for (const v1::ParameterTensor& t : model.parameters()) parameters += t.values_size();
+  model.clear_parameters();
+  std::printf("%s\nparameters: %lld\n", ToJson(model).c_str(), static_cast<long long>(parameters));
+  if (!sheet_path.empty()) {
+    std::ofstream out(sheet_path, std::ios::binary);
+    out.write(sheet.data(), static_cast<std::streamsize>(sheet.size()));
+    if (!out) return absl::UnavailableError(absl::StrCat("sheet: cannot write '", sheet_path, "'"));
+    std::printf("reconstruction sheet (frames above, decodings below): %s\n", sheet_path.c_str());
+  }
+  return absl::OkStatus();
+}
+
+absl::Status TrainPolicy(const std::string& target) {
+  auto training = v1::TrainingService::NewStub(grpc::CreateChannel(target, grpc::InsecureChannelCredentials()));
+  grpc::ClientContext context;
+  v1::TrainPolicyRequest request;
+  for (const std::string& t : TaskList()) request.add_train_tasks(t);
+  request.mutable_parameters()->set_steps(absl::GetFlag(FLAGS_policy_steps));
+  auto reader = training->TrainPolicy(&context, request);
+  v1::JobProgress progress, last;
+  while (reader->Read(&progress)) last = progress;
+  RETURN_IF_ERROR(FromGrpcStatus(reader->Finish()));
+  auto models = v1::ModelService::NewStub(grpc::CreateChannel(target, grpc::InsecureChannelCredentials()));
+  ASSIGN_OR_RETURN(v1::Policy policy, client::FetchPolicy(*models, "", last.policy_version()));
+  std::printf("theta*: global policy version %lld on %lld samples, states of %s (%d values), train loss %.3f\n",
+              static_cast<long long>(policy.version()),
+              static_cast<long long>(policy.provenance().train_samples()),
+              policy.provenance().world_model_version() == 0
+                  ? "recorded feature vectors"
+                  : absl::StrCat("world model version ", policy.provenance().world_model_version()).c_str(),
+              policy.state_dim(), policy.provenance().final_train_loss());
+  return absl::OkStatus();
+}
+
 }  // namespace
 }  // namespace metaadapt
 
 int main(int argc, char** argv) {
-  absl::SetProgramUsageMessage("metaadapt-ctl wait|demo|adapt-demo|stats|tasks --server=HOST:PORT");
+  absl::SetProgramUsageMessage("metaadapt-ctl wait|demo|adapt-demo|stats|tasks|train-world-model|world-model|train-policy --server=HOST:PORT");
   std::vector<char*> args = absl::ParseCommandLine(argc, argv);
   if (args.size() != 2) {
-    std::fprintf(stderr, "usage: metaadapt-ctl wait|demo|adapt-demo|stats|tasks --server=HOST:PORT\n");
+    std::fprintf(stderr, "usage: metaadapt-ctl wait|demo|adapt-demo|stats|tasks|train-world-model|world-model|train-policy --server=HOST:PORT\n");
     return 2;
   }
   const std::string command = args[1];
@@ -274,6 +379,12 @@ int main(int argc, char** argv) {
     status = metaadapt::AdaptDemo(server);
   } else if (command == "tasks") {
     status = metaadapt::Tasks(server);
+  } else if (command == "train-world-model") {
+    status = metaadapt::TrainWorldModel(server);
+  } else if (command == "world-model") {
+    status = metaadapt::WorldModel(server);
+  } else if (command == "train-policy") {
+    status = metaadapt::TrainPolicy(server);
   } else {
     std::fprintf(stderr, "metaadapt-ctl: unknown command '%s'\n", command.c_str());
     return 2;

@@ -7,3 +7,12 @@ target_link_libraries(ingest_bench PRIVATE metaadapt::client_lib metaadapt::serv
                       metaadapt::testing metaadapt::warnings)
 add_dependencies(ingest_bench metaadapt-server)
 add_test(NAME ingest_bench_smoke COMMAND ingest_bench --reps=1 --frames=400)
+
+# V training throughput and the agent's per-frame latency, with the PyTorch
+# CPU baseline (vae_torch_bench.py, run as a subprocess) in the same run.
+add_executable(vae_bench vae_bench.cc)
+target_link_libraries(vae_bench PRIVATE metaadapt::world_model metaadapt::client_lib
+                      metaadapt::warnings)
+target_compile_definitions(vae_bench PRIVATE METAADAPT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+add_test(NAME vae_bench_smoke COMMAND vae_bench --smoke)
+set_tests_properties(vae_bench_smoke PROPERTIES TIMEOUT 120)

@@ -305,6 +305,47 @@ TEST_F(WorldModelTest, StepsRecordedLaterAndAfterARestartGetTheirStates) {
   EXPECT_EQ(model.version(), 1);
 }
 
+TEST_F(WorldModelTest, OneWorldModelJobAtATimeAndACancelledOnePublishesNothing) {
+  SetUpTasks();
+  // A long job: many epochs of the tiny model.
+  v1::TrainWorldModelRequest request;
+  *request.mutable_parameters() = TinyParameters();
+  request.mutable_parameters()->set_vae_epochs(5000);
+  grpc::ClientContext context;
+  context.set_deadline(In(120));
+  auto reader = training_->TrainWorldModel(&context, request);
+  v1::JobProgress first;
+  ASSERT_TRUE(reader->Read(&first));
+  // A second world-model job is refused; a policy job is another target
+  // (it fails for its own reason: there are no states yet).
+  const JobResult second = TrainWorldModel();
+  EXPECT_THAT(second.status, StatusIs(absl::StatusCode::kAborted,
+                                      HasSubstr("is already writing the world model")));
+  {
+    grpc::ClientContext c;
+    c.set_deadline(In(30));
+    v1::TrainPolicyRequest policy_request;
+    policy_request.set_states(v1::STATE_INPUT_WORLD_MODEL);
+    auto policy_reader = training_->TrainPolicy(&c, policy_request);
+    EXPECT_THAT(Drain(policy_reader).status,
+                StatusIs(absl::StatusCode::kFailedPrecondition, HasSubstr("no world model yet")));
+  }
+  {
+    grpc::ClientContext c;
+    c.set_deadline(In(10));
+    v1::CancelJobRequest cancel;
+    cancel.set_job_id(first.job_id());
+    v1::Job job;
+    ASSERT_TRUE(training_->CancelJob(&c, cancel, &job).ok());
+  }
+  const JobResult rest = Drain(reader);
+  EXPECT_THAT(rest.status, StatusIs(absl::StatusCode::kCancelled, HasSubstr("cancel")));
+  EXPECT_THAT(client::FetchWorldModel(*models_, 0).status(),
+              StatusIs(absl::StatusCode::kNotFound, HasSubstr("no world model yet")));
+  // The target is free again.
+  EXPECT_TRUE(TrainWorldModel().status.ok());
+}
+
 TEST_F(WorldModelTest, BadRequestsGetClearStatusesAndChangeNothing) {
   ASSERT_TRUE(CreateTask(*demos_, "track-a", v1::SPLIT_TRAIN).ok());
   ASSERT_TRUE(CreateTask(*demos_, "big", v1::SPLIT_TRAIN).ok());
