@@ -15,6 +15,15 @@ endif()
 
 option(METAADAPT_BUILD_TESTS "Build unit, integration tests and benchmarks" ON)
 option(METAADAPT_BUILD_SIM "Build the car-racing simulator and its client" ON)
+# The world model's Eigen GEMMs run 2-3x faster with AVX2 and FMA than with
+# the x86-64 baseline (SSE2) (tests/bench/vae_bench). x86-64-v3 (AVX2, FMA,
+# Haswell and Zen onwards) is the default; "native" adds what the build
+# machine has beyond it, "" builds for the baseline. Applied to every target
+# alike, so that all code sees one Eigen ABI (alignment, vector sizes).
+set(METAADAPT_MARCH "x86-64-v3" CACHE STRING "-march for every target (empty: the compiler's default)")
+if(METAADAPT_MARCH)
+  add_compile_options(-march=${METAADAPT_MARCH})
+endif()
 
 find_package(Threads REQUIRED)
 # Debian ships no protobuf CMake config: module mode.

@@ -43,6 +43,7 @@ target_compile_definitions(metaadapt_sim_lib PRIVATE
 add_library(metaadapt_sim_cli STATIC
   cli.cc
   drivers.cc
+  policy_driver.cc
   record.cc
 )
 add_library(metaadapt::sim_cli ALIAS metaadapt_sim_cli)

@@ -17,6 +17,12 @@ absl::StatusOr<std::vector<TaskSpec>> LoadTasks(const CliOptions& options) {
   return LoadTaskFile(options.tasks_path.empty() ? DefaultTasksPath() : options.tasks_path);
 }
 
+EnvOptions MakeEnvOptions(const CliOptions& options) {
+  EnvOptions env;
+  if (options.max_steps != 0) env.max_steps = options.max_steps;  // < 0: Create refuses it
+  return env;
+}
+
 absl::Status RunList(const CliOptions& options, std::ostream& out) {
   absl::StatusOr<std::vector<TaskSpec>> tasks = LoadTasks(options);
   if (!tasks.ok()) return tasks.status();
@@ -127,7 +133,8 @@ absl::Status RunRollout(const CliOptions& options, std::ostream& out, std::ostre
   if (!task.ok()) return task.status();
   absl::StatusOr<std::unique_ptr<Driver>> driver = MakeDriver(options.driver, options.seed);
   if (!driver.ok()) return driver.status();
-  absl::StatusOr<std::unique_ptr<CarRacingEnv>> env = CarRacingEnv::Create(*task);
+  absl::StatusOr<std::unique_ptr<CarRacingEnv>> env =
+      CarRacingEnv::Create(*task, MakeEnvOptions(options));
   if (!env.ok()) return env.status();
 
   out << absl::StrFormat("task %s (%s), driver %s, %d episode(s) from seed %d, supervisor %s\n",

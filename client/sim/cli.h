@@ -3,6 +3,8 @@
 //   render   a contact sheet PNG of sample frames of every task
 //   rollout  episodes of a driver on a task under the override supervisor,
 //            with a per-episode summary
+// (record.h has those that talk to the server: record, record-expert,
+// trial.)
 // main.cc parses flags into CliOptions and calls one of these. Output goes
 // to `out`, progress of long runs to `progress` (stderr in the binary).
 //
@@ -11,6 +13,7 @@
 #define METAADAPT_CLIENT_SIM_CLI_H_
 
 #include <cstdint>
+#include <optional>
 #include <ostream>
 #include <string>
 #include <vector>
@@ -46,9 +49,18 @@ struct CliOptions {
   std::string server;
   std::string split;
   std::string episode_prefix;
-  // record: the trial index of agent-driven episodes.
+  // record, trial: the trial index of agent-driven episodes.
   int trial = 0;
+  // Episode length limit in steps (0: the environment's, 1000).
+  int max_steps = 0;
+  // trial: whose policy drives, "" for the global theta*; unset: --task's
+  // own if it has one, else the global one. Version 0: the latest.
+  std::optional<std::string> policy_task;
+  int64_t policy_version = 0;
 };
+
+// The environment options the flags ask for (max_steps).
+EnvOptions MakeEnvOptions(const CliOptions& options);
 
 // Loads options.tasks_path, or the default task file.
 absl::StatusOr<std::vector<TaskSpec>> LoadTasks(const CliOptions& options);

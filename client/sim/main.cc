@@ -17,8 +17,8 @@
 #include "client/sim/record.h"
 
 ABSL_FLAG(std::string, tasks, "", "Task file (text-format TaskSet); default: the shipped tasks");
-ABSL_FLAG(std::string, task, "", "rollout: task name (see `list`)");
-ABSL_FLAG(int, episodes, 1, "rollout: number of episodes");
+ABSL_FLAG(std::string, task, "", "rollout, record, trial: task name (see `list`)");
+ABSL_FLAG(int, episodes, 1, "rollout, record (per task), trial: number of episodes");
 ABSL_FLAG(uint64_t, seed, 0, "Episode e uses seed + e (render: the seed of the sample frames)");
 ABSL_FLAG(std::string, driver, "expert",
           "rollout: expert, scripted-bad, noisy-expert, random, always-left, always-right, "
@@ -26,9 +26,17 @@ ABSL_FLAG(std::string, driver, "expert",
 ABSL_FLAG(bool, supervise, true, "rollout: let the expert take over in vulnerable states");
 ABSL_FLAG(std::string, out, "contact_sheet.png", "render: output PNG");
 ABSL_FLAG(int, frames, 4, "render: sample frames per task");
-ABSL_FLAG(std::string, server, "", "record-expert: metaadapt-server host:port");
+ABSL_FLAG(std::string, server, "", "record, record-expert, trial: metaadapt-server host:port");
 ABSL_FLAG(std::string, split, "", "record-expert: record every task of this split (train, test)");
-ABSL_FLAG(int, trial, 0, "record: trial index of agent-driven episodes");
+ABSL_FLAG(int, trial, 0, "record, trial: trial index of agent-driven episodes");
+// "(auto)" cannot be a task name (tasks are [A-Za-z0-9._-]); an empty value
+// must stay expressible, it names the global policy.
+constexpr char kAutoPolicyTask[] = "(auto)";
+ABSL_FLAG(std::string, policy_task, kAutoPolicyTask,
+          "trial: whose policy drives: a task's, or \"\" (--policy_task=) the global one; (auto): "
+          "--task's own if it has one, else the global one");
+ABSL_FLAG(int64_t, policy_version, 0, "trial: policy version (0: the latest)");
+ABSL_FLAG(int, max_steps, 0, "Episode length limit in steps (0: the environment's, 1000)");
 ABSL_FLAG(std::string, episode_prefix, "", "record-expert: prefix for episode ids (e.g. a run name)");
 ABSL_FLAG(double, progress_seconds, 2.0, "Print progress every N seconds in long runs (0: never)");
 
@@ -42,7 +50,14 @@ constexpr char kUsage[] =
     "                            local episodes under the override supervisor\n"
     "  record --server=HOST:PORT (--task=X | --split=train) [--episodes=N --driver=D --trial=T]\n"
     "                            rollouts recorded to the server, expert-labelled, with overrides\n"
-    "  record-expert ...         record with the expert driving\n";
+    "  record-expert ...         record with the expert driving\n"
+    "  trial --server=HOST:PORT --task=X [--policy_task=P --policy_version=V --episodes=N\n"
+    "        --trial=T --seed=S]  episodes driven by the server's policy of task P (--policy_task=\n"
+    "                            for the global one; default X's own if any, else the global\n"
+    "                            one), version V (0: the latest), through the world model it\n"
+    "                            was trained on; recorded as agent trial T with expert labels\n"
+    "                            and overrides\n"
+    "  common: --max_steps=N (episode length limit), --tasks=FILE, --progress_seconds=S\n";
 
 }  // namespace
 
@@ -71,6 +86,11 @@ int main(int argc, char** argv) {
   options.split = absl::GetFlag(FLAGS_split);
   options.episode_prefix = absl::GetFlag(FLAGS_episode_prefix);
   options.trial = absl::GetFlag(FLAGS_trial);
+  if (const std::string p = absl::GetFlag(FLAGS_policy_task); p != kAutoPolicyTask) {
+    options.policy_task = p;
+  }
+  options.policy_version = absl::GetFlag(FLAGS_policy_version);
+  options.max_steps = absl::GetFlag(FLAGS_max_steps);
 
   const std::map<std::string, std::function<absl::Status()>> commands = {
       {"list", [&] { return metaadapt::sim::RunList(options, std::cout); }},
@@ -81,6 +101,7 @@ int main(int argc, char** argv) {
          options.driver = "expert";
          return metaadapt::sim::RunRecord(options, std::cout, std::cerr);
        }},
+      {"trial", [&] { return metaadapt::sim::RunTrial(options, std::cout, std::cerr); }},
   };
   const auto it = commands.find(positional[1]);
   if (it == commands.end()) {

@@ -105,6 +105,10 @@ absl::StatusOr<EpisodeSummary> RunEpisode(CarRacingEnv& env, uint64_t seed, Driv
     const int label = expert.Label(state);
     const int agent = driver.Act(env.observation(), state);
     if (agent < 0 || agent >= kNumActions) {
+      if (absl::Status st = driver.error(); agent < 0 && !st.ok()) {
+        return absl::Status(st.code(), absl::StrFormat("driver failed at step %d of %s seed %d: %s",
+                                                       k, info.task, seed, st.message()));
+      }
       return absl::InvalidArgumentError(absl::StrFormat(
           "driver chose action %d at step %d of %s seed %d; actions are in [0, %d)", agent, k,
           info.task, seed, kNumActions));

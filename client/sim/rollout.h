@@ -18,8 +18,9 @@
 //
 // Callbacks run on the caller's thread, synchronously; anything a sink
 // wants to keep beyond the call (the observation's pixels) it must copy.
-// The first non-OK status from a driver's BeginEpisode or a sink ends the
-// rollout with that status.
+// The first non-OK status from a driver's BeginEpisode, a driver's Act
+// (reported through Driver::error(), see there) or a sink ends the rollout
+// with that status.
 #ifndef METAADAPT_CLIENT_SIM_ROLLOUT_H_
 #define METAADAPT_CLIENT_SIM_ROLLOUT_H_
 
@@ -65,13 +66,20 @@ class Driver {
   // Called after the env is reset, before the first Act. Default: nothing.
   virtual absl::Status BeginEpisode(const EpisodeInfo& info) { return absl::OkStatus(); }
   // The agent's action for observation `obs` (64 x 64 RGB8, valid during the
-  // call) in true state `state`; must be in [0, 5) (else the rollout fails
-  // with INVALID_ARGUMENT).
+  // call) in true state `state`; must be in [0, 5). A driver that cannot act
+  // (e.g. a learned policy refusing its input) returns a negative action
+  // and keeps the reason in error(): the rollout then fails with error()
+  // (the step and episode added to its message). Any other action outside
+  // [0, 5), or a negative one with error() OK, fails it with
+  // INVALID_ARGUMENT.
   virtual int Act(const Observation64& obs, const TrueState& state) = 0;
   // The action actually applied at this step: the agent's own, or the
   // expert's during an override. A recurrent policy (MDN-RNN) feeds it to
   // its model. Default: nothing.
   virtual void OnApplied(int action) {}
+  // Why the last Act returned a negative action; OK if it did not (the
+  // default: drivers that always act).
+  virtual absl::Status error() const { return absl::OkStatus(); }
 };
 
 // One step as recorded.
@@ -207,7 +215,8 @@ struct RolloutOptions {
 // Runs one episode of `env` from Reset(seed) to done. `sink` may be null.
 // `episode_index` is passed through to EpisodeInfo. Errors: the env's Reset
 // error, INVALID_ARGUMENT for a driver action outside [0, 5), or the first
-// error of the driver's BeginEpisode or of the sink.
+// error of the driver's BeginEpisode, of its Act (Driver::error()) or of
+// the sink.
 absl::StatusOr<EpisodeSummary> RunEpisode(CarRacingEnv& env, uint64_t seed, Driver& driver,
                                           EpisodeSink* sink, const RolloutOptions& options = {},
                                           int episode_index = 0);

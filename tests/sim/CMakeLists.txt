@@ -13,6 +13,8 @@ metaadapt_test(sim_test
 # A trial recorded through the real server and read back.
 metaadapt_test(sim_record_test SOURCES record_test.cc LIBS metaadapt::sim_cli metaadapt::client_lib)
 add_dependencies(sim_record_test metaadapt-server)
+metaadapt_test(sim_trial_test SOURCES trial_test.cc LIBS metaadapt::sim_cli metaadapt::client_lib)
+add_dependencies(sim_trial_test metaadapt-server)
 
 # Steps per second with rendering and observations, on one core: a plain
 # executable, not a ctest test (it prints figures, it does not assert).
