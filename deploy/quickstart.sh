@@ -5,9 +5,12 @@
 #
 # The main job, until the experiment runner lands: start metaadapt-server,
 # record synthetic episodes (64x64 PNG frames, expert labels, overrides)
-# through the real API with the client library's Recorder, record one expert
-# lap of each car-racing train task with metaadapt-sim, train theta* and
-# adapt it to a test task with each method (TrainingService), print the
+# through the real API with the client library's Recorder, record expert
+# laps of each car-racing train task with metaadapt-sim, train the world
+# model (V, M) on them and save its reconstruction sheet, train theta* on
+# the world model's states, run a supervised trial on a test task with that
+# policy driving through the client Agent, train theta* and adapt it to a
+# test task with each method on synthetic feature vectors, print the
 # server's stats, and stop the server cleanly with SIGTERM.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -38,6 +41,21 @@ echo "quickstart: metaadapt-server on $address, database $db"
 echo "quickstart: one expert lap on each car-racing train task, recorded through the same API"
 "$bin/client/sim/metaadapt-sim" record-expert --server="$address" --split=train --episodes=1 \
   --episode_prefix="quickstart-$(date +%s)-" --progress_seconds=0
+sim_train=classic,classic-bright,dusk,meadow,asphalt,spring
+echo "quickstart: the world model (V, then M) on those expert frames; the sheet shows frames over their decodings"
+# 6 epochs of batch 32 at Adam 1e-3 (World Models' 1e-4 needs many more
+# steps than one lap per task gives) take about 80 s on 2 cores.
+"$bin/client/tools/metaadapt-ctl" train-world-model --server="$address" --tasks="$sim_train" \
+  --vae_epochs="${METAADAPT_QUICKSTART_VAE_EPOCHS:-6}" --vae_batch_size=32 --vae_learning_rate=0.001 \
+  --mdn_epochs="${METAADAPT_QUICKSTART_MDN_EPOCHS:-10}"
+"$bin/client/tools/metaadapt-ctl" world-model --server="$address" --sheet=var/reconstruction_sheet.png \
+  | grep -E '"version"|"stateDim"|"finalReconstructionLoss"|"finalMdnNll"|"frames"|parameters:|sheet'
+echo "quickstart: theta* on the world model's states of the car-racing demonstrations"
+"$bin/client/tools/metaadapt-ctl" train-policy --server="$address" --tasks="$sim_train" --policy_steps=5000 \
+  --alpha=0.05
+echo "quickstart: a supervised trial on the unseen 'night' task, theta* driving through the client Agent"
+"$bin/client/sim/metaadapt-sim" trial --server="$address" --task=night --policy_task= --episodes=1 \
+  --progress_seconds=0
 echo "quickstart: theta* and its adaptation to a test task (synthetic feature-vector demonstrations)"
 "$bin/client/tools/metaadapt-ctl" adapt-demo --server="$address"
 echo "quickstart: server stats"

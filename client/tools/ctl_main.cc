@@ -44,6 +44,9 @@ ABSL_FLAG(int, steps, 200, "demo: steps per episode");
 ABSL_FLAG(std::string, tasks, "", "train-world-model, train-policy: comma-separated tasks (empty: every TRAIN task)");
 ABSL_FLAG(int, vae_epochs, 0, "train-world-model: V epochs (0: the server's default, 10)");
 ABSL_FLAG(int, mdn_epochs, 0, "train-world-model: M epochs (0: the server's default, 20)");
+ABSL_FLAG(double, vae_learning_rate, 0, "train-world-model: Adam step of V (0: the server's default, 1e-4)");
+ABSL_FLAG(int, vae_batch_size, 0, "train-world-model: frames per V step (0: the server's default, 100)");
+ABSL_FLAG(double, alpha, 0, "train-policy: SGD step size (0: the server's default, 0.01)");
 ABSL_FLAG(int64_t, max_frames, 0, "train-world-model: train V on at most this many frames (0: default)");
 ABSL_FLAG(bool, model_free, false, "train-world-model: s = z only (no M)");
 ABSL_FLAG(int64_t, version, 0, "world-model: version (0: the latest)");
@@ -285,6 +288,8 @@ absl::Status TrainWorldModel(const std::string& target) {
   p->set_vae_epochs(absl::GetFlag(FLAGS_vae_epochs));
   p->set_mdn_epochs(absl::GetFlag(FLAGS_mdn_epochs));
   p->set_max_frames(absl::GetFlag(FLAGS_max_frames));
+  p->set_vae_learning_rate(static_cast<float>(absl::GetFlag(FLAGS_vae_learning_rate)));
+  p->set_vae_batch_size(absl::GetFlag(FLAGS_vae_batch_size));
   if (absl::GetFlag(FLAGS_model_free)) p->set_state_kind(v1::STATE_KIND_Z);
   auto reader = training->TrainWorldModel(&context, request);
   v1::JobProgress progress, last;
@@ -340,6 +345,7 @@ absl::Status TrainPolicy(const std::string& target) {
   v1::TrainPolicyRequest request;
   for (const std::string& t : TaskList()) request.add_train_tasks(t);
   request.mutable_parameters()->set_steps(absl::GetFlag(FLAGS_policy_steps));
+  request.mutable_parameters()->set_alpha(static_cast<float>(absl::GetFlag(FLAGS_alpha)));
   auto reader = training->TrainPolicy(&context, request);
   v1::JobProgress progress, last;
   while (reader->Read(&progress)) last = progress;

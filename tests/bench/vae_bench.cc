@@ -13,7 +13,7 @@
 // 2. Baseline, same run: tests/bench/vae_torch_bench.py (PyTorch CPU, the
 //    same network, loss and optimiser) as a subprocess, same batch and
 //    threads. Target: ours / PyTorch >= 1.0x.
-// 3. Agent latency: client::Agent on a random full-size world model (V + M
+// 2. Agent latency: client::Agent on a random full-size world model (V + M
 //    with 256 hidden + C over 5 actions, state 288), no pool: Act(frame) +
 //    Observe(a) per frame, p50 / p90 / p99 / max. Target p99 < 2 ms. The
 //    in-run baseline is V's Encode alone on a 1-row batch (and M's step
@@ -405,7 +405,7 @@ double Percentile(std::vector<double> values, double p) {
 }
 
 bool RunAgent(const Config& config) {
-  std::printf("\n3. Agent latency (V encode + M step + C, one core, no pool)\n");
+  std::printf("\n2. Agent latency (V encode + M step + C, one core, no pool)\n");
   const v1::Preprocessing pre = DefaultPreprocessing(64, 64);
   absl::StatusOr<WorldModel> created = WorldModel::Create(VaeArchitecture{}, MdnRnnArchitecture{}, pre);
   if (!created.ok()) {

@@ -90,6 +90,11 @@ IMAGE_CHANNELS = 3
 
 def import_torch():
     """Import torch, re-executing under the system python once if needed."""
+    # With an OpenBLAS-backed torch (Debian's libopenblas0-pthread installed
+    # as libblas.so.3), OpenBLAS's own threads on top of torch's intra-op
+    # threads oversubscribe the cores and halve the throughput here: torch
+    # alone decides the parallelism.
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     try:
         import torch  # noqa: F401
         return torch
