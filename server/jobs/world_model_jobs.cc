@@ -131,8 +131,9 @@ std::string Ids(const std::vector<storage::TaskRecord>& tasks) {
 // frame size (returned in *width, *height).
 absl::StatusOr<std::vector<EpisodeRef>> FindEpisodes(storage::Store& store,
                                                      const std::vector<storage::TaskRecord>& tasks,
-                                                     const std::vector<int>& sources, int* width,
-                                                     int* height) {
+                                                     const std::vector<int>& sources,
+                                                     const std::vector<int64_t>& episode_ids,
+                                                     int* width, int* height) {
   std::vector<EpisodeRef> episodes;
   std::string first_key;
   *width = *height = 0;
@@ -140,11 +141,15 @@ absl::StatusOr<std::vector<EpisodeRef>> FindEpisodes(storage::Store& store,
   for (int s : sources) source_list.push_back(absl::StrCat(s));
   absl::Status mismatch;
   RETURN_IF_ERROR(store.Read([&](storage::Database& db) -> absl::Status {
+    const std::string which =
+        episode_ids.empty()
+            ? absl::StrCat("e.task_id IN (", Ids(tasks), ") AND e.source IN (",
+                           absl::StrJoin(source_list, ","), ")")
+            : absl::StrCat("e.id IN (", absl::StrJoin(episode_ids, ","), ")");
     ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(absl::StrCat(
         "SELECT e.id, e.episode_key, e.obs_width, e.obs_height, "
-        "(SELECT COUNT(*) FROM steps s WHERE s.episode_id = e.id) FROM episodes e WHERE e.task_id IN (",
-        Ids(tasks), ") AND e.source IN (", absl::StrJoin(source_list, ","),
-        ") AND e.obs_kind IS NOT NULL AND e.obs_kind <> 4 ORDER BY e.id")));
+        "(SELECT COUNT(*) FROM steps s WHERE s.episode_id = e.id) FROM episodes e WHERE ", which,
+        " AND e.obs_kind IS NOT NULL AND e.obs_kind <> 4 ORDER BY e.id")));
     while (true) {
       ASSIGN_OR_RETURN(bool row, q->Step());
       if (!row) break;
@@ -217,7 +222,30 @@ absl::StatusOr<JobManager::Run> PrepareTrainWorldModel(const TrainingDeps& deps,
   if (deps.world_models == nullptr || deps.state_cache == nullptr) {
     return absl::UnimplementedError("this server has no world-model store");
   }
-  ASSIGN_OR_RETURN(std::vector<storage::TaskRecord> tasks, ResolveTasks(*deps.store, request.tasks()));
+  // Chosen episodes: their ids, and their tasks (for the action count).
+  std::vector<int64_t> episode_ids;
+  std::vector<storage::TaskRecord> tasks;
+  if (!request.episode_ids().empty()) {
+    if (!request.tasks().empty() || !request.sources().empty()) {
+      return absl::InvalidArgumentError(
+          "episode_ids: give episodes or tasks and sources, not both");
+    }
+    std::set<std::string> seen_tasks;
+    for (const std::string& key : request.episode_ids()) {
+      ASSIGN_OR_RETURN(std::optional<storage::EpisodeSnapshot> episode, deps.store->LoadEpisode(key));
+      if (!episode.has_value()) {
+        return absl::NotFoundError(absl::StrCat("episode_ids: episode '", key, "' not found"));
+      }
+      if (!episode->shape.has_value() || episode->shape->kind == storage::ObsKind::kFeatures) {
+        return absl::FailedPreconditionError(
+            absl::StrCat("episode_ids: episode '", key, "' has no frames (feature vectors or no steps)"));
+      }
+      episode_ids.push_back(episode->id);
+      if (seen_tasks.insert(episode->task.task.name()).second) tasks.push_back(episode->task);
+    }
+  } else {
+    ASSIGN_OR_RETURN(tasks, ResolveTasks(*deps.store, request.tasks()));
+  }
   int actions = 0;
   for (const auto& t : tasks) {
     if (actions != 0 && t.task.action_count() != actions) {
@@ -238,7 +266,7 @@ absl::StatusOr<JobManager::Run> PrepareTrainWorldModel(const TrainingDeps& deps,
   ASSIGN_OR_RETURN(Plan plan, ToPlan(request.parameters(), actions));
   int width = 0, height = 0;
   ASSIGN_OR_RETURN(std::vector<EpisodeRef> episodes,
-                   FindEpisodes(*deps.store, tasks, sources, &width, &height));
+                   FindEpisodes(*deps.store, tasks, sources, episode_ids, &width, &height));
   if (episodes.empty()) {
     std::vector<std::string> names;
     for (const auto& t : tasks) names.push_back(absl::StrCat("'", t.task.name(), "'"));

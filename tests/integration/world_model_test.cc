@@ -413,11 +413,29 @@ TEST_F(WorldModelTest, BadRequestsGetClearStatusesAndChangeNothing) {
   EXPECT_THAT(ReadStates("track-a-1-0", 0, &none),
               StatusIs(absl::StatusCode::kNotFound, HasSubstr("no world model yet")));
 
-  // Now a model of the 64x64 frames.
+  // Chosen episodes: unknown, without frames, or mixed with tasks.
+  {
+    v1::TrainWorldModelRequest request;
+    request.add_episode_ids("missing-episode");
+    EXPECT_THAT(TrainWorldModel(request).status,
+                StatusIs(absl::StatusCode::kNotFound, HasSubstr("episode 'missing-episode' not found")));
+    request.clear_episode_ids();
+    request.add_episode_ids("vec-0");
+    EXPECT_THAT(TrainWorldModel(request).status,
+                StatusIs(absl::StatusCode::kFailedPrecondition, HasSubstr("'vec-0' has no frames")));
+    request.add_tasks("track-a");
+    EXPECT_THAT(TrainWorldModel(request).status,
+                StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("not both")));
+  }
+
+  // Now a model of the 64x64 frames of one chosen episode.
   v1::TrainWorldModelRequest request;
-  request.add_tasks("track-a");
+  request.add_episode_ids("track-a-1-0");
   *request.mutable_parameters() = TinyParameters();
   ASSERT_TRUE(TrainWorldModel(request).status.ok());
+  ASSERT_OK_AND_ASSIGN(v1::WorldModel header, client::FetchWorldModel(*models_, 0));
+  EXPECT_EQ(header.provenance().episodes(), 1);
+  EXPECT_EQ(header.provenance().frames(), 20);
   EXPECT_THAT(ReadStates("vec-0", 0, &none),
               StatusIs(absl::StatusCode::kFailedPrecondition, HasSubstr("has no frames")));
   EXPECT_THAT(ReadStates("big-2-0", 0, &none),
