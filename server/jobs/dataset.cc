@@ -8,15 +8,38 @@
 #include "common/status.h"
 
 namespace metaadapt::jobs {
-namespace {
-
 std::string TaskIdList(const std::vector<storage::TaskRecord>& tasks) {
   std::vector<std::string> ids;
   for (const storage::TaskRecord& t : tasks) ids.push_back(absl::StrCat(t.id));
   return absl::StrJoin(ids, ",");
 }
 
-}  // namespace
+DatasetRows::DatasetRows(Dataset& data, int64_t n, int state_dim,
+                         const std::vector<storage::TaskRecord>& tasks)
+    : data_(data) {
+  for (size_t i = 0; i < tasks.size(); ++i) task_index_[tasks[i].id] = static_cast<int32_t>(i);
+  data_.state_dim = state_dim;
+  // Preallocated once: nothing per row but the copy into S.
+  data_.S.resize(n, state_dim);
+  data_.actions.resize(n);
+  data_.episode_of.resize(n);
+  data_.task_of.resize(n);
+  data_.row_keys.resize(n);
+}
+
+void DatasetRows::Add(int64_t episode, int64_t index, int32_t action, int64_t task_id,
+                      const void* state) {
+  if (episode != last_episode_) {
+    data_.episode_ids.push_back(episode);
+    last_episode_ = episode;
+  }
+  std::memcpy(data_.S.row(row_).data(), state, sizeof(float) * data_.state_dim);
+  data_.actions[row_] = action;
+  data_.episode_of[row_] = static_cast<int32_t>(data_.episode_ids.size() - 1);
+  data_.task_of[row_] = task_index_.at(task_id);
+  data_.row_keys[row_] = StepKey(episode, index);
+  ++row_;
+}
 
 learning::Demonstrations Dataset::View() const {
   learning::Demonstrations view;
@@ -67,8 +90,6 @@ absl::StatusOr<Dataset> FeatureStateSource::Load(const std::vector<storage::Task
     data.task_names.push_back(t.task.name());
   }
   if (tasks.empty()) return data;
-  absl::flat_hash_map<int64_t, int32_t> task_index;
-  for (size_t i = 0; i < tasks.size(); ++i) task_index[tasks[i].id] = static_cast<int32_t>(i);
   RETURN_IF_ERROR(store_->Read([&](storage::Database& db) -> absl::Status {
     // One read transaction: the count and the rows see the same commit.
     RETURN_IF_ERROR(db.Exec("BEGIN"));
@@ -84,22 +105,13 @@ absl::StatusOr<Dataset> FeatureStateSource::Load(const std::vector<storage::Task
                      db.QueryInt(absl::StrCat("SELECT COUNT(*) ", where, " AND s.obs_kind <> 4")));
     ASSIGN_OR_RETURN(int64_t dim, db.QueryInt(absl::StrCat(
         "SELECT IFNULL(MAX(length(s.obs)), 0) / 4 ", where, " AND s.obs_kind = 4")));
-    data.state_dim = static_cast<int>(dim);
-    // Preallocated once: nothing per row but the copy into S.
-    data.S.resize(n, dim);
-    data.actions.resize(n);
-    data.episode_of.resize(n);
-    data.task_of.resize(n);
-    data.row_keys.resize(n);
+    DatasetRows rows(data, n, static_cast<int>(dim), tasks);
     ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(absl::StrCat(
         "SELECT s.episode_id, s.idx, s.expert_action, e.task_id, e.episode_key, s.obs ", where,
         " AND s.obs_kind = 4 ORDER BY s.episode_id, s.idx")));
-    int64_t row = 0;
-    int64_t last_episode = -1;
-    while (row < n) {
+    while (rows.size() < n) {
       ASSIGN_OR_RETURN(bool more, q->Step());
       if (!more) break;
-      const int64_t episode = q->ColumnInt(0);
       const absl::string_view blob = q->ColumnBlob(5);
       if (static_cast<int64_t>(blob.size()) != dim * 4) {
         return absl::InvalidArgumentError(absl::StrCat(
@@ -107,18 +119,10 @@ absl::StatusOr<Dataset> FeatureStateSource::Load(const std::vector<storage::Task
             blob.size() / 4, "-dimensional feature vectors, others ", dim,
             "; train on tasks whose states agree"));
       }
-      if (episode != last_episode) {
-        data.episode_ids.push_back(episode);
-        last_episode = episode;
-      }
-      std::memcpy(data.S.row(row).data(), blob.data(), blob.size());
-      data.actions[row] = static_cast<int32_t>(q->ColumnInt(2));
-      data.episode_of[row] = static_cast<int32_t>(data.episode_ids.size() - 1);
-      data.task_of[row] = task_index.at(q->ColumnInt(3));
-      data.row_keys[row] = StepKey(episode, q->ColumnInt(1));
-      ++row;
+      rows.Add(q->ColumnInt(0), q->ColumnInt(1), static_cast<int32_t>(q->ColumnInt(2)), q->ColumnInt(3),
+               blob.data());
     }
-    if (row != n) return absl::InternalError("steps changed while being read");
+    if (rows.size() != n) return absl::InternalError("steps changed while being read");
     return absl::OkStatus();
   }));
   return data;

@@ -16,6 +16,7 @@
 #include <string>
 #include <vector>
 
+#include "absl/container/flat_hash_map.h"
 #include "absl/status/statusor.h"
 #include "common/learning/adapt.h"
 #include "common/learning/eigen.h"
@@ -45,6 +46,27 @@ struct Dataset {
   learning::Demonstrations View() const;
   // Reorders rows (and their ids) so that row i comes from old row order[i].
   void Permute(const std::vector<int64_t>& order);
+};
+
+// "3,5,8": the tasks' row ids, for SQL's IN (...).
+std::string TaskIdList(const std::vector<storage::TaskRecord>& tasks);
+
+// Fills a Dataset's rows in (episode, step) order into buffers sized once
+// for n rows, keeping episode_ids and the per-row indices consistent.
+class DatasetRows {
+ public:
+  // data's task_ids/task_names must list `tasks` (in order) already.
+  DatasetRows(Dataset& data, int64_t n, int state_dim, const std::vector<storage::TaskRecord>& tasks);
+  // One row: episodes.id, step index, the expert's label, tasks.id (one of
+  // the tasks) and state_dim floats. At most n rows.
+  void Add(int64_t episode, int64_t index, int32_t action, int64_t task_id, const void* state);
+  int64_t size() const { return row_; }
+
+ private:
+  Dataset& data_;
+  absl::flat_hash_map<int64_t, int32_t> task_index_;
+  int64_t row_ = 0;
+  int64_t last_episode_ = -1;
 };
 
 class StateSource {

@@ -19,15 +19,8 @@ namespace {
 // Steps read from the store per query while gathering an episode's frames.
 constexpr int64_t kReadChunk = 256;
 
-std::string TaskIds(const std::vector<storage::TaskRecord>& tasks) {
-  std::vector<std::string> ids;
-  for (const storage::TaskRecord& t : tasks) ids.push_back(absl::StrCat(t.id));
-  return absl::StrJoin(ids, ",");
-}
+}  // namespace
 
-// The action executed at a step, which M consumes: the expert's while it
-// was in control, else the agent's, else (an expert-only recording) the
-// expert's label; 0 (no-op) if the step carries none.
 int32_t ExecutedAction(const v1::Step& step) {
   if (step.expert_in_control() && step.has_expert_action()) return step.expert_action();
   if (step.has_agent_action()) return step.agent_action();
@@ -35,7 +28,26 @@ int32_t ExecutedAction(const v1::Step& step) {
   return 0;
 }
 
-}  // namespace
+absl::StatusOr<int64_t> ReadEpisodeFrames(storage::Store& store, const std::string& key, int64_t steps,
+                                          const world_model::WorldModel& model, uint8_t* pixels,
+                                          std::vector<int32_t>* actions) {
+  const int64_t size = model.input().size();
+  int64_t n = 0;
+  while (n < steps) {
+    ASSIGN_OR_RETURN(std::vector<v1::Step> chunk, store.ReadSteps(key, n, kReadChunk, false));
+    if (chunk.empty()) break;
+    for (const v1::Step& step : chunk) {
+      if (n >= steps) break;
+      const std::string where = absl::StrCat("episode '", key, "' step ", step.index());
+      absl::StatusOr<cv::Mat> rgb = DecodeImageRgb(step.observation().image());
+      if (!rgb.ok()) return Annotate(rgb.status(), where);
+      RETURN_IF_ERROR(Annotate(model.Preprocess(*rgb, pixels + n * size), where));
+      actions->push_back(ExecutedAction(step));
+      ++n;
+    }
+  }
+  return n;
+}
 
 StateCache::StateCache(storage::Store* store, WorldModelStore* models)
     : store_(store), models_(models), background_(1, "metaadapt-states") {}
@@ -89,20 +101,8 @@ absl::Status StateCache::EnsureEpisode(LoadedModel& loaded, int64_t episode_id, 
   frames.pixels.resize(static_cast<size_t>(steps * frames.shape.size()));
   std::vector<int32_t> actions;
   actions.reserve(static_cast<size_t>(steps));
-  int64_t n = 0;
-  while (n < steps) {
-    ASSIGN_OR_RETURN(std::vector<v1::Step> chunk, store_->ReadSteps(key, n, kReadChunk, false));
-    if (chunk.empty()) break;
-    for (const v1::Step& step : chunk) {
-      if (n >= steps) break;
-      absl::StatusOr<cv::Mat> rgb = DecodeImageRgb(step.observation().image());
-      if (!rgb.ok()) return Annotate(rgb.status(), absl::StrCat("episode '", key, "' step ", step.index()));
-      RETURN_IF_ERROR(Annotate(model.Preprocess(*rgb, frames.pixels.data() + n * frames.shape.size()),
-                               absl::StrCat("episode '", key, "' step ", step.index())));
-      actions.push_back(ExecutedAction(step));
-      ++n;
-    }
-  }
+  ASSIGN_OR_RETURN(const int64_t n, ReadEpisodeFrames(*store_, key, steps, model, frames.pixels.data(),
+                                                      &actions));
   frames.pixels.resize(static_cast<size_t>(n * frames.shape.size()));
   auto states = std::make_shared<learning::MatrixRM>();
   RETURN_IF_ERROR(model.EpisodeStates(frames, actions, states.get()));
@@ -219,7 +219,7 @@ absl::StatusOr<int64_t> WorldModelStateSource::Count(const std::vector<storage::
   RETURN_IF_ERROR(store_->Read([&](storage::Database& db) -> absl::Status {
     ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(absl::StrCat(
         "SELECT COUNT(*) FROM steps s JOIN episodes e ON s.episode_id = e.id WHERE e.task_id IN (",
-        TaskIds(tasks), ") AND e.obs_kind <> 4 AND e.obs_width = ?1 AND e.obs_height = ?2 "
+        TaskIdList(tasks), ") AND e.obs_kind <> 4 AND e.obs_width = ?1 AND e.obs_height = ?2 "
         "AND s.expert_action IS NOT NULL")));
     q->BindInt(1, header_.preprocessing().frame_width());
     q->BindInt(2, header_.preprocessing().frame_height());
@@ -242,7 +242,7 @@ absl::StatusOr<Dataset> WorldModelStateSource::Load(const std::vector<storage::T
   std::vector<int64_t> episodes;
   RETURN_IF_ERROR(store_->Read([&](storage::Database& db) -> absl::Status {
     ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(absl::StrCat(
-        "SELECT id FROM episodes WHERE task_id IN (", TaskIds(tasks), ") ORDER BY id")));
+        "SELECT id FROM episodes WHERE task_id IN (", TaskIdList(tasks), ") ORDER BY id")));
     while (true) {
       ASSIGN_OR_RETURN(bool row, q->Step());
       if (!row) break;
@@ -251,49 +251,30 @@ absl::StatusOr<Dataset> WorldModelStateSource::Load(const std::vector<storage::T
     return absl::OkStatus();
   }));
   ASSIGN_OR_RETURN(EnsureReport report, cache_->Ensure(header_.version(), episodes));
-  absl::flat_hash_map<int64_t, int32_t> task_index;
-  for (size_t i = 0; i < tasks.size(); ++i) task_index[tasks[i].id] = static_cast<int32_t>(i);
   RETURN_IF_ERROR(store_->Read([&](storage::Database& db) -> absl::Status {
-    RETURN_IF_ERROR(db.Exec("BEGIN"));
-    struct End {
-      storage::Database& db;
-      ~End() { (void)db.Exec("COMMIT"); }
-    } end{db};
+    // One read transaction: the count and the rows see the same commit.
+    ASSIGN_OR_RETURN(storage::Transaction read, storage::Transaction::Begin(db));
     const std::string from = absl::StrCat(
         "FROM step_states ss JOIN steps s ON s.episode_id = ss.episode_id AND s.idx = ss.idx "
         "JOIN episodes e ON e.id = ss.episode_id WHERE ss.world_model_version = ",
-        header_.version(), " AND e.task_id IN (", TaskIds(tasks), ") AND s.expert_action IS NOT NULL");
+        header_.version(), " AND e.task_id IN (", TaskIdList(tasks), ") AND s.expert_action IS NOT NULL");
     ASSIGN_OR_RETURN(int64_t n, db.QueryInt(absl::StrCat("SELECT COUNT(*) ", from)));
-    data.S.resize(n, data.state_dim);
-    data.actions.resize(n);
-    data.episode_of.resize(n);
-    data.task_of.resize(n);
-    data.row_keys.resize(n);
+    DatasetRows rows(data, n, header_.state_dim(), tasks);
     ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(absl::StrCat(
         "SELECT ss.episode_id, ss.idx, s.expert_action, e.task_id, ss.state ", from,
         " ORDER BY ss.episode_id, ss.idx")));
-    int64_t row = 0, last_episode = -1;
-    while (row < n) {
+    while (rows.size() < n) {
       ASSIGN_OR_RETURN(bool more, q->Step());
       if (!more) break;
       const absl::string_view blob = q->ColumnBlob(4);
-      if (static_cast<int64_t>(blob.size()) != int64_t{data.state_dim} * 4) {
+      if (static_cast<int64_t>(blob.size()) != int64_t{header_.state_dim()} * 4) {
         return absl::DataLossError(absl::StrCat("cached state of episode ", q->ColumnInt(0), " step ",
                                                 q->ColumnInt(1), " has the wrong size"));
       }
-      const int64_t episode = q->ColumnInt(0);
-      if (episode != last_episode) {
-        data.episode_ids.push_back(episode);
-        last_episode = episode;
-      }
-      std::memcpy(data.S.row(row).data(), blob.data(), blob.size());
-      data.actions[row] = static_cast<int32_t>(q->ColumnInt(2));
-      data.episode_of[row] = static_cast<int32_t>(data.episode_ids.size() - 1);
-      data.task_of[row] = task_index.at(q->ColumnInt(3));
-      data.row_keys[row] = StepKey(episode, q->ColumnInt(1));
-      ++row;
+      rows.Add(q->ColumnInt(0), q->ColumnInt(1), static_cast<int32_t>(q->ColumnInt(2)), q->ColumnInt(3),
+               blob.data());
     }
-    if (row != n) return absl::InternalError("states changed while being read");
+    if (rows.size() != n) return absl::InternalError("states changed while being read");
     return absl::OkStatus();
   }));
   return data;

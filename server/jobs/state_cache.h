@@ -31,6 +31,20 @@
 
 namespace metaadapt::jobs {
 
+// The action M consumes at a step: the expert's while it was in control,
+// else the agent's, else (an expert-only recording) the expert's label; 0
+// (no-op) if the step carries none. The Agent feeds M the same.
+int32_t ExecutedAction(const v1::Step& step);
+
+// Reads the first `steps` steps of image episode `key` in index order:
+// each frame decoded and preprocessed by `model` into pixels (steps *
+// model.input().size() bytes, caller-owned), each executed action appended
+// to *actions. Returns how many steps were read (fewer if the episode has
+// fewer). Errors name the episode and step.
+absl::StatusOr<int64_t> ReadEpisodeFrames(storage::Store& store, const std::string& key, int64_t steps,
+                                          const world_model::WorldModel& model, uint8_t* pixels,
+                                          std::vector<int32_t>* actions);
+
 struct EnsureReport {
   int64_t episodes = 0;          // episodes looked at
   int64_t computed_steps = 0;    // states computed now

@@ -26,7 +26,6 @@ using world_model::FrameSet;
 using world_model::LatentSequence;
 
 constexpr int64_t kDefaultMaxFrames = 50000;
-constexpr int64_t kReadChunk = 256;
 
 struct Plan {
   world_model::VaeArchitecture vae;
@@ -121,12 +120,6 @@ absl::StatusOr<std::vector<storage::TaskRecord>> ResolveTasks(
   return tasks;
 }
 
-std::string Ids(const std::vector<storage::TaskRecord>& tasks) {
-  std::vector<std::string> ids;
-  for (const auto& t : tasks) ids.push_back(absl::StrCat(t.id));
-  return absl::StrJoin(ids, ",");
-}
-
 // The image episodes of the tasks from the sources; all must share one
 // frame size (returned in *width, *height).
 absl::StatusOr<std::vector<EpisodeRef>> FindEpisodes(storage::Store& store,
@@ -143,7 +136,7 @@ absl::StatusOr<std::vector<EpisodeRef>> FindEpisodes(storage::Store& store,
   RETURN_IF_ERROR(store.Read([&](storage::Database& db) -> absl::Status {
     const std::string which =
         episode_ids.empty()
-            ? absl::StrCat("e.task_id IN (", Ids(tasks), ") AND e.source IN (",
+            ? absl::StrCat("e.task_id IN (", TaskIdList(tasks), ") AND e.source IN (",
                            absl::StrJoin(source_list, ","), ")")
             : absl::StrCat("e.id IN (", absl::StrJoin(episode_ids, ","), ")");
     ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(absl::StrCat(
@@ -173,13 +166,6 @@ absl::StatusOr<std::vector<EpisodeRef>> FindEpisodes(storage::Store& store,
   }));
   RETURN_IF_ERROR(mismatch);
   return episodes;
-}
-
-int32_t ExecutedAction(const v1::Step& step) {
-  if (step.expert_in_control() && step.has_expert_action()) return step.expert_action();
-  if (step.has_agent_action()) return step.agent_action();
-  if (step.has_expert_action()) return step.expert_action();
-  return 0;
 }
 
 }  // namespace
@@ -324,22 +310,10 @@ absl::StatusOr<JobManager::Run> PrepareTrainWorldModel(const TrainingDeps& deps,
     int64_t n = 0;
     for (size_t e = 0; e < episodes.size(); ++e) {
       first[e] = n;
-      int64_t from = 0;
-      while (from < episodes[e].steps) {
-        ASSIGN_OR_RETURN(std::vector<v1::Step> chunk,
-                         deps.store->ReadSteps(episodes[e].key, from, kReadChunk, false));
-        if (chunk.empty()) break;
-        for (const v1::Step& step : chunk) {
-          if (from >= episodes[e].steps) break;
-          const std::string where = absl::StrCat("episode '", episodes[e].key, "' step ", step.index());
-          absl::StatusOr<cv::Mat> rgb = DecodeImageRgb(step.observation().image());
-          if (!rgb.ok()) return Annotate(rgb.status(), where);
-          RETURN_IF_ERROR(Annotate(model.Preprocess(*rgb, all.pixels.data() + n * all.shape.size()), where));
-          actions[e].push_back(ExecutedAction(step));
-          ++n;
-          ++from;
-        }
-      }
+      ASSIGN_OR_RETURN(const int64_t read,
+                       ReadEpisodeFrames(*deps.store, episodes[e].key, episodes[e].steps, model,
+                                         all.pixels.data() + n * all.shape.size(), &actions[e]));
+      n += read;
       if (!report("frames", 0, nullptr, 0.0)) return absl::CancelledError("cancel requested");
     }
     first[episodes.size()] = n;

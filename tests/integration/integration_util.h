@@ -9,6 +9,7 @@
 #include <grpcpp/grpcpp.h>
 
 #include "metaadapt/v1/demonstration.grpc.pb.h"
+#include "metaadapt/v1/training.pb.h"
 
 namespace metaadapt::testing {
 
@@ -111,6 +112,23 @@ inline int64_t CommittedSteps(const std::vector<v1::RecordAck>& acks, const std:
     if (a.episode_id() == episode) n = std::max(n, a.committed_steps());
   }
   return n;
+}
+
+// A job's progress stream read to its end (TrainPolicy, Adapt,
+// TrainWorldModel, WatchJob), and the status it ended with.
+struct JobStream {
+  grpc::Status status;
+  std::vector<v1::JobProgress> progress;
+  v1::JobProgress last() const { return progress.empty() ? v1::JobProgress() : progress.back(); }
+};
+
+template <typename Reader>
+JobStream Drain(Reader& reader) {
+  JobStream r;
+  v1::JobProgress p;
+  while (reader->Read(&p)) r.progress.push_back(p);
+  r.status = reader->Finish();
+  return r;
 }
 
 }  // namespace metaadapt::testing

@@ -30,20 +30,6 @@ constexpr int kActions = 5;
 // Task shift: inputs overlap, labelling rules differ (SyntheticRuleLabel).
 int Label(int rule, const std::vector<float>& x) { return client::SyntheticRuleLabel(rule, x, kActions); }
 
-struct Result {
-  grpc::Status status;
-  std::vector<v1::JobProgress> progress;
-  v1::JobProgress last() const { return progress.empty() ? v1::JobProgress() : progress.back(); }
-};
-
-template <typename Reader>
-Result Drain(Reader& reader) {
-  Result r;
-  v1::JobProgress p;
-  while (reader->Read(&p)) r.progress.push_back(p);
-  r.status = reader->Finish();
-  return r;
-}
 
 class TrainingTest : public ::testing::Test {
  protected:
@@ -104,7 +90,7 @@ class TrainingTest : public ::testing::Test {
     Record("test-a", 0, 1, 150, 4);  // the test task follows rule a
   }
 
-  Result Train(int64_t steps = 400) {
+  JobStream Train(int64_t steps = 400) {
     grpc::ClientContext context;
     context.set_deadline(In(120));
     v1::TrainPolicyRequest request;
@@ -125,7 +111,7 @@ class TrainingTest : public ::testing::Test {
     return request;
   }
 
-  Result Adapt(const v1::AdaptRequest& request) {
+  JobStream Adapt(const v1::AdaptRequest& request) {
     grpc::ClientContext context;
     context.set_deadline(In(300));
     auto reader = training_->Adapt(&context, request);
@@ -152,7 +138,7 @@ class TrainingTest : public ::testing::Test {
 
 TEST_F(TrainingTest, TrainAdaptFetchWatchAndAuditTheWeights) {
   SetUpTaskShift();
-  Result trained = Train();
+  JobStream trained = Train();
   ASSERT_TRUE(trained.status.ok()) << trained.status.error_message();
   ASSERT_GE(trained.progress.size(), 2u);
   EXPECT_EQ(trained.last().state(), v1::JOB_STATE_SUCCEEDED);
@@ -172,7 +158,7 @@ TEST_F(TrainingTest, TrainAdaptFetchWatchAndAuditTheWeights) {
   v1::Policy pushed;
   std::thread watch_thread([&] { watcher->Read(&pushed); });
 
-  Result adapted = Adapt(AdaptRequest(v1::ADAPT_METHOD_WEIGHTED, 150));
+  JobStream adapted = Adapt(AdaptRequest(v1::ADAPT_METHOD_WEIGHTED, 150));
   ASSERT_TRUE(adapted.status.ok()) << adapted.status.error_message();
   EXPECT_EQ(adapted.last().state(), v1::JOB_STATE_SUCCEEDED);
   EXPECT_EQ(adapted.last().policy_version(), 1);
@@ -224,7 +210,7 @@ TEST_F(TrainingTest, TrainAdaptFetchWatchAndAuditTheWeights) {
   accuracy["weighted"] = adapted.last().test_accuracy();
   for (auto [method, name] : {std::pair{v1::ADAPT_METHOD_DAGGER, "dagger"},
                               std::pair{v1::ADAPT_METHOD_FINETUNE, "finetune"}}) {
-    Result r = Adapt(AdaptRequest(method, 150));
+    JobStream r = Adapt(AdaptRequest(method, 150));
     ASSERT_TRUE(r.status.ok()) << name << ": " << r.status.error_message();
     accuracy[name] = r.last().test_accuracy();
   }
@@ -282,7 +268,7 @@ TEST_F(TrainingTest, CorruptedDemonstrationsGetLessWeightAndThePenaltySpreadsIt)
     request.set_test_task("clean-test");
     request.mutable_parameters()->set_kl_weight(kl_weight);
     request.mutable_parameters()->set_reset_weights(true);
-    Result r = Adapt(request);
+    JobStream r = Adapt(request);
     EXPECT_TRUE(r.status.ok()) << r.status.error_message();
     return r.last().effective_sample_size();
   };
@@ -335,7 +321,7 @@ TEST_F(TrainingTest, CancelledJobPublishesNothingAndSecondJobForATargetIsAborted
   ASSERT_TRUE(reader->Read(&first));
   const std::string job_id = first.job_id();
   // One job per target.
-  Result second = Adapt(AdaptRequest(v1::ADAPT_METHOD_FINETUNE, 10));
+  JobStream second = Adapt(AdaptRequest(v1::ADAPT_METHOD_FINETUNE, 10));
   EXPECT_THAT(second.status, StatusIs(absl::StatusCode::kAborted, HasSubstr(job_id)));
   {
     grpc::ClientContext cancel_context;
@@ -344,7 +330,7 @@ TEST_F(TrainingTest, CancelledJobPublishesNothingAndSecondJobForATargetIsAborted
     v1::Job job;
     ASSERT_TRUE(training_->CancelJob(&cancel_context, cancel, &job).ok());
   }
-  Result rest = Drain(reader);
+  JobStream rest = Drain(reader);
   EXPECT_EQ(rest.status.error_code(), grpc::StatusCode::CANCELLED) << rest.status.error_message();
   EXPECT_EQ(rest.last().state(), v1::JOB_STATE_CANCELLED);
   grpc::Status status;
@@ -438,7 +424,7 @@ TEST_F(TrainingTest, BadRequestsGetClearStatuses) {
   // States whose dimensions disagree.
   ASSERT_TRUE(CreateTask(*demos_, "wide", v1::SPLIT_TRAIN).ok());
   Record("wide", 0, 1, 20, 3, kDim + 2);
-  Result mixed = Train(10);
+  JobStream mixed = Train(10);
   EXPECT_THAT(mixed.status, StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("dimensions disagree")));
   EXPECT_EQ(mixed.last().state(), v1::JOB_STATE_FAILED);
   {

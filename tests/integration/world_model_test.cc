@@ -29,20 +29,6 @@ namespace {
 
 using ::testing::HasSubstr;
 
-struct JobResult {
-  grpc::Status status;
-  std::vector<v1::JobProgress> progress;
-  v1::JobProgress last() const { return progress.empty() ? v1::JobProgress() : progress.back(); }
-};
-
-template <typename Reader>
-JobResult Drain(Reader& reader) {
-  JobResult r;
-  v1::JobProgress p;
-  while (reader->Read(&p)) r.progress.push_back(p);
-  r.status = reader->Finish();
-  return r;
-}
 
 // Tiny sizes: trains in about a second on one core.
 v1::WorldModelParameters TinyParameters() {
@@ -107,13 +93,13 @@ class WorldModelTest : public ::testing::Test {
     ASSERT_OK(recorder->Close(absl::Seconds(60)));
   }
 
-  JobResult TrainWorldModel(const v1::TrainWorldModelRequest& request) {
+  JobStream TrainWorldModel(const v1::TrainWorldModelRequest& request) {
     grpc::ClientContext context;
     context.set_deadline(In(300));
     auto reader = training_->TrainWorldModel(&context, request);
     return Drain(reader);
   }
-  JobResult TrainWorldModel() {
+  JobStream TrainWorldModel() {
     v1::TrainWorldModelRequest request;
     *request.mutable_parameters() = TinyParameters();
     return TrainWorldModel(request);
@@ -160,7 +146,7 @@ class WorldModelTest : public ::testing::Test {
 
 TEST_F(WorldModelTest, TrainsPublishesAndServesTheWorldModel) {
   SetUpTasks();
-  const JobResult job = TrainWorldModel();
+  const JobStream job = TrainWorldModel();
   ASSERT_TRUE(job.status.ok()) << job.status.error_message();
   std::set<std::string> phases;
   for (const v1::JobProgress& p : job.progress) phases.insert(p.world_model().phase());
@@ -239,7 +225,7 @@ TEST_F(WorldModelTest, PoliciesTrainAndAdaptOnWorldModelStates) {
     request.set_states(v1::STATE_INPUT_WORLD_MODEL);
     request.mutable_parameters()->set_steps(50);
     auto reader = training_->TrainPolicy(&context, request);
-    const JobResult r = Drain(reader);
+    const JobStream r = Drain(reader);
     ASSERT_TRUE(r.status.ok()) << r.status.error_message();
   }
   ASSERT_OK_AND_ASSIGN(v1::Policy theta, client::FetchPolicy(*models_, "", 0));
@@ -263,7 +249,7 @@ TEST_F(WorldModelTest, PoliciesTrainAndAdaptOnWorldModelStates) {
   request.set_method(v1::ADAPT_METHOD_WEIGHTED);
   request.mutable_parameters()->set_iterations(20);
   auto reader = training_->Adapt(&context, request);
-  const JobResult r = Drain(reader);
+  const JobStream r = Drain(reader);
   ASSERT_TRUE(r.status.ok()) << r.status.error_message();
   ASSERT_OK_AND_ASSIGN(v1::Policy phi, client::FetchPolicy(*models_, "night", 0));
   EXPECT_EQ(phi.provenance().world_model_version(), 1);
@@ -318,7 +304,7 @@ TEST_F(WorldModelTest, OneWorldModelJobAtATimeAndACancelledOnePublishesNothing) 
   ASSERT_TRUE(reader->Read(&first));
   // A second world-model job is refused; a policy job is another target
   // (it fails for its own reason: there are no states yet).
-  const JobResult second = TrainWorldModel();
+  const JobStream second = TrainWorldModel();
   EXPECT_THAT(second.status, StatusIs(absl::StatusCode::kAborted,
                                       HasSubstr("is already writing the world model")));
   {
@@ -338,7 +324,7 @@ TEST_F(WorldModelTest, OneWorldModelJobAtATimeAndACancelledOnePublishesNothing) 
     v1::Job job;
     ASSERT_TRUE(training_->CancelJob(&c, cancel, &job).ok());
   }
-  const JobResult rest = Drain(reader);
+  const JobStream rest = Drain(reader);
   EXPECT_THAT(rest.status, StatusIs(absl::StatusCode::kCancelled, HasSubstr("cancel")));
   EXPECT_THAT(client::FetchWorldModel(*models_, 0).status(),
               StatusIs(absl::StatusCode::kNotFound, HasSubstr("no world model yet")));

@@ -32,6 +32,7 @@
 #include "common/world_model/world_model.h"
 #include "metaadapt/v1/model.grpc.pb.h"
 #include "metaadapt/v1/training.grpc.pb.h"
+#include "tests/integration/integration_util.h"
 #include "tests/testing/server_process.h"
 #include "tests/testing/status_matchers.h"
 
@@ -262,24 +263,8 @@ TEST_F(PolicyDriverTest, RefusesPoliciesOfOtherStatesOrActions) {
 
 // --- Against the real server. ---
 
-std::chrono::system_clock::time_point In(int seconds) {
-  return std::chrono::system_clock::now() + std::chrono::seconds(seconds);
-}
+using testing::In;
 
-struct Drained {
-  grpc::Status status;
-  std::vector<v1::JobProgress> progress;
-  v1::JobProgress last() const { return progress.empty() ? v1::JobProgress() : progress.back(); }
-};
-
-template <typename Reader>
-Drained Drain(Reader& reader) {
-  Drained d;
-  v1::JobProgress p;
-  while (reader->Read(&p)) d.progress.push_back(p);
-  d.status = reader->Finish();
-  return d;
-}
 
 class TrialServerTest : public ::testing::Test {
  protected:
@@ -343,7 +328,7 @@ TEST_F(TrialServerTest, TrialReadsBackAsAnAgentEpisodeWithTheServersStates) {
     p->set_mdn_epochs(1);
     p->set_vae_batch_size(32);
     auto reader = training_->TrainWorldModel(&context, request);
-    const Drained d = Drain(reader);
+    const testing::JobStream d = testing::Drain(reader);
     ASSERT_TRUE(d.status.ok()) << "TrainWorldModel: " << d.status.error_code() << " "
                                << d.status.error_message();
     ASSERT_EQ(d.last().state(), v1::JOB_STATE_SUCCEEDED) << d.last().DebugString();
@@ -364,7 +349,7 @@ TEST_F(TrialServerTest, TrialReadsBackAsAnAgentEpisodeWithTheServersStates) {
     request.mutable_parameters()->set_steps(50);
     request.mutable_parameters()->set_alpha(0.1f);
     auto reader = training_->TrainPolicy(&context, request);
-    const Drained d = Drain(reader);
+    const testing::JobStream d = testing::Drain(reader);
     ASSERT_TRUE(d.status.ok()) << "TrainPolicy: " << d.status.error_code() << " "
                                << d.status.error_message();
     ASSERT_EQ(d.last().state(), v1::JOB_STATE_SUCCEEDED) << d.last().DebugString();
@@ -527,7 +512,7 @@ TEST_F(TrialServerTest, RefusesAPolicyTrainedOnFeatureVectors) {
     request.set_states(v1::STATE_INPUT_FEATURES);
     request.mutable_parameters()->set_steps(10);
     auto reader = training_->TrainPolicy(&context, request);
-    const Drained d = Drain(reader);
+    const testing::JobStream d = testing::Drain(reader);
     ASSERT_TRUE(d.status.ok()) << d.status.error_message();
     ASSERT_EQ(d.last().policy_version(), 1);
   }
