@@ -166,28 +166,41 @@ int WorldModel::state_dim() const {
   return vae_.architecture().latent + (rnn_ ? rnn_->architecture().hidden : 0);
 }
 
+void WorldModel::EncodeFrames(const FrameSet& frames, int64_t first, int64_t count, MatrixRM* mu,
+                              int batch) {
+  METAADAPT_WM_CHECK(first >= 0 && first + count <= frames.count(), "EncodeFrames: range out of frames");
+  mu->resize(count, vae_.latent());
+  std::vector<int64_t> indices(static_cast<size_t>(std::max(1, batch)));
+  for (int64_t begin = 0; begin < count; begin += batch) {
+    const int64_t rows = std::min<int64_t>(batch, count - begin);
+    std::iota(indices.begin(), indices.begin() + rows, first + begin);
+    x_.resize(rows, vae_.input_size());
+    FramesToBatch(frames, indices.data(), rows, x_);
+    vae_.Encode(x_);
+    mu->middleRows(begin, rows) = vae_.mu();
+  }
+}
+
 absl::Status WorldModel::EpisodeStates(const FrameSet& frames, std::span<const int32_t> actions,
                                        MatrixRM* states, int batch) {
   if (!(frames.shape == input())) {
     return absl::InvalidArgumentError(absl::StrCat("frames: shape ", frames.shape.ToString(),
                                                    ", the world model takes ", input().ToString()));
   }
-  const int64_t steps = frames.count();
-  if (static_cast<int64_t>(actions.size()) != steps) {
-    return absl::InvalidArgumentError(
-        absl::StrCat("actions: ", actions.size(), " for ", steps, " frames"));
-  }
+  EncodeFrames(frames, 0, frames.count(), &mu_, batch);
+  return LatentStates(mu_, actions, states);
+}
+
+absl::Status WorldModel::LatentStates(const ConstMatrixRef& mu, std::span<const int32_t> actions,
+                                      MatrixRM* states) {
+  const int64_t steps = mu.rows();
   const int z = vae_.latent();
-  states->resize(steps, state_dim());
-  std::vector<int64_t> indices(static_cast<size_t>(std::max(1, batch)));
-  for (int64_t begin = 0; begin < steps; begin += batch) {
-    const int64_t rows = std::min<int64_t>(batch, steps - begin);
-    std::iota(indices.begin(), indices.begin() + rows, begin);
-    x_.resize(rows, vae_.input_size());
-    FramesToBatch(frames, indices.data(), rows, x_);
-    vae_.Encode(x_);
-    states->block(begin, 0, rows, z) = vae_.mu();
+  if (mu.cols() != z || static_cast<int64_t>(actions.size()) != steps) {
+    return absl::InvalidArgumentError(absl::StrCat("actions: ", actions.size(), " for ", steps,
+                                                   " frames (latent means of ", mu.cols(), ")"));
   }
+  states->resize(steps, state_dim());
+  states->leftCols(z) = mu;
   if (!rnn_) return absl::OkStatus();
   const MdnRnnArchitecture& a = rnn_->architecture();
   for (int64_t t = 0; t < steps; ++t) {

@@ -83,6 +83,15 @@ class WorldModel {
   // step at a time, as the Agent does.
   absl::Status EpisodeStates(const FrameSet& frames, std::span<const int32_t> actions,
                              MatrixRM* states, int batch = 64);
+  // The second half of EpisodeStates, for latent means already computed
+  // (by the same batched encoding): mu (L x Z) and the actions -> states.
+  absl::Status LatentStates(const ConstMatrixRef& mu, std::span<const int32_t> actions,
+                            MatrixRM* states);
+  // The first half: mu (count x Z) of frames [first, first + count), V in
+  // batches of `batch` from `first` on (EpisodeStates' batching exactly, so
+  // an episode encoded within a larger FrameSet gets the same means).
+  void EncodeFrames(const FrameSet& frames, int64_t first, int64_t count, MatrixRM* mu,
+                    int batch = 64);
 
  private:
   WorldModel(Vae vae, std::optional<MdnRnn> rnn, v1::Preprocessing pre)
@@ -91,7 +100,7 @@ class WorldModel {
   Vae vae_;
   std::optional<MdnRnn> rnn_;
   v1::Preprocessing pre_;
-  MatrixRM x_, input_row_, h_, c_;  // EpisodeStates' scratch
+  MatrixRM x_, mu_, input_row_, h_, c_;  // EpisodeStates' scratch
 };
 
 }  // namespace metaadapt::world_model

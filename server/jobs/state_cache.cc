@@ -104,33 +104,37 @@ absl::Status StateCache::EnsureEpisode(LoadedModel& loaded, int64_t episode_id, 
   ASSIGN_OR_RETURN(const int64_t n, ReadEpisodeFrames(*store_, key, steps, model, frames.pixels.data(),
                                                       &actions));
   frames.pixels.resize(static_cast<size_t>(n * frames.shape.size()));
-  auto states = std::make_shared<learning::MatrixRM>();
-  RETURN_IF_ERROR(model.EpisodeStates(frames, actions, states.get()));
+  learning::MatrixRM states;
+  RETURN_IF_ERROR(model.EpisodeStates(frames, actions, &states));
   *frames_done += n;
 
-  const int64_t version = loaded.version;
+  RETURN_IF_ERROR(Insert(loaded.version, episode_id, states));
+  report.computed_steps += n - cached;
+  report.cached_steps += cached;
+  return absl::OkStatus();
+}
+
+absl::Status StateCache::Insert(int64_t version, int64_t episode_id, const learning::MatrixRM& states) {
+  auto rows = std::make_shared<learning::MatrixRM>(states);
   std::promise<absl::Status> committed;
   store_->Write(
-      [states, version, episode_id](storage::Database& db) -> absl::Status {
+      [rows, version, episode_id](storage::Database& db) -> absl::Status {
         ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(
             "INSERT OR IGNORE INTO step_states(world_model_version, episode_id, idx, state) "
             "VALUES(?, ?, ?, ?)"));
-        for (int64_t t = 0; t < states->rows(); ++t) {
+        for (int64_t t = 0; t < rows->rows(); ++t) {
           q->Reset();
           q->BindInt(1, version);
           q->BindInt(2, episode_id);
           q->BindInt(3, t);
-          q->BindBlob(4, absl::string_view(reinterpret_cast<const char*>(states->row(t).data()),
-                                           sizeof(float) * states->cols()));
+          q->BindBlob(4, absl::string_view(reinterpret_cast<const char*>(rows->row(t).data()),
+                                           sizeof(float) * rows->cols()));
           RETURN_IF_ERROR(q->Run());
         }
         return absl::OkStatus();
       },
       [&committed](const absl::Status& status) { committed.set_value(status); });
-  RETURN_IF_ERROR(committed.get_future().get());
-  report.computed_steps += n - cached;
-  report.cached_steps += cached;
-  return absl::OkStatus();
+  return committed.get_future().get();
 }
 
 absl::StatusOr<EnsureReport> StateCache::Ensure(int64_t version, const std::vector<int64_t>& episode_ids,

@@ -71,6 +71,11 @@ class StateCache {
   void EnsureAsync(int64_t version, std::vector<int64_t> episode_ids,
                    std::function<void(absl::StatusOr<EnsureReport>)> done);
 
+  // Stores states (row t = step t) computed elsewhere, exactly as
+  // EnsureEpisode would have (WorldModel::LatentStates over the same
+  // batched means); rows already cached are kept. Blocks until committed.
+  absl::Status Insert(int64_t version, int64_t episode_id, const learning::MatrixRM& states);
+
   // Queues the episode's states under the latest world model (if any) on
   // the worker; returns at once (called on the store's writer thread).
   void OnEpisodeEnded(int64_t episode_id);

@@ -140,9 +140,6 @@ struct StateChoice {
 
 absl::StatusOr<StateChoice> WorldModelStates(const TrainingDeps& deps, int64_t version,
                                              absl::string_view field) {
-  if (deps.world_models == nullptr || deps.state_cache == nullptr) {
-    return absl::UnimplementedError("this server has no world-model store");
-  }
   absl::StatusOr<v1::WorldModel> header = deps.world_models->GetHeader(version);
   if (!header.ok()) {
     if (version == 0 && absl::IsNotFound(header.status())) {
@@ -175,7 +172,7 @@ absl::StatusOr<StateChoice> ChooseStates(const TrainingDeps& deps, const v1::Tra
     case v1::STATE_INPUT_AUTO: {
       StateChoice features = FeatureStates(deps);
       ASSIGN_OR_RETURN(int64_t rows, features.source->Count(tasks));
-      if (rows > 0 || deps.world_models == nullptr) return features;
+      if (rows > 0) return features;
       ASSIGN_OR_RETURN(int64_t latest, deps.world_models->LatestVersion());
       if (latest == 0) return features;
       ASSIGN_OR_RETURN(StateChoice wm, WorldModelStates(deps, latest, "world_model_version"));

@@ -25,6 +25,7 @@ namespace metaadapt::jobs {
 class StateCache;
 class WorldModelStore;
 
+// What the job kinds use; all required, none owned.
 struct TrainingDeps {
   storage::Store* store = nullptr;
   StateSource* states = nullptr;  // feature vectors

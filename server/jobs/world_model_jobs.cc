@@ -205,9 +205,6 @@ absl::StatusOr<std::string> ReconstructionSheet(world_model::WorldModel& model, 
 
 absl::StatusOr<JobManager::Run> PrepareTrainWorldModel(const TrainingDeps& deps,
                                                        const v1::TrainWorldModelRequest& request) {
-  if (deps.world_models == nullptr || deps.state_cache == nullptr) {
-    return absl::UnimplementedError("this server has no world-model store");
-  }
   // Chosen episodes: their ids, and their tasks (for the action count).
   std::vector<int64_t> episode_ids;
   std::vector<storage::TaskRecord> tasks;
@@ -339,26 +336,15 @@ absl::StatusOr<JobManager::Run> PrepareTrainWorldModel(const TrainingDeps& deps,
                                              vae_rate = p.items_per_second;
                                              return report("vae", 0, &p, p.items_per_second);
                                            }));
+    // The latent means of each episode with its executed actions: M's
+    // training sequences, and (with M) the episodes' states.
+    std::vector<LatentSequence> sequences(episodes.size());
+    for (size_t e = 0; e < episodes.size(); ++e) {
+      model.EncodeFrames(all, first[e], first[e + 1] - first[e], &sequences[e].z);
+      sequences[e].actions = actions[e];
+    }
     double mdn_nll = 0.0;
     if (world_model::MdnRnn* rnn = model.rnn()) {
-      // M on the latent means of each episode, with its executed actions.
-      std::vector<LatentSequence> sequences(episodes.size());
-      constexpr int64_t kBatch = 64;
-      std::vector<int64_t> idx(kBatch);
-      learning::MatrixRM x;
-      for (size_t e = 0; e < episodes.size(); ++e) {
-        const int64_t len = first[e + 1] - first[e];
-        sequences[e].z.resize(len, model.vae().latent());
-        sequences[e].actions = actions[e];
-        for (int64_t b = 0; b < len; b += kBatch) {
-          const int64_t rows = std::min(kBatch, len - b);
-          for (int64_t i = 0; i < rows; ++i) idx[i] = first[e] + b + i;
-          x.resize(rows, all.shape.size());
-          world_model::FramesToBatch(all, idx.data(), rows, x);
-          model.vae().Encode(x);
-          sequences[e].z.middleRows(b, rows) = model.vae().mu();
-        }
-      }
       ASSIGN_OR_RETURN(mdn_nll, world_model::TrainMdnRnn(*rnn, sequences, plan.mdn_options,
                                                          [&](const world_model::TrainProgress& p) {
                                                            return report("mdn_rnn", plan.vae_options.epochs,
@@ -382,9 +368,16 @@ absl::StatusOr<JobManager::Run> PrepareTrainWorldModel(const TrainingDeps& deps,
     p->set_vae_images_per_second(vae_rate);
     ASSIGN_OR_RETURN(int64_t version, deps.world_models->Publish(std::move(message), std::move(sheet)));
 
-    // The states of every stored image step under the new model. Published
+    // The states of every stored image step under the new model: the
+    // training episodes' from their means (the cache's own computation,
+    // without encoding the frames again), then everyone else's. Published
     // already: a cancel here only stops the precomputation (the states are
     // then computed when first needed).
+    for (size_t e = 0; e < episodes.size(); ++e) {
+      learning::MatrixRM states;
+      RETURN_IF_ERROR(model.LatentStates(sequences[e].z, sequences[e].actions, &states));
+      RETURN_IF_ERROR(deps.state_cache->Insert(version, episodes[e].id, states));
+    }
     absl::StatusOr<EnsureReport> cached = deps.state_cache->EnsureAll(
         version, [&](int64_t done, int64_t of, double fps) {
           learning::Progress progress;

@@ -342,9 +342,6 @@ grpc::ServerWriteReactor<v1::WorldModelChunk>* ModelServiceImpl::GetWorldModel(
   if (request->version() < 0) {
     return Refuse<v1::WorldModelChunk>(absl::InvalidArgumentError("version: negative"));
   }
-  if (deps_.world_models == nullptr) {
-    return Refuse<v1::WorldModelChunk>(absl::UnimplementedError("this server has no world-model store"));
-  }
   std::vector<v1::WorldModelChunk> chunks;
   if (request->metadata_only()) {
     absl::StatusOr<v1::WorldModel> header = deps_.world_models->GetHeader(request->version());
@@ -373,9 +370,6 @@ grpc::ServerWriteReactor<v1::WorldModelChunk>* ModelServiceImpl::GetWorldModel(
 grpc::ServerUnaryReactor* ModelServiceImpl::ListWorldModels(grpc::CallbackServerContext* context,
                                                             const v1::ListWorldModelsRequest* request,
                                                             v1::ListWorldModelsResponse* response) {
-  if (deps_.world_models == nullptr) {
-    return FinishNow(context, absl::UnimplementedError("this server has no world-model store"));
-  }
   absl::StatusOr<std::vector<v1::WorldModel>> models = deps_.world_models->List();
   if (models.ok()) {
     for (v1::WorldModel& m : *models) *response->add_world_models() = std::move(m);
@@ -390,9 +384,6 @@ grpc::ServerWriteReactor<v1::StatesChunk>* ModelServiceImpl::ReadStates(
         request->world_model_version() < 0 ? "world_model_version: negative"
         : request->start_index() < 0       ? "start_index: negative"
                                            : "limit: negative"));
-  }
-  if (deps_.world_models == nullptr || deps_.state_cache == nullptr) {
-    return Refuse<v1::StatesChunk>(absl::UnimplementedError("this server has no world-model store"));
   }
   absl::StatusOr<v1::WorldModel> header = deps_.world_models->GetHeader(request->world_model_version());
   if (!header.ok()) return Refuse<v1::StatesChunk>(header.status());
