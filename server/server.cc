@@ -90,6 +90,7 @@ void Server::Shutdown() {
     health->SetServingStatus(false);
   }
   demonstrations_->BeginShutdown(options_.shutdown_grace);
+  state_cache_->Stop();
   // Running jobs end as FAILED ("interrupted"); they publish nothing.
   jobs_->Shutdown();
   grpc_server_->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(2));

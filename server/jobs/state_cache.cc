@@ -145,6 +145,7 @@ absl::StatusOr<EnsureReport> StateCache::Ensure(int64_t version, const std::vect
   int64_t frames = 0;
   const auto start = std::chrono::steady_clock::now();
   for (size_t i = 0; i < episode_ids.size(); ++i) {
+    if (stopping_.load()) return absl::UnavailableError("server is shutting down");
     RETURN_IF_ERROR(EnsureEpisode(*loaded, episode_ids[i], report, &frames));
     if (progress) {
       const double seconds =
@@ -182,6 +183,7 @@ void StateCache::EnsureAsync(int64_t version, std::vector<int64_t> episode_ids,
 
 void StateCache::OnEpisodeEnded(int64_t episode_id) {
   background_.Schedule([this, episode_id] {
+    if (stopping_.load()) return;
     absl::StatusOr<int64_t> latest = models_->LatestVersion();
     if (!latest.ok() || *latest == 0) return;
     absl::StatusOr<EnsureReport> report = Ensure(*latest, {episode_id});

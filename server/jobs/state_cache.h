@@ -57,6 +57,11 @@ class StateCache {
   StateCache(storage::Store* store, WorldModelStore* models);
   ~StateCache();  // waits for background work
 
+  // Server shutdown: computations stop at the next episode boundary with
+  // UNAVAILABLE, and background work is dropped, so that streams waiting
+  // for states end promptly.
+  void Stop() { stopping_.store(true); }
+
   // Called after each episode with (episodes done, episodes, frames/s);
   // returns false to stop (CANCELLED).
   using Progress = std::function<bool(int64_t, int64_t, double)>;
@@ -96,6 +101,7 @@ class StateCache {
   storage::Store* const store_;
   WorldModelStore* const models_;
   absl::Mutex mu_;  // one computation at a time
+  std::atomic<bool> stopping_{false};
   ThreadPool background_;
 };
 
