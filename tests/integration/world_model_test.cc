@@ -62,6 +62,9 @@ class WorldModelTest : public ::testing::Test {
     server_ = std::make_unique<ServerProcess>(METAADAPT_SERVER_BINARY, dir_ + "/db.sqlite",
                                               std::vector<std::string>{"--job_threads=1"});
     ASSERT_OK(server_->Start());
+    Connect();
+  }
+  void Connect() {
     channel_ = grpc::CreateChannel(server_->address(), grpc::InsecureChannelCredentials());
     demos_ = v1::DemonstrationService::NewStub(channel_);
     training_ = v1::TrainingService::NewStub(channel_);
@@ -330,6 +333,52 @@ TEST_F(WorldModelTest, OneWorldModelJobAtATimeAndACancelledOnePublishesNothing) 
               StatusIs(absl::StatusCode::kNotFound, HasSubstr("no world model yet")));
   // The target is free again.
   EXPECT_TRUE(TrainWorldModel().status.ok());
+}
+
+TEST_F(WorldModelTest, ACrashMidJobLeavesThePublishedModelAndItsStates) {
+  SetUpTasks();
+  ASSERT_TRUE(TrainWorldModel().status.ok());
+  std::vector<v1::StepState> before;
+  ASSERT_TRUE(ReadStates("track-b-2-1", 1, &before).ok());
+  std::string job_id;
+  {
+    v1::TrainWorldModelRequest request;
+    *request.mutable_parameters() = TinyParameters();
+    request.mutable_parameters()->set_vae_epochs(5000);
+    grpc::ClientContext context;
+    context.set_deadline(In(60));
+    auto reader = training_->TrainWorldModel(&context, request);
+    v1::JobProgress p;
+    ASSERT_TRUE(reader->Read(&p));
+    job_id = p.job_id();
+    context.TryCancel();  // the job outlives the stream
+    (void)reader->Finish();
+  }
+  server_->Kill();  // a crash mid-job
+  ASSERT_OK(server_->Start());
+  Connect();
+  {
+    grpc::ClientContext context;
+    context.set_deadline(In(10));
+    v1::GetJobRequest get;
+    get.set_job_id(job_id);
+    v1::Job job;
+    ASSERT_TRUE(training_->GetJob(&context, get, &job).ok());
+    EXPECT_EQ(job.kind(), v1::JOB_KIND_TRAIN_WORLD_MODEL);
+    EXPECT_EQ(job.state(), v1::JOB_STATE_FAILED);
+    EXPECT_THAT(job.error(), HasSubstr("interrupted"));
+  }
+  ASSERT_OK_AND_ASSIGN(v1::WorldModel latest, client::FetchWorldModel(*models_, 0));
+  EXPECT_EQ(latest.version(), 1);
+  std::vector<v1::StepState> after;
+  ASSERT_TRUE(ReadStates("track-b-2-1", 1, &after).ok());
+  ASSERT_EQ(after.size(), before.size());
+  for (size_t i = 0; i < after.size(); ++i) {
+    for (int j = 0; j < after[i].state_size(); ++j) ASSERT_EQ(after[i].state(j), before[i].state(j));
+  }
+  const JobStream next = TrainWorldModel();
+  ASSERT_TRUE(next.status.ok()) << next.status.error_message();
+  EXPECT_EQ(next.last().world_model_version(), 2);
 }
 
 TEST_F(WorldModelTest, BadRequestsGetClearStatusesAndChangeNothing) {
