@@ -14,6 +14,10 @@
 //        the world model's header (JSON) and its reconstruction sheet
 //   metaadapt-ctl train-policy --server=... [--tasks=a,b] [--policy_steps=N]
 //        TrainPolicy (theta*) on the states AUTO picks
+//   metaadapt-ctl adapt --server=... --test_task=T [--method=weighted --tasks=a,b
+//        --iterations=N --beta --gamma --scale_free_gamma --kl_weight]
+//        Adapt theta* to T (on the states theta* was trained on)
+#include <algorithm>
 #include <cstdio>
 #include <string>
 
@@ -51,6 +55,15 @@ ABSL_FLAG(int64_t, max_frames, 0, "train-world-model: train V on at most this ma
 ABSL_FLAG(bool, model_free, false, "train-world-model: s = z only (no M)");
 ABSL_FLAG(int64_t, version, 0, "world-model: version (0: the latest)");
 ABSL_FLAG(std::string, sheet, "", "world-model: write the reconstruction sheet PNG here");
+ABSL_FLAG(std::string, test_task, "", "adapt: the TEST task to adapt to");
+ABSL_FLAG(std::string, method, "weighted", "adapt: weighted, dagger or finetune");
+ABSL_FLAG(int64_t, iterations, 0, "adapt: outer iterations (0: the server's default, 4000)");
+ABSL_FLAG(int64_t, base_version, 0, "adapt: the global policy to start from (0: the latest)");
+ABSL_FLAG(double, beta, 0, "adapt: policy step size (0: the server's default, 0.01)");
+ABSL_FLAG(double, gamma, 0, "adapt: p step size (0: the server's default, 0.05)");
+ABSL_FLAG(bool, scale_free_gamma, false, "adapt: step p by gamma * N");
+ABSL_FLAG(double, kl_weight, 0, "adapt: KL(P || uniform) penalty");
+ABSL_FLAG(bool, reset_weights, false, "adapt: start from p = 0, not the task's stored weights");
 ABSL_FLAG(int64_t, policy_steps, 0, "train-policy: SGD steps (0: the server's default, 3000)");
 
 namespace metaadapt {
@@ -149,6 +162,30 @@ absl::Status Stats(const std::string& target) {
 // Three TRAIN tasks whose inputs overlap but whose labelling rules differ,
 // and a TEST task that follows the first rule (PAPER.md section 6, claim 1's
 // setting without the noise): the weights should find the first task.
+// The summary of a test task's importance weights: ESS and the P mass on
+// each training task, against the uniform share.
+absl::Status PrintWeights(v1::ModelService::Stub& models, const std::string& test) {
+  grpc::ClientContext context;
+  v1::GetImportanceWeightsRequest request;
+  request.set_test_task(test);
+  request.set_limit(1);
+  auto reader = models.GetImportanceWeights(&context, request);
+  v1::ImportanceWeightsChunk chunk;
+  while (reader->Read(&chunk)) {
+    if (!chunk.has_summary()) continue;
+    const v1::WeightsSummary& summary = chunk.summary();
+    std::printf("importance weights of the last run over %lld training steps, ESS %.1f:\n",
+                static_cast<long long>(summary.samples()), summary.effective_sample_size());
+    std::vector<std::pair<std::string, double>> mass(summary.mass_per_task().begin(),
+                                                     summary.mass_per_task().end());
+    std::sort(mass.begin(), mass.end());
+    for (const auto& [name, m] : mass) {
+      std::printf("  P mass on %-24s %.3f (uniform share %.3f)\n", name.c_str(), m, 1.0 / mass.size());
+    }
+  }
+  return FromGrpcStatus(reader->Finish());
+}
+
 absl::Status AdaptDemo(const std::string& target) {
   auto channel = grpc::CreateChannel(target, grpc::InsecureChannelCredentials());
   auto demos = v1::DemonstrationService::NewStub(channel);
@@ -242,23 +279,7 @@ absl::Status AdaptDemo(const std::string& target) {
                 static_cast<long long>(done.policy_version()), test.c_str(), done.test_accuracy(),
                 done.effective_sample_size());
   }
-  grpc::ClientContext context;
-  v1::GetImportanceWeightsRequest request;
-  request.set_test_task(test);
-  request.set_limit(1);
-  auto reader = models->GetImportanceWeights(&context, request);
-  v1::ImportanceWeightsChunk chunk;
-  while (reader->Read(&chunk)) {
-    if (!chunk.has_summary()) continue;
-    std::printf("importance weights of the last run over %lld training steps, ESS %.1f:\n",
-                static_cast<long long>(chunk.summary().samples()), chunk.summary().effective_sample_size());
-    for (const std::string& name : train) {
-      const auto& mass = chunk.summary().mass_per_task();
-      std::printf("  P mass on %-24s %.3f (uniform share 0.333)\n", name.c_str(),
-                  mass.contains(name) ? mass.at(name) : 0.0);
-    }
-  }
-  return FromGrpcStatus(reader->Finish());
+  return PrintWeights(*models, test);
 }
 
 absl::Status Tasks(const std::string& target) {
@@ -362,14 +383,57 @@ absl::Status TrainPolicy(const std::string& target) {
   return absl::OkStatus();
 }
 
+absl::Status Adapt(const std::string& target) {
+  auto channel = grpc::CreateChannel(target, grpc::InsecureChannelCredentials());
+  auto training = v1::TrainingService::NewStub(channel);
+  auto models = v1::ModelService::NewStub(channel);
+  const std::string test = absl::GetFlag(FLAGS_test_task);
+  const std::string method = absl::GetFlag(FLAGS_method);
+  v1::AdaptRequest request;
+  request.set_test_task(test);
+  request.set_base_version(absl::GetFlag(FLAGS_base_version));
+  if (method == "weighted") {
+    request.set_method(v1::ADAPT_METHOD_WEIGHTED);
+  } else if (method == "dagger") {
+    request.set_method(v1::ADAPT_METHOD_DAGGER);
+  } else if (method == "finetune") {
+    request.set_method(v1::ADAPT_METHOD_FINETUNE);
+  } else {
+    return absl::InvalidArgumentError(
+        absl::StrCat("--method: '", method, "' is not weighted, dagger or finetune"));
+  }
+  for (const std::string& t : TaskList()) request.add_train_tasks(t);
+  v1::AdaptParameters* p = request.mutable_parameters();
+  p->set_iterations(absl::GetFlag(FLAGS_iterations));
+  p->set_beta(static_cast<float>(absl::GetFlag(FLAGS_beta)));
+  p->set_gamma(static_cast<float>(absl::GetFlag(FLAGS_gamma)));
+  p->set_scale_free_gamma(absl::GetFlag(FLAGS_scale_free_gamma));
+  p->set_kl_weight(static_cast<float>(absl::GetFlag(FLAGS_kl_weight)));
+  p->set_reset_weights(absl::GetFlag(FLAGS_reset_weights));
+  grpc::ClientContext context;
+  auto reader = training->Adapt(&context, request);
+  v1::JobProgress progress, last;
+  while (reader->Read(&progress)) last = progress;
+  RETURN_IF_ERROR(FromGrpcStatus(reader->Finish()));
+  ASSIGN_OR_RETURN(v1::Policy policy, client::FetchPolicy(*models, test, last.policy_version()));
+  std::printf("%s -> policy version %lld of '%s' (%lld D_test, %lld D_train samples): D_test accuracy %.3f, "
+              "ESS %.1f, %.1f s\n",
+              method.c_str(), static_cast<long long>(policy.version()), test.c_str(),
+              static_cast<long long>(policy.provenance().test_samples()),
+              static_cast<long long>(policy.provenance().train_samples()), last.test_accuracy(),
+              last.effective_sample_size(), last.elapsed_seconds());
+  if (request.method() == v1::ADAPT_METHOD_WEIGHTED) return PrintWeights(*models, test);
+  return absl::OkStatus();
+}
+
 }  // namespace
 }  // namespace metaadapt
 
 int main(int argc, char** argv) {
-  absl::SetProgramUsageMessage("metaadapt-ctl wait|demo|adapt-demo|stats|tasks|train-world-model|world-model|train-policy --server=HOST:PORT");
+  absl::SetProgramUsageMessage("metaadapt-ctl wait|demo|adapt-demo|stats|tasks|train-world-model|world-model|train-policy|adapt --server=HOST:PORT");
   std::vector<char*> args = absl::ParseCommandLine(argc, argv);
   if (args.size() != 2) {
-    std::fprintf(stderr, "usage: metaadapt-ctl wait|demo|adapt-demo|stats|tasks|train-world-model|world-model|train-policy --server=HOST:PORT\n");
+    std::fprintf(stderr, "usage: metaadapt-ctl wait|demo|adapt-demo|stats|tasks|train-world-model|world-model|train-policy|adapt --server=HOST:PORT\n");
     return 2;
   }
   const std::string command = args[1];
@@ -391,6 +455,8 @@ int main(int argc, char** argv) {
     status = metaadapt::WorldModel(server);
   } else if (command == "train-policy") {
     status = metaadapt::TrainPolicy(server);
+  } else if (command == "adapt") {
+    status = metaadapt::Adapt(server);
   } else {
     std::fprintf(stderr, "metaadapt-ctl: unknown command '%s'\n", command.c_str());
     return 2;

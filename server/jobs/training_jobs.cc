@@ -353,8 +353,8 @@ absl::StatusOr<JobManager::Run> PrepareAdapt(const TrainingDeps& deps, const v1:
   ASSIGN_OR_RETURN(int64_t test_rows, states.source->Count({*test_task}));
   if (test_rows == 0) {
     return absl::FailedPreconditionError(absl::StrCat(
-        "D_test is empty: no labelled steps with ", states.Describe(), " on '", request.test_task(),
-        "'; record a trial on it first"));
+        "D_test is empty: no labelled steps with ", states.Describe(), " (what base policy version ",
+        base->version(), " takes) on '", request.test_task(), "'; record a trial on it first"));
   }
   if (needs_train) {
     ASSIGN_OR_RETURN(int64_t train_rows, states.source->Count(train_tasks));
