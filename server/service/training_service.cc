@@ -13,7 +13,6 @@
 #include "server/jobs/state_cache.h"
 #include "server/jobs/world_model_jobs.h"
 #include "server/jobs/world_model_store.h"
-#include "common/hash.h"
 
 namespace metaadapt::service {
 namespace {
