@@ -74,8 +74,7 @@ absl::StatusOr<int> Agent::Act(const cv::Mat& rgb) {
   if (pending_action_ >= 0) Advance(pending_action_);
   pending_action_ = -1;
   RETURN_IF_ERROR(model_.Preprocess(rgb, chw_.data()));
-  constexpr float kScale = 1.0f / 255.0f;
-  for (size_t i = 0; i < chw_.size(); ++i) x_.data()[i] = static_cast<float>(chw_[i]) * kScale;
+  world_model::ToUnitRange(chw_.data(), static_cast<int64_t>(chw_.size()), x_.data());
   world_model::Vae& vae = model_.vae();
   vae.Encode(x_);
   const int z = vae.latent();
@@ -128,12 +127,13 @@ absl::StatusOr<v1::WorldModel> FetchWorldModel(v1::ModelService::Stub& stub, int
 }
 
 absl::StatusOr<v1::Policy> FetchPolicy(v1::ModelService::Stub& stub, const std::string& task,
-                                       int64_t version, int64_t timeout_ms) {
+                                       int64_t version, int64_t timeout_ms, bool metadata_only) {
   grpc::ClientContext context;
   context.set_deadline(std::chrono::system_clock::now() + std::chrono::milliseconds(timeout_ms));
   v1::GetPolicyRequest request;
   request.set_task(task);
   request.set_version(version);
+  request.set_metadata_only(metadata_only);
   v1::Policy policy;
   RETURN_IF_ERROR(FromGrpcStatus(stub.GetPolicy(&context, request, &policy)));
   return policy;

@@ -83,9 +83,11 @@ class Agent {
 absl::StatusOr<v1::WorldModel> FetchWorldModel(v1::ModelService::Stub& stub, int64_t version,
                                                std::string* sheet_png = nullptr,
                                                int64_t timeout_ms = 60000);
-// A task's policy ("" for the global theta*), version 0: the latest.
+// A task's policy ("" for the global theta*), version 0: the latest;
+// metadata_only leaves the parameters out (provenance only).
 absl::StatusOr<v1::Policy> FetchPolicy(v1::ModelService::Stub& stub, const std::string& task,
-                                       int64_t version, int64_t timeout_ms = 10000);
+                                       int64_t version, int64_t timeout_ms = 10000,
+                                       bool metadata_only = false);
 
 }  // namespace metaadapt::client
 

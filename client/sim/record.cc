@@ -213,13 +213,8 @@ absl::StatusOr<v1::Policy> FetchTrialPolicy(v1::ModelService::Stub& stub, const 
   // Whether the task has a policy at all (NOT_FOUND also for a task the
   // server does not know yet); a missing version of an existing task's
   // policy is an error, not a fallback.
-  grpc::ClientContext context;
-  context.set_deadline(std::chrono::system_clock::now() + std::chrono::seconds(10));
-  v1::GetPolicyRequest request;
-  request.set_task(options.task);
-  request.set_metadata_only(true);
-  v1::Policy latest;
-  const absl::Status has = FromGrpcStatus(stub.GetPolicy(&context, request, &latest));
+  const absl::Status has =
+      client::FetchPolicy(stub, options.task, 0, /*timeout_ms=*/10000, /*metadata_only=*/true).status();
   if (!has.ok() && has.code() != absl::StatusCode::kNotFound) return has;
   CliOptions chosen = options;
   chosen.policy_task = has.ok() ? options.task : "";

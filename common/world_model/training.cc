@@ -34,14 +34,16 @@ double ModelOptimizer::Step(const std::vector<ParameterTensor>& tensors, float c
   return norm;
 }
 
+void ToUnitRange(const uint8_t* src, int64_t n, float* dst) {
+  constexpr float kScale = 1.0f / 255.0f;
+  for (int64_t i = 0; i < n; ++i) dst[i] = static_cast<float>(src[i]) * kScale;
+}
+
 void FramesToBatch(const FrameSet& frames, const int64_t* indices, int64_t rows, MatrixRef x) {
   const int64_t d = frames.shape.size();
   METAADAPT_WM_CHECK(x.rows() == rows && x.cols() == d, "FramesToBatch: x must be rows x C H W");
-  constexpr float kScale = 1.0f / 255.0f;
   for (int64_t r = 0; r < rows; ++r) {
-    const uint8_t* src = frames.pixels.data() + indices[r] * d;
-    float* dst = x.row(r).data();
-    for (int64_t i = 0; i < d; ++i) dst[i] = static_cast<float>(src[i]) * kScale;
+    ToUnitRange(frames.pixels.data() + indices[r] * d, d, x.row(r).data());
   }
 }
 

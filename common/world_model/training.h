@@ -42,6 +42,9 @@ struct FrameSet {
   int64_t count() const { return shape.size() == 0 ? 0 : static_cast<int64_t>(pixels.size()) / shape.size(); }
 };
 
+// dst[i] = src[i] / 255 for i < n: a preprocessed frame as V's input.
+void ToUnitRange(const uint8_t* src, int64_t n, float* dst);
+
 // Frames [begin, begin + rows) of `frames` (by index list), scaled to
 // [0, 1] into x (rows x C H W).
 void FramesToBatch(const FrameSet& frames, const int64_t* indices, int64_t rows, MatrixRef x);
