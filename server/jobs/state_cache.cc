@@ -106,14 +106,14 @@ absl::Status StateCache::EnsureEpisode(LoadedModel& loaded, int64_t episode_id, 
   RETURN_IF_ERROR(model.EpisodeStates(frames, actions, &states));
   *frames_done += n;
 
-  RETURN_IF_ERROR(Insert(loaded.version, episode_id, states));
+  RETURN_IF_ERROR(Insert(loaded.version, episode_id, std::move(states)));
   report.computed_steps += n - cached;
   report.cached_steps += cached;
   return absl::OkStatus();
 }
 
-absl::Status StateCache::Insert(int64_t version, int64_t episode_id, const learning::MatrixRM& states) {
-  auto rows = std::make_shared<learning::MatrixRM>(states);
+absl::Status StateCache::Insert(int64_t version, int64_t episode_id, learning::MatrixRM states) {
+  auto rows = std::make_shared<learning::MatrixRM>(std::move(states));
   std::promise<absl::Status> committed;
   store_->Write(
       [rows, version, episode_id](storage::Database& db) -> absl::Status {

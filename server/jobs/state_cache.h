@@ -79,7 +79,7 @@ class StateCache {
   // Stores states (row t = step t) computed elsewhere, exactly as
   // EnsureEpisode would have (WorldModel::LatentStates over the same
   // batched means); rows already cached are kept. Blocks until committed.
-  absl::Status Insert(int64_t version, int64_t episode_id, const learning::MatrixRM& states);
+  absl::Status Insert(int64_t version, int64_t episode_id, learning::MatrixRM states);
 
   // Queues the episode's states under the latest world model (if any) on
   // the worker; returns at once (called on the store's writer thread).

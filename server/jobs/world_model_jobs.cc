@@ -376,7 +376,7 @@ absl::StatusOr<JobManager::Run> PrepareTrainWorldModel(const TrainingDeps& deps,
     for (size_t e = 0; e < episodes.size(); ++e) {
       learning::MatrixRM states;
       RETURN_IF_ERROR(model.LatentStates(sequences[e].z, sequences[e].actions, &states));
-      RETURN_IF_ERROR(deps.state_cache->Insert(version, episodes[e].id, states));
+      RETURN_IF_ERROR(deps.state_cache->Insert(version, episodes[e].id, std::move(states)));
     }
     absl::StatusOr<EnsureReport> cached = deps.state_cache->EnsureAll(
         version, [&](int64_t done, int64_t of, double fps) {

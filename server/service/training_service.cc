@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <deque>
 #include <numeric>
+#include <optional>
 
 #include "absl/container/flat_hash_map.h"
 #include "absl/strings/str_cat.h"
@@ -386,38 +387,28 @@ grpc::ServerWriteReactor<v1::StatesChunk>* ModelServiceImpl::ReadStates(
   }
   absl::StatusOr<v1::WorldModel> header = deps_.world_models->GetHeader(request->world_model_version());
   if (!header.ok()) return Refuse<v1::StatesChunk>(header.status());
-  int64_t id = 0, kind = 0, width = 0, height = 0;
-  absl::Status read = deps_.store->Read([&](storage::Database& db) -> absl::Status {
-    ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(
-        "SELECT id, IFNULL(obs_kind, 0), IFNULL(obs_width, 0), IFNULL(obs_height, 0) FROM episodes "
-        "WHERE episode_key = ?"));
-    q->BindText(1, request->episode_id());
-    ASSIGN_OR_RETURN(bool row, q->Step());
-    if (row) {
-      id = q->ColumnInt(0);
-      kind = q->ColumnInt(1);
-      width = q->ColumnInt(2);
-      height = q->ColumnInt(3);
-    }
-    return absl::OkStatus();
-  });
-  if (!read.ok()) return Refuse<v1::StatesChunk>(read);
-  if (id == 0) {
+  absl::StatusOr<std::optional<storage::EpisodeSnapshot>> episode =
+      deps_.store->LoadEpisode(request->episode_id());
+  if (!episode.ok()) return Refuse<v1::StatesChunk>(episode.status());
+  if (!episode->has_value()) {
     return Refuse<v1::StatesChunk>(
         absl::NotFoundError(absl::StrCat("episode '", request->episode_id(), "' not found")));
   }
-  if (kind == static_cast<int64_t>(storage::ObsKind::kFeatures) || kind == 0) {
+  const std::optional<storage::EpisodeShape>& shape = (*episode)->shape;
+  if (!shape.has_value() || shape->kind == storage::ObsKind::kFeatures) {
     return Refuse<v1::StatesChunk>(absl::FailedPreconditionError(absl::StrCat(
         "episode '", request->episode_id(), "' has no frames (",
-        kind == 0 ? "no steps yet" : "feature vectors", "): only image steps have world-model states")));
+        shape.has_value() ? "feature vectors" : "no steps yet",
+        "): only image steps have world-model states")));
   }
   const v1::Preprocessing& pre = header->preprocessing();
-  if (width != pre.frame_width() || height != pre.frame_height()) {
+  if (shape->width != pre.frame_width() || shape->height != pre.frame_height()) {
     return Refuse<v1::StatesChunk>(absl::FailedPreconditionError(absl::StrCat(
-        "episode '", request->episode_id(), "' has frames of ", width, "x", height,
+        "episode '", request->episode_id(), "' has frames of ", shape->width, "x", shape->height,
         "; world model version ", header->version(), " takes ", pre.frame_width(), "x",
         pre.frame_height())));
   }
+  const int64_t id = (*episode)->id;
   // Missing states are computed on the cache's worker, not here.
   auto* writer = new QueueWriter<v1::StatesChunk>();
   jobs::StateCache* cache = deps_.state_cache;
