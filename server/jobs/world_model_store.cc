@@ -11,6 +11,13 @@
 namespace metaadapt::jobs {
 namespace {
 
+absl::Status ParseHeader(absl::string_view blob, int64_t version, v1::WorldModel* header) {
+  if (!header->ParseFromArray(blob.data(), static_cast<int>(blob.size()))) {
+    return absl::DataLossError(absl::StrCat("world model header of version ", version, " is corrupt"));
+  }
+  return absl::OkStatus();
+}
+
 absl::Status NotFound(int64_t version) {
   return absl::NotFoundError(version == 0
                                  ? std::string("no world model yet: run TrainWorldModel first")
@@ -59,44 +66,34 @@ absl::StatusOr<int64_t> WorldModelStore::LatestVersion() {
   return version;
 }
 
-absl::StatusOr<v1::WorldModel> WorldModelStore::GetHeader(int64_t version) {
-  v1::WorldModel header;
+absl::Status WorldModelStore::ReadVersion(int64_t version, absl::string_view columns,
+                                          const std::function<absl::Status(storage::Statement&)>& row) {
   bool found = false;
   RETURN_IF_ERROR(store_->Read([&](storage::Database& db) -> absl::Status {
-    ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(
-        "SELECT header FROM world_models WHERE ?1 = 0 OR version = ?1 ORDER BY version DESC LIMIT 1"));
+    ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(absl::StrCat(
+        "SELECT ", columns, " FROM world_models WHERE ?1 = 0 OR version = ?1 ORDER BY version DESC LIMIT 1")));
     q->BindInt(1, version);
     ASSIGN_OR_RETURN(found, q->Step());
-    if (found) {
-      const absl::string_view blob = q->ColumnBlob(0);
-      if (!header.ParseFromArray(blob.data(), static_cast<int>(blob.size()))) {
-        return absl::DataLossError(absl::StrCat("world model header of version ", version, " is corrupt"));
-      }
-    }
-    return absl::OkStatus();
+    return found ? row(*q) : absl::OkStatus();
   }));
-  if (!found) return NotFound(version);
+  return found ? absl::OkStatus() : NotFound(version);
+}
+
+absl::StatusOr<v1::WorldModel> WorldModelStore::GetHeader(int64_t version) {
+  v1::WorldModel header;
+  RETURN_IF_ERROR(ReadVersion(version, "header", [&](storage::Statement& q) {
+    return ParseHeader(q.ColumnBlob(0), version, &header);
+  }));
   return header;
 }
 
 absl::StatusOr<SerializedWorldModel> WorldModelStore::GetSerialized(int64_t version) {
   SerializedWorldModel out;
-  bool found = false;
-  RETURN_IF_ERROR(store_->Read([&](storage::Database& db) -> absl::Status {
-    ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(
-        "SELECT header, model, model_xxh64 FROM world_models WHERE ?1 = 0 OR version = ?1 "
-        "ORDER BY version DESC LIMIT 1"));
-    q->BindInt(1, version);
-    ASSIGN_OR_RETURN(found, q->Step());
-    if (found) {
-      const absl::string_view header = q->ColumnBlob(0);
-      out.header.ParseFromArray(header.data(), static_cast<int>(header.size()));
-      out.bytes = std::string(q->ColumnBlob(1));
-      out.xxh64 = static_cast<uint64_t>(q->ColumnInt(2));
-    }
-    return absl::OkStatus();
+  RETURN_IF_ERROR(ReadVersion(version, "header, model, model_xxh64", [&](storage::Statement& q) {
+    out.bytes = std::string(q.ColumnBlob(1));
+    out.xxh64 = static_cast<uint64_t>(q.ColumnInt(2));
+    return ParseHeader(q.ColumnBlob(0), version, &out.header);
   }));
-  if (!found) return NotFound(version);
   if (Hash64(out.bytes) != out.xxh64) {
     return absl::DataLossError(absl::StrCat("world model version ", out.header.version(),
                                             ": stored bytes do not match their hash"));
@@ -106,17 +103,10 @@ absl::StatusOr<SerializedWorldModel> WorldModelStore::GetSerialized(int64_t vers
 
 absl::StatusOr<std::string> WorldModelStore::GetSheet(int64_t version) {
   std::string sheet;
-  bool found = false;
-  RETURN_IF_ERROR(store_->Read([&](storage::Database& db) -> absl::Status {
-    ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(
-        "SELECT IFNULL(reconstruction_sheet, x'') FROM world_models WHERE ?1 = 0 OR version = ?1 "
-        "ORDER BY version DESC LIMIT 1"));
-    q->BindInt(1, version);
-    ASSIGN_OR_RETURN(found, q->Step());
-    if (found) sheet = std::string(q->ColumnBlob(0));
+  RETURN_IF_ERROR(ReadVersion(version, "IFNULL(reconstruction_sheet, x'')", [&](storage::Statement& q) {
+    sheet = std::string(q.ColumnBlob(0));
     return absl::OkStatus();
   }));
-  if (!found) return NotFound(version);
   return sheet;
 }
 
@@ -128,8 +118,7 @@ absl::StatusOr<std::vector<v1::WorldModel>> WorldModelStore::List() {
     while (true) {
       ASSIGN_OR_RETURN(bool row, q->Step());
       if (!row) break;
-      const absl::string_view blob = q->ColumnBlob(0);
-      out.emplace_back().ParseFromArray(blob.data(), static_cast<int>(blob.size()));
+      RETURN_IF_ERROR(ParseHeader(q->ColumnBlob(0), 0, &out.emplace_back()));
     }
     return absl::OkStatus();
   }));

@@ -14,6 +14,7 @@
 #define METAADAPT_SERVER_JOBS_WORLD_MODEL_STORE_H_
 
 #include <cstdint>
+#include <functional>
 #include <list>
 #include <memory>
 #include <string>
@@ -64,6 +65,11 @@ class WorldModelStore {
   absl::StatusOr<std::shared_ptr<LoadedModel>> Load(int64_t version) ABSL_LOCKS_EXCLUDED(mu_);
 
  private:
+  // Runs `row` on the row of `version` (0: the latest) with `columns`
+  // selected; NOT_FOUND if there is none.
+  absl::Status ReadVersion(int64_t version, absl::string_view columns,
+                           const std::function<absl::Status(storage::Statement&)>& row);
+
   static constexpr size_t kKeptModels = 2;
   storage::Store* const store_;
   ThreadPool* const pool_;
