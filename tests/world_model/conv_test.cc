@@ -131,26 +131,31 @@ const ConvCase kConvCases[] = {
     {{5, 16, 13}, 6, 4, 2},
 };
 
+// One layer (Conv2d or ConvTranspose2d) on a case against its loop
+// reference: outputs, input gradient, weight and bias gradients.
+template <typename Layer, typename Reference>
+void ExpectMatchesReference(const ConvCase& cc, std::mt19937& rng, const Reference& reference) {
+  const ConvOptions opt{cc.input, cc.out_channels, cc.kernel, cc.stride, Activation::kNone};
+  ASSERT_OK_AND_ASSIGN(Layer layer, Layer::Create(opt));
+  layer.Initialize(rng);
+  const MatrixRM x = Random(3, cc.input.size(), rng);
+  const MatrixRM y = layer.Forward(x);
+  const MatrixRM dy = Random(3, y.cols(), rng);
+  layer.Backward(x, dy);
+  const RefResult ref = reference(opt, x, layer.parameters(), dy);
+  const int64_t nw = layer.weight().size();
+  SCOPED_TRACE(cc.input.ToString() + " k" + std::to_string(cc.kernel) + " s" +
+               std::to_string(cc.stride));
+  ASSERT_EQ(y.cols(), ref.y.cols());
+  EXPECT_LT(MaxRelError(y, ref.y), 1e-5);
+  EXPECT_LT(MaxRelError(layer.dx(), ref.dx), 1e-5);
+  EXPECT_LT(MaxRelError(layer.gradients().head(nw).transpose(), ref.dw), 1e-5);
+  EXPECT_LT(MaxRelError(layer.gradients().tail(cc.out_channels), ref.db), 1e-5);
+}
+
 TEST(Conv2dTest, MatchesLoopReferenceForwardAndBackward) {
   std::mt19937 rng(1);
-  for (const ConvCase& cc : kConvCases) {
-    const ConvOptions opt{cc.input, cc.out_channels, cc.kernel, cc.stride, Activation::kNone};
-    ASSERT_OK_AND_ASSIGN(Conv2d conv, Conv2d::Create(opt));
-    conv.Initialize(rng);
-    const MatrixRM x = Random(3, cc.input.size(), rng);
-    const MatrixRM y = conv.Forward(x);
-    const MatrixRM dy = Random(3, y.cols(), rng);
-    conv.Backward(x, dy);
-    const RefResult ref = ReferenceConv(opt, x, conv.parameters(), dy);
-    const int64_t nw = conv.weight().size();
-    SCOPED_TRACE(cc.input.ToString() + " k" + std::to_string(cc.kernel) + " s" +
-                 std::to_string(cc.stride));
-    ASSERT_EQ(y.cols(), ref.y.cols());
-    EXPECT_LT(MaxRelError(y, ref.y), 1e-5);
-    EXPECT_LT(MaxRelError(conv.dx(), ref.dx), 1e-5);
-    EXPECT_LT(MaxRelError(conv.gradients().head(nw).transpose(), ref.dw), 1e-5);
-    EXPECT_LT(MaxRelError(conv.gradients().tail(cc.out_channels), ref.db), 1e-5);
-  }
+  for (const ConvCase& cc : kConvCases) ExpectMatchesReference<Conv2d>(cc, rng, ReferenceConv);
 }
 
 TEST(ConvTranspose2dTest, MatchesLoopReferenceForwardAndBackward) {
@@ -159,24 +164,7 @@ TEST(ConvTranspose2dTest, MatchesLoopReferenceForwardAndBackward) {
       {{1, 1, 1}, 2, 5, 2}, {{3, 3, 2}, 2, 3, 2}, {{2, 4, 4}, 3, 4, 1},
       {{4, 2, 3}, 2, 6, 3}, {{3, 5, 5}, 4, 2, 2}, {{6, 5, 4}, 3, 5, 2},
   };
-  for (const ConvCase& cc : cases) {
-    const ConvOptions opt{cc.input, cc.out_channels, cc.kernel, cc.stride, Activation::kNone};
-    ASSERT_OK_AND_ASSIGN(ConvTranspose2d deconv, ConvTranspose2d::Create(opt));
-    deconv.Initialize(rng);
-    const MatrixRM x = Random(3, cc.input.size(), rng);
-    const MatrixRM y = deconv.Forward(x);
-    const MatrixRM dy = Random(3, y.cols(), rng);
-    deconv.Backward(x, dy);
-    const RefResult ref = ReferenceDeconv(opt, x, deconv.parameters(), dy);
-    const int64_t nw = deconv.weight().size();
-    SCOPED_TRACE(cc.input.ToString() + " k" + std::to_string(cc.kernel) + " s" +
-                 std::to_string(cc.stride));
-    ASSERT_EQ(y.cols(), ref.y.cols());
-    EXPECT_LT(MaxRelError(y, ref.y), 1e-5);
-    EXPECT_LT(MaxRelError(deconv.dx(), ref.dx), 1e-5);
-    EXPECT_LT(MaxRelError(deconv.gradients().head(nw).transpose(), ref.dw), 1e-5);
-    EXPECT_LT(MaxRelError(deconv.gradients().tail(cc.out_channels), ref.db), 1e-5);
-  }
+  for (const ConvCase& cc : cases) ExpectMatchesReference<ConvTranspose2d>(cc, rng, ReferenceDeconv);
 }
 
 // Finite differences of loss = sum(r .* layer(x)) over every entry of x
