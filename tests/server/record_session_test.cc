@@ -122,10 +122,16 @@ class RecordSessionTest : public ::testing::Test {
   }
   void Drain() { ASSERT_OK(store_->Flush()); }
 
+  // A sink for a second session. The fixture owns it: acks of writes still
+  // committing when a test body returns reach it until TearDown detaches
+  // the sessions (a sink local to the test body would be gone by then).
+  CollectingSink& AnotherSink() { return *extra_sinks_.emplace_back(std::make_unique<CollectingSink>()); }
+
   std::string dir_;
   std::unique_ptr<storage::Store> store_;
   std::unique_ptr<EpisodeRegistry> registry_;
   CollectingSink sink_;
+  std::vector<std::unique_ptr<CollectingSink>> extra_sinks_;  // outlive sessions_'s callbacks
   std::shared_ptr<RecordSession> session_;
   std::vector<std::shared_ptr<RecordSession>> sessions_;
 };
@@ -153,7 +159,7 @@ TEST_F(RecordSessionTest, IdenticalResendOnAnotherStreamIsAcceptedAndNotStored) 
   ASSERT_OK(session_->Handle(Start("e", "t")));
   for (int i = 0; i < 3; ++i) ASSERT_OK(session_->Handle(Step("e", i)));
   Drain();
-  CollectingSink other_sink;
+  CollectingSink& other_sink = AnotherSink();
   auto other = NewSession(&other_sink);
   ASSERT_OK(other->Handle(Start("e", "t")));
   Drain();
@@ -182,7 +188,7 @@ TEST_F(RecordSessionTest, ResendIsRecognisedAfterTheStoreIsReopened) {
   options.path = dir_ + "/db.sqlite";
   store_ = storage::Store::Open(options).value();
   registry_ = std::make_unique<EpisodeRegistry>(store_.get());
-  CollectingSink sink;
+  CollectingSink& sink = AnotherSink();
   auto session = NewSession(&sink);
   ASSERT_OK(session->Handle(Start("e", "t")));
   ASSERT_OK(session->Handle(Step("e", 1)));  // the content hash survived the reopen
@@ -249,7 +255,7 @@ TEST_F(RecordSessionTest, TheEndFixesTheStepCount) {
 
 TEST_F(RecordSessionTest, StartsMustMatchAnExistingEpisode) {
   ASSERT_OK(session_->Handle(Start("e", "t")));
-  CollectingSink other_sink;
+  CollectingSink& other_sink = AnotherSink();
   auto other = NewSession(&other_sink);
   EXPECT_THAT(other->Handle(Start("e", "u")),
               StatusIs(absl::StatusCode::kAlreadyExists, AllOf(HasSubstr("task 't'"), HasSubstr("'u'"))));
