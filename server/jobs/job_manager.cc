@@ -200,10 +200,10 @@ void JobManager::Execute(std::shared_ptr<Entry> entry, Run run) {
 }
 
 void JobManager::Finish(const std::shared_ptr<Entry>& entry, const absl::StatusOr<int64_t>& result) {
-  v1::Job snapshot;
+  v1::Job job;  // the final record, applied to the entry once durable
   {
     absl::MutexLock lock(&mu_);
-    v1::Job& job = entry->job;
+    job = entry->job;
     v1::JobProgress* progress = job.mutable_last_progress();
     if (result.ok()) {
       job.set_state(v1::JOB_STATE_SUCCEEDED);
@@ -234,15 +234,25 @@ void JobManager::Finish(const std::shared_ptr<Entry>& entry, const absl::StatusO
                                                   : static_cast<int>(result.status().code()));
     }
     *job.mutable_end_time() = ToTimestamp(NowNs());
+  }
+  // The final state is durable before anyone hears of it (as a job is
+  // durable before Start returns its id): a client told SUCCEEDED finds the
+  // job SUCCEEDED after a crash too, not "interrupted" beside the policy it
+  // published. A failed save is logged by Persist; the state stands in
+  // memory.
+  std::promise<absl::Status> saved;
+  Persist(job, [&saved](const absl::Status& status) { saved.set_value(status); });
+  (void)saved.get_future().get();
+  {
+    absl::MutexLock lock(&mu_);
+    entry->job = job;
     Notify(*entry);
     entry->watchers.clear();
     busy_targets_.erase(TargetOf(job));
     --running_;
-    snapshot = job;
   }
-  Persist(snapshot);
-  METAADAPT_LOG(INFO) << "job " << snapshot.job_id() << " " << v1::JobState_Name(snapshot.state())
-                      << (snapshot.error().empty() ? "" : ": ") << snapshot.error();
+  METAADAPT_LOG(INFO) << "job " << job.job_id() << " " << v1::JobState_Name(job.state())
+                      << (job.error().empty() ? "" : ": ") << job.error();
 }
 
 void JobManager::Notify(Entry& entry) {
