@@ -7,6 +7,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "absl/strings/str_cat.h"
+#include "common/status.h"
 
 namespace metaadapt {
 namespace {
@@ -17,28 +18,63 @@ uint32_t ReadBigEndian32(const unsigned char* p) {
   return (uint32_t{p[0]} << 24) | (uint32_t{p[1]} << 16) | (uint32_t{p[2]} << 8) | uint32_t{p[3]};
 }
 
-// Reads the size from a PNG's IHDR chunk without decoding, to refuse
-// oversized frames before OpenCV allocates them.
-absl::Status CheckPngHeader(absl::string_view data, const ImageLimits& limits) {
-  const auto* p = reinterpret_cast<const unsigned char*>(data.data());
-  if (data.size() < 24 || std::memcmp(p, kPngMagic, 8) != 0 || std::memcmp(p + 12, "IHDR", 4) != 0) {
-    return absl::InvalidArgumentError("observation.image.data: not a PNG file (bad signature)");
-  }
-  const uint32_t width = ReadBigEndian32(p + 16);
-  const uint32_t height = ReadBigEndian32(p + 20);
+// What a PNG's IHDR or a JPEG's start-of-frame header declares, read
+// before decoding so that a hostile header is refused before OpenCV
+// allocates for it, and so that the decoded image can be checked against it.
+struct Header {
+  int width = 0;
+  int height = 0;
+};
+
+absl::Status CheckSides(absl::string_view format, uint32_t width, uint32_t height,
+                        const ImageLimits& limits) {
   if (width == 0 || height == 0 || width > uint32_t(limits.max_side) ||
       height > uint32_t(limits.max_side)) {
-    return absl::InvalidArgumentError(absl::StrCat("observation.image: PNG of ", width, "x", height,
-                                                   " pixels; each side must be 1 to ",
+    return absl::InvalidArgumentError(absl::StrCat("observation.image: ", format, " of ", width, "x",
+                                                   height, " pixels; each side must be 1 to ",
                                                    limits.max_side));
   }
   return absl::OkStatus();
 }
 
-// Reads the size from a JPEG's start-of-frame marker without decoding.
-absl::Status CheckJpegHeader(absl::string_view data, const ImageLimits& limits) {
+// IHDR: width, height (4 bytes each), bit depth, colour type, compression,
+// filter, interlace. Only 8-bit samples (or 1, 2, 4-bit gray and palette,
+// which decode to 8 bits) are accepted: a 16-bit image would decode to twice
+// the memory and then be refused.
+absl::StatusOr<Header> ReadPngHeader(absl::string_view data, const ImageLimits& limits) {
+  const auto* p = reinterpret_cast<const unsigned char*>(data.data());
+  if (data.size() < 33 || std::memcmp(p, kPngMagic, 8) != 0 || std::memcmp(p + 12, "IHDR", 4) != 0 ||
+      ReadBigEndian32(p + 8) != 13) {
+    return absl::InvalidArgumentError("observation.image.data: not a PNG file (bad signature)");
+  }
+  const uint32_t width = ReadBigEndian32(p + 16);
+  const uint32_t height = ReadBigEndian32(p + 20);
+  RETURN_IF_ERROR(CheckSides("PNG", width, height, limits));
+  const int bit_depth = p[24];
+  const int colour_type = p[25];
+  const bool valid_type = colour_type == 0 || colour_type == 2 || colour_type == 3 ||
+                          colour_type == 4 || colour_type == 6;
+  if (!valid_type) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("observation.image.data: PNG colour type ", colour_type, " is not valid"));
+  }
+  const bool low_depth_ok = (colour_type == 0 || colour_type == 3) &&
+                            (bit_depth == 1 || bit_depth == 2 || bit_depth == 4);
+  if (bit_depth != 8 && !low_depth_ok) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "observation.image.data: PNG of ", bit_depth, "-bit samples; only 8-bit images are accepted"));
+  }
+  return Header{static_cast<int>(width), static_cast<int>(height)};
+}
+
+// Walks the JPEG markers to the start-of-frame: precision, height, width,
+// components.
+absl::StatusOr<Header> ReadJpegHeader(absl::string_view data, const ImageLimits& limits) {
   const auto* p = reinterpret_cast<const unsigned char*>(data.data());
   const size_t n = data.size();
+  if (n < 4 || p[0] != 0xFF || p[1] != 0xD8) {
+    return absl::InvalidArgumentError("observation.image.data: not a JPEG file (bad signature)");
+  }
   size_t i = 2;  // after SOI
   while (i + 4 <= n) {
     if (p[i] != 0xFF) break;
@@ -51,15 +87,21 @@ absl::Status CheckJpegHeader(absl::string_view data, const ImageLimits& limits) 
     const bool sof = marker >= 0xC0 && marker <= 0xCF && marker != 0xC4 && marker != 0xC8 &&
                      marker != 0xCC;
     if (sof) {
-      if (i + 9 > n) break;
-      const int height = (p[i + 5] << 8) | p[i + 6];
-      const int width = (p[i + 7] << 8) | p[i + 8];
-      if (width == 0 || height == 0 || width > limits.max_side || height > limits.max_side) {
-        return absl::InvalidArgumentError(absl::StrCat("observation.image: JPEG of ", width, "x",
-                                                       height, " pixels; each side must be 1 to ",
-                                                       limits.max_side));
+      if (i + 10 > n) break;
+      const int precision = p[i + 4];
+      const uint32_t height = (uint32_t{p[i + 5]} << 8) | p[i + 6];
+      const uint32_t width = (uint32_t{p[i + 7]} << 8) | p[i + 8];
+      const int components = p[i + 9];
+      RETURN_IF_ERROR(CheckSides("JPEG", width, height, limits));
+      if (precision != 8) {
+        return absl::InvalidArgumentError(absl::StrCat("observation.image.data: JPEG of ", precision,
+                                                       "-bit samples; only 8-bit images are accepted"));
       }
-      return absl::OkStatus();
+      if (components != 1 && components != 3 && components != 4) {
+        return absl::InvalidArgumentError(absl::StrCat(
+            "observation.image.data: JPEG with ", components, " components; 1, 3 or 4 are accepted"));
+      }
+      return Header{static_cast<int>(width), static_cast<int>(height)};
     }
     if (length < 2) break;
     i += 2 + length;
@@ -81,24 +123,16 @@ absl::Status CheckDeclared(const v1::EncodedImage& image, int width, int height)
 absl::StatusOr<cv::Mat> DecodeCompressed(const v1::EncodedImage& image, const ImageLimits& limits) {
   const std::string& data = image.data();
   if (data.empty()) return absl::InvalidArgumentError("observation.image.data: empty");
-  if (image.encoding() == v1::IMAGE_ENCODING_PNG) {
-    if (absl::Status s = CheckPngHeader(data, limits); !s.ok()) return s;
-  } else {
-    const auto* p = reinterpret_cast<const unsigned char*>(data.data());
-    if (data.size() < 4 || p[0] != 0xFF || p[1] != 0xD8) {
-      return absl::InvalidArgumentError("observation.image.data: not a JPEG file (bad signature)");
-    }
-    if (absl::Status s = CheckJpegHeader(data, limits); !s.ok()) return s;
-  }
+  ASSIGN_OR_RETURN(const Header header, image.encoding() == v1::IMAGE_ENCODING_PNG
+                                            ? ReadPngHeader(data, limits)
+                                            : ReadJpegHeader(data, limits));
   const cv::Mat buffer(1, static_cast<int>(data.size()), CV_8U, const_cast<char*>(data.data()));
-  // Validation decodes every frame an RPC thread receives: decode into a
-  // buffer kept per thread, so that a stream of same-sized frames reuses one
-  // allocation instead of touching fresh pages for each.
-  thread_local cv::Mat scratch;
+  // A fresh output every time: when OpenCV cannot parse a header it returns
+  // without touching the output, so a buffer reused across calls would hand
+  // back the previous frame as if this one had decoded.
   cv::Mat decoded;
   try {
-    cv::imdecode(buffer, cv::IMREAD_UNCHANGED, &scratch);
-    decoded = scratch;
+    decoded = cv::imdecode(buffer, cv::IMREAD_UNCHANGED);
   } catch (const cv::Exception& e) {
     decoded.release();
   }
@@ -109,9 +143,11 @@ absl::StatusOr<cv::Mat> DecodeCompressed(const v1::EncodedImage& image, const Im
   if (decoded.depth() != CV_8U) {
     return absl::InvalidArgumentError("observation.image.data: only 8-bit images are accepted");
   }
-  if (decoded.cols > limits.max_side || decoded.rows > limits.max_side) {
-    return absl::InvalidArgumentError(absl::StrCat("observation.image: ", decoded.cols, "x",
-                                                   decoded.rows, " exceeds ", limits.max_side));
+  if (decoded.cols != header.width || decoded.rows != header.height) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "observation.image.data: the ", ImageEncodingName(image.encoding()), " header declares ",
+        header.width, "x", header.height, " but the data decodes to ", decoded.cols, "x",
+        decoded.rows));
   }
   if (absl::Status s = CheckDeclared(image, decoded.cols, decoded.rows); !s.ok()) return s;
   return decoded;

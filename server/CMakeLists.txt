@@ -11,6 +11,7 @@ add_library(metaadapt_server_lib STATIC
   service/episode_registry.cc
   service/record_session.cc
   service/training_service.cc
+  storage/file_lock.cc
   storage/schema.cc
   storage/sqlite.cc
   storage/store.cc
@@ -25,4 +26,4 @@ target_link_libraries(metaadapt_server_lib
 
 add_executable(metaadapt-server main.cc)
 target_link_libraries(metaadapt-server PRIVATE metaadapt::server_lib absl::flags absl::flags_parse
-                      absl::flags_usage metaadapt::warnings)
+                      absl::flags_usage absl::flags_config metaadapt::warnings)

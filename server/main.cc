@@ -6,8 +6,8 @@
 #include <thread>
 
 #include "absl/flags/flag.h"
+#include "common/flags.h"
 #include "absl/flags/parse.h"
-#include "absl/flags/usage.h"
 #include "absl/synchronization/mutex.h"
 #include "common/log.h"
 #include "server/server.h"
@@ -17,13 +17,15 @@ ABSL_FLAG(std::string, db, "./var/metaadapt.db", "SQLite database file");
 ABSL_FLAG(std::string, sync, "normal",
           "SQLite synchronous level: normal (survives crashes) or full (also power loss)");
 ABSL_FLAG(int, max_message_bytes, 16 << 20, "largest accepted request, bytes");
+ABSL_FLAG(int64_t, read_ahead_bytes, 8 << 20,
+          "observation bytes one ReadSteps stream reads ahead of its client (at least one step)");
 ABSL_FLAG(std::string, log_level, "info", "debug, info, warning or error");
 ABSL_FLAG(int, job_workers, 1, "training/adaptation jobs running at once");
 ABSL_FLAG(int, job_threads, 1, "helper threads per job for the learning kernels (plus the job's own)");
 ABSL_FLAG(std::string, port_file, "", "write the bound port to this file once serving");
 
 int main(int argc, char** argv) {
-  absl::SetProgramUsageMessage("metaadapt training service: stores demonstrations and serves them");
+  metaadapt::InitFlagsUsage("metaadapt training service: stores demonstrations and serves them");
   absl::ParseCommandLine(argc, argv);
   // Abseil's lock-cycle detection costs a graph update per lock on every
   // ingested step; the tests run it, production does not.
@@ -34,6 +36,11 @@ int main(int argc, char** argv) {
   options.db_path = absl::GetFlag(FLAGS_db);
   options.max_message_bytes = absl::GetFlag(FLAGS_max_message_bytes);
   options.port_file = absl::GetFlag(FLAGS_port_file);
+  options.demonstrations.read_ahead_bytes_per_stream = absl::GetFlag(FLAGS_read_ahead_bytes);
+  if (options.demonstrations.read_ahead_bytes_per_stream < 1) {
+    std::fprintf(stderr, "metaadapt-server: --read_ahead_bytes must be >= 1\n");
+    return 2;
+  }
   options.jobs.workers = absl::GetFlag(FLAGS_job_workers);
   options.jobs.compute_threads = absl::GetFlag(FLAGS_job_threads);
   if (options.jobs.workers < 1 || options.jobs.compute_threads < 0) {
@@ -73,8 +80,14 @@ int main(int argc, char** argv) {
     std::fprintf(stderr, "metaadapt-server: %s\n", std::string(server.status().message()).c_str());
     return 1;
   }
-  std::printf("metaadapt-server listening on port %d (db %s)\n", (*server)->port(),
-              options.db_path.c_str());
+  if (!metaadapt::IsLoopbackHost((*server)->host())) {
+    METAADAPT_LOG(WARNING) << "listening in plaintext on " << (*server)->address()
+                           << ", which other machines can reach: anyone who reaches it can read "
+                              "and delete demonstrations (TLS is not built yet; prefer a "
+                              "loopback --listen behind an authenticating proxy)";
+  }
+  std::printf("metaadapt-server listening on %s (port %d, db %s)\n", (*server)->address().c_str(),
+              (*server)->port(), options.db_path.c_str());
   std::fflush(stdout);
 
   int signal_number = 0;

@@ -1,5 +1,13 @@
 #include "server/server.h"
 
+#include <arpa/inet.h>
+#include <netdb.h>
+#include <netinet/in.h>
+#include <sys/socket.h>
+#include <unistd.h>
+
+#include <cerrno>
+#include <cstring>
 #include <fstream>
 
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
@@ -7,6 +15,8 @@
 #include <grpcpp/security/server_credentials.h>
 #include <grpcpp/server_builder.h>
 
+#include "absl/strings/match.h"
+#include "absl/strings/numbers.h"
 #include "absl/strings/str_cat.h"
 #include "common/log.h"
 #include "common/status.h"
@@ -14,7 +24,73 @@
 
 namespace metaadapt {
 
+namespace {
+
+// Why a listening address could not be bound, found by binding it once
+// more by hand: gRPC reports only that it failed.
+std::string DiagnoseBind(const ListenAddress& listen) {
+  addrinfo hints{};
+  hints.ai_family = AF_UNSPEC;
+  hints.ai_socktype = SOCK_STREAM;
+  hints.ai_flags = AI_PASSIVE;
+  addrinfo* found = nullptr;
+  const std::string host = listen.host == "*" ? "" : listen.host;
+  const int rc = ::getaddrinfo(host.empty() ? nullptr : host.c_str(),
+                               std::to_string(listen.port).c_str(), &hints, &found);
+  if (rc != 0) return absl::StrCat("host '", listen.host, "' does not resolve (", gai_strerror(rc), ")");
+  std::string reason = "gRPC could not bind it";
+  for (addrinfo* a = found; a != nullptr; a = a->ai_next) {
+    const int fd = ::socket(a->ai_family, a->ai_socktype | SOCK_CLOEXEC, a->ai_protocol);
+    if (fd < 0) continue;
+    const int one = 1;
+    ::setsockopt(fd, SOL_SOCKET, SO_REUSEADDR, &one, sizeof(one));
+    const int bound = ::bind(fd, a->ai_addr, a->ai_addrlen);
+    const int error = errno;
+    ::close(fd);
+    if (bound != 0) {
+      reason = error == EADDRINUSE
+                   ? absl::StrCat("port ", listen.port, " is already in use (another server?)")
+                   : std::string(std::strerror(error));
+      break;
+    }
+  }
+  ::freeaddrinfo(found);
+  return reason;
+}
+
+}  // namespace
+
+absl::StatusOr<ListenAddress> ParseListenAddress(absl::string_view listen) {
+  const size_t colon = listen.rfind(':');
+  int port = -1;
+  if (colon == absl::string_view::npos || !absl::SimpleAtoi(listen.substr(colon + 1), &port) ||
+      port < 0 || port > 65535) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("listen: '", listen, "' is not host:port (port 0 to 65535)"));
+  }
+  ListenAddress address;
+  address.host = std::string(listen.substr(0, colon));
+  address.port = port;
+  if (address.host.size() >= 2 && address.host.front() == '[' && address.host.back() == ']') {
+    address.host = address.host.substr(1, address.host.size() - 2);
+  }
+  if (address.host.empty()) {
+    return absl::InvalidArgumentError(absl::StrCat("listen: '", listen, "' names no host"));
+  }
+  return address;
+}
+
+bool IsLoopbackHost(absl::string_view host) {
+  if (host == "localhost" || host == "::1") return true;
+  in_addr v4{};
+  if (::inet_pton(AF_INET, std::string(host).c_str(), &v4) == 1) {
+    return (ntohl(v4.s_addr) >> 24) == 127;
+  }
+  return false;
+}
+
 absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& options) {
+  ASSIGN_OR_RETURN(const ListenAddress listen, ParseListenAddress(options.listen));
   std::unique_ptr<Server> server(new Server());
   server->options_ = options;
   storage::StoreOptions store_options;
@@ -33,6 +109,7 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
   // Episodes recorded after a world model get their states in the
   // background, as soon as they end.
   service::DemonstrationServiceOptions demonstrations = options.demonstrations;
+  demonstrations.max_message_bytes = options.max_message_bytes;
   jobs::StateCache* cache = server->state_cache_.get();
   demonstrations.on_episode_ended = [cache](int64_t episode_id) { cache->OnEpisodeEnded(episode_id); };
   server->demonstrations_ =
@@ -50,6 +127,9 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
 
   grpc::ServerBuilder builder;
   builder.AddListeningPort(options.listen, grpc::InsecureServerCredentials(), &server->port_);
+  // gRPC sets SO_REUSEPORT by default, which lets a second server bind the
+  // same port and take half of the new connections to another database.
+  builder.AddChannelArgument(GRPC_ARG_ALLOW_REUSEPORT, 0);
   builder.SetMaxReceiveMessageSize(options.max_message_bytes);
   // A Record stream carries megabytes per second: let HTTP/2 flow control
   // run far enough ahead that a sender is not stalled waiting for window
@@ -61,7 +141,18 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
   builder.RegisterService(server->models_.get());
   server->grpc_server_ = builder.BuildAndStart();
   if (server->grpc_server_ == nullptr || server->port_ == 0) {
-    return absl::UnavailableError(absl::StrCat("listen: cannot bind '", options.listen, "'"));
+    return absl::UnavailableError(absl::StrCat("listen: cannot serve on '", options.listen,
+                                               "': ", DiagnoseBind(listen)));
+  }
+  server->host_ = listen.host;
+  // Each service by name, so that a health check naming one answers
+  // SERVING (and NOT_SERVING once shutdown begins), not NOT_FOUND.
+  if (grpc::HealthCheckServiceInterface* health = server->grpc_server_->GetHealthCheckService()) {
+    for (const char* name : {v1::DemonstrationService::service_full_name(),
+                             v1::TrainingService::service_full_name(),
+                             v1::ModelService::service_full_name()}) {
+      health->SetServingStatus(name, true);
+    }
   }
   if (!options.port_file.empty()) {
     // Write then rename, so a reader never sees a half-written port.
@@ -85,20 +176,30 @@ void Server::Shutdown() {
     if (shut_down_) return;
     shut_down_ = true;
   }
-  METAADAPT_LOG(INFO) << "shutting down: closing Record streams";
-  if (grpc::HealthCheckServiceInterface* health = grpc_server_->GetHealthCheckService()) {
-    health->SetServingStatus(false);
+  // A server whose Start failed part way has only some of its parts: each
+  // step below runs only if its part was built.
+  if (grpc_server_ != nullptr) {
+    METAADAPT_LOG(INFO) << "shutting down: closing Record streams";
+    if (grpc::HealthCheckServiceInterface* health = grpc_server_->GetHealthCheckService()) {
+      health->SetServingStatus(false);
+    }
   }
-  demonstrations_->BeginShutdown(options_.shutdown_grace);
-  state_cache_->Stop();
+  if (demonstrations_ != nullptr) demonstrations_->BeginShutdown(options_.shutdown_grace);
+  if (state_cache_ != nullptr) state_cache_->Stop();
   // Running jobs end as FAILED ("interrupted"); they publish nothing.
-  jobs_->Shutdown();
-  grpc_server_->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(2));
-  grpc_server_->Wait();
-  absl::Status flushed = store_->Flush();
-  if (!flushed.ok()) {
-    METAADAPT_LOG(ERROR) << "a write failed since the server started: " << flushed;
+  if (jobs_ != nullptr) jobs_->Shutdown();
+  if (grpc_server_ != nullptr) {
+    grpc_server_->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(2));
+    grpc_server_->Wait();
   }
+  if (store_ != nullptr) {
+    absl::Status flushed = store_->Flush();
+    if (!flushed.ok()) {
+      METAADAPT_LOG(ERROR) << "a write failed since the server started: " << flushed;
+    }
+  }
+  const bool was_serving = grpc_server_ != nullptr;
+  grpc_server_.reset();
   training_.reset();
   models_.reset();
   jobs_.reset();
@@ -108,7 +209,12 @@ void Server::Shutdown() {
   states_.reset();
   demonstrations_.reset();
   store_.reset();  // joins the writer, checkpoints the WAL, closes the file
-  METAADAPT_LOG(INFO) << "database closed";
+  if (was_serving) METAADAPT_LOG(INFO) << "database closed";
+}
+
+std::string Server::address() const {
+  return absl::StrContains(host_, ':') ? absl::StrCat("[", host_, "]:", port_)
+                                       : absl::StrCat(host_, ":", port_);
 }
 
 Server::~Server() { Shutdown(); }

@@ -43,14 +43,28 @@ struct ServerOptions {
   jobs::JobManagerOptions jobs;
 };
 
+// --listen split into its parts; the host without IPv6 brackets.
+struct ListenAddress {
+  std::string host;
+  int port = 0;
+};
+// INVALID_ARGUMENT naming "listen" unless `listen` is host:port.
+absl::StatusOr<ListenAddress> ParseListenAddress(absl::string_view listen);
+// 127.0.0.0/8, ::1 or "localhost": reachable only from this machine.
+bool IsLoopbackHost(absl::string_view host);
+
 class Server {
  public:
   // Opens the store, registers the services (with health and reflection),
-  // binds and starts serving.
+  // binds and starts serving. On error, whatever was built is torn down and
+  // the status names the cause (the flag it comes from, and why).
   static absl::StatusOr<std::unique_ptr<Server>> Start(const ServerOptions& options);
   ~Server();
 
   int port() const { return port_; }
+  // The host of --listen (without brackets), and host:port as bound.
+  const std::string& host() const { return host_; }
+  std::string address() const;
   // Graceful stop: refuse new streams, end open Record streams with
   // UNAVAILABLE after their queued writes commit, stop gRPC, close the store.
   // Idempotent; thread safe.
@@ -60,6 +74,7 @@ class Server {
   Server() = default;
   ServerOptions options_;
   int port_ = 0;
+  std::string host_;
   std::unique_ptr<storage::Store> store_;
   std::unique_ptr<service::DemonstrationServiceImpl> demonstrations_;
   std::unique_ptr<jobs::FeatureStateSource> states_;

@@ -11,8 +11,8 @@
 #include <opencv2/core.hpp>
 
 #include "absl/flags/flag.h"
+#include "common/flags.h"
 #include "absl/flags/parse.h"
-#include "absl/flags/usage.h"
 #include "client/sim/cli.h"
 #include "client/sim/record.h"
 
@@ -62,7 +62,7 @@ constexpr char kUsage[] =
 }  // namespace
 
 int main(int argc, char** argv) {
-  absl::SetProgramUsageMessage(kUsage);
+  metaadapt::InitFlagsUsage(kUsage);
   std::vector<char*> positional = absl::ParseCommandLine(argc, argv);
   if (positional.size() != 2) {
     std::fprintf(stderr, "%s", kUsage);

@@ -25,8 +25,8 @@
 #include <grpcpp/grpcpp.h>
 
 #include "absl/flags/flag.h"
+#include "common/flags.h"
 #include "absl/flags/parse.h"
-#include "absl/flags/usage.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_split.h"
 #include "absl/time/clock.h"
@@ -430,7 +430,7 @@ absl::Status Adapt(const std::string& target) {
 }  // namespace metaadapt
 
 int main(int argc, char** argv) {
-  absl::SetProgramUsageMessage("metaadapt-ctl wait|demo|adapt-demo|stats|tasks|train-world-model|world-model|train-policy|adapt --server=HOST:PORT");
+  metaadapt::InitFlagsUsage("metaadapt-ctl wait|demo|adapt-demo|stats|tasks|train-world-model|world-model|train-policy|adapt --server=HOST:PORT");
   std::vector<char*> args = absl::ParseCommandLine(argc, argv);
   if (args.size() != 2) {
     std::fprintf(stderr, "usage: metaadapt-ctl wait|demo|adapt-demo|stats|tasks|train-world-model|world-model|train-policy|adapt --server=HOST:PORT\n");

@@ -11,12 +11,14 @@
 
 namespace metaadapt::service {
 
-// One Record stream. Reads a request, hands it to the session (which
-// prevalidates it on the ingest pool and applies it in order) and reads the
-// next at once, up to kMaxInFlight requests ahead; writes the session's acks
-// one at a time, coalescing acks of the same episode that queue up behind a
-// write in flight.
-class RecordReactor final : public grpc::ServerBidiReactor<v1::RecordRequest, v1::RecordAck>,
+// One Record stream. Reads a request, parses it, hands it to the session
+// (which prevalidates it on the ingest pool and applies it in order) and
+// reads the next at once, up to kMaxInFlight requests ahead; writes the
+// session's acks one at a time, coalescing acks of the same episode that
+// queue up behind a write in flight. The stream is raw (ByteBuffer) so that
+// a request that does not parse ends it with INVALID_ARGUMENT rather than
+// looking like the client's half-close.
+class RecordReactor final : public grpc::ServerBidiReactor<grpc::ByteBuffer, grpc::ByteBuffer>,
                             public RecordSession::Sink {
  public:
   // Requests read ahead of the sequencer: enough to keep both pool threads
@@ -60,7 +62,23 @@ class RecordReactor final : public grpc::ServerBidiReactor<v1::RecordRequest, v1
       // the client resends them after reconnecting.
       return MaybeFinishLocked();
     }
-    session_->Submit(std::move(request_));
+    ++requests_read_;
+    auto request = std::make_unique<v1::RecordRequest>();
+    const grpc::Status parsed =
+        grpc::SerializationTraits<v1::RecordRequest>::Deserialize(&read_buffer_, request.get());
+    if (!parsed.ok()) {
+      // Requests before this one are still applied and acked; nothing after
+      // it is read. The client learns where to resume from the acks.
+      const absl::Status status = absl::InvalidArgumentError(absl::StrCat(
+          "request ", requests_read_, " on this stream does not parse as metaadapt.v1.RecordRequest",
+          parsed.error_message().empty() ? "" : absl::StrCat(" (", parsed.error_message(), ")"),
+          "; the stream ends here"));
+      METAADAPT_LOG(INFO) << "Record stream from " << peer_ << " rejected a request: " << status;
+      if (finish_status_.ok()) finish_status_ = status;
+      stop_reading_ = true;
+      return MaybeFinishLocked();
+    }
+    session_->Submit(std::move(request));
     MaybeReadLocked();
   }
 
@@ -130,8 +148,8 @@ class RecordReactor final : public grpc::ServerBidiReactor<v1::RecordRequest, v1
  private:
   void StartReadLocked() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_) {
     reading_ = true;
-    request_ = std::make_unique<v1::RecordRequest>();
-    StartRead(request_.get());
+    read_buffer_.Clear();
+    StartRead(&read_buffer_);
   }
 
   // Reads on while the session keeps up: few requests waiting to be
@@ -147,9 +165,18 @@ class RecordReactor final : public grpc::ServerBidiReactor<v1::RecordRequest, v1
   void StartNextWriteLocked() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_) {
     if (writing_ || finished_ || client_gone_ || acks_.empty()) return;
     writing_ = true;
-    current_ = std::move(acks_.front());
+    bool own_buffer = false;
+    const grpc::Status serialized =
+        grpc::SerializationTraits<v1::RecordAck>::Serialize(acks_.front(), &write_buffer_, &own_buffer);
     acks_.pop_front();
-    StartWrite(&current_);
+    if (!serialized.ok()) {  // an ack is a few small fields: cannot happen
+      writing_ = false;
+      client_gone_ = true;
+      METAADAPT_LOG(ERROR) << "Record stream from " << peer_
+                           << ": an ack did not serialize: " << serialized.error_message();
+      return;
+    }
+    StartWrite(&write_buffer_);
   }
 
   // Finishes when no more requests will be handled and everything the
@@ -168,9 +195,10 @@ class RecordReactor final : public grpc::ServerBidiReactor<v1::RecordRequest, v1
   const std::shared_ptr<RecordSession> session_;
 
   absl::Mutex mu_;  // guards everything below
-  std::unique_ptr<v1::RecordRequest> request_ ABSL_GUARDED_BY(mu_);  // the read in progress
+  grpc::ByteBuffer read_buffer_ ABSL_GUARDED_BY(mu_);   // the read in progress
+  int64_t requests_read_ ABSL_GUARDED_BY(mu_) = 0;     // counting from 1, for errors
   std::deque<v1::RecordAck> acks_ ABSL_GUARDED_BY(mu_);
-  v1::RecordAck current_ ABSL_GUARDED_BY(mu_);  // the ack being written
+  grpc::ByteBuffer write_buffer_ ABSL_GUARDED_BY(mu_);  // the ack being written
   bool reading_ ABSL_GUARDED_BY(mu_) = false;
   bool writing_ ABSL_GUARDED_BY(mu_) = false;
   bool stop_reading_ ABSL_GUARDED_BY(mu_) = false;
@@ -182,13 +210,15 @@ class RecordReactor final : public grpc::ServerBidiReactor<v1::RecordRequest, v1
 namespace {
 
 // Streams an episode's steps, reading them from SQLite a chunk at a time so
-// that a long episode never sits in memory whole.
+// that a long episode never sits in memory whole. A chunk is at most kChunk
+// steps and at most max_bytes of observations (but at least one step): with
+// large frames, a client that stops reading pins a few frames, not 64.
 class ReadStepsReactor final : public grpc::ServerWriteReactor<v1::Step> {
  public:
   static constexpr int64_t kChunk = 64;
 
-  ReadStepsReactor(storage::Store* store, const v1::ReadStepsRequest& request)
-      : store_(store), request_(request), next_(request.start_index()) {
+  ReadStepsReactor(storage::Store* store, const v1::ReadStepsRequest& request, int64_t max_bytes)
+      : store_(store), request_(request), max_bytes_(max_bytes), next_(request.start_index()) {
     if (request.start_index() < 0) {
       Finish(ToGrpcStatus(absl::InvalidArgumentError(
           absl::StrCat("start_index: ", request.start_index(), " is negative"))));
@@ -220,11 +250,14 @@ class ReadStepsReactor final : public grpc::ServerWriteReactor<v1::Step> {
       chunk_.clear();
       position_ = 0;
       if (remaining_ > 0 && !exhausted_) {
-        absl::StatusOr<std::vector<v1::Step>> chunk = store_->ReadSteps(
-            request_.episode_id(), next_, std::min(kChunk, remaining_), request_.skip_observations());
+        absl::StatusOr<std::vector<v1::Step>> chunk =
+            store_->ReadSteps(request_.episode_id(), next_, std::min(kChunk, remaining_),
+                              request_.skip_observations(), max_bytes_);
         if (!chunk.ok()) return Finish(ToGrpcStatus(chunk.status()));
         chunk_ = *std::move(chunk);
-        exhausted_ = static_cast<int64_t>(chunk_.size()) < std::min(kChunk, remaining_);
+        // An empty chunk is the end; a short one may only have hit the byte
+        // bound, so the next read tells.
+        exhausted_ = chunk_.empty();
       }
       if (chunk_.empty()) return Finish(grpc::Status::OK);
     }
@@ -236,6 +269,7 @@ class ReadStepsReactor final : public grpc::ServerWriteReactor<v1::Step> {
 
   storage::Store* const store_;
   const v1::ReadStepsRequest request_;
+  const int64_t max_bytes_;
   int64_t next_;
   int64_t remaining_ = 0;
   bool exhausted_ = false;
@@ -305,7 +339,7 @@ grpc::ServerUnaryReactor* DemonstrationServiceImpl::ListTasks(grpc::CallbackServ
   return FinishNow(context, absl::OkStatus());
 }
 
-grpc::ServerBidiReactor<v1::RecordRequest, v1::RecordAck>* DemonstrationServiceImpl::Record(
+grpc::ServerBidiReactor<grpc::ByteBuffer, grpc::ByteBuffer>* DemonstrationServiceImpl::Record(
     grpc::CallbackServerContext* context) {
   auto* reactor = new RecordReactor(this, context);
   bool refuse;
@@ -378,7 +412,7 @@ grpc::ServerWriteReactor<v1::Step>* DemonstrationServiceImpl::ReadSteps(
   if (absl::Status s = ValidateEpisodeId("episode_id", request->episode_id()); !s.ok()) {
     return new RefusedWriter<v1::Step>(s);
   }
-  return new ReadStepsReactor(store_, *request);
+  return new ReadStepsReactor(store_, *request, options_.read_ahead_bytes_per_stream);
 }
 
 grpc::ServerUnaryReactor* DemonstrationServiceImpl::DeleteEpisode(
@@ -400,7 +434,10 @@ grpc::ServerUnaryReactor* DemonstrationServiceImpl::GetStats(grpc::CallbackServe
                                                              const v1::GetStatsRequest* request,
                                                              v1::GetStatsResponse* response) {
   absl::StatusOr<v1::GetStatsResponse> stats = store_->Stats();
-  if (stats.ok()) *response = *std::move(stats);
+  if (stats.ok()) {
+    *response = *std::move(stats);
+    response->set_max_message_bytes(options_.max_message_bytes);
+  }
   return FinishNow(context, stats.status());
 }
 

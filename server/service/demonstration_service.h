@@ -31,6 +31,13 @@ struct DemonstrationServiceOptions {
   // A Record stream stops reading once this many of its writes are queued
   // and resumes at half: bounds the memory one fast client can pin.
   int max_pending_writes_per_stream = 2048;
+  // The observation bytes one ReadSteps stream holds read ahead of its
+  // client (at least one step's): bounds what a reader that stops reading
+  // pins, whatever the frame size.
+  int64_t read_ahead_bytes_per_stream = 8 << 20;
+  // The server's --max_message_bytes, reported by GetStats so that clients
+  // can size their receive limit.
+  int64_t max_message_bytes = 16 << 20;
   // Threads that decode and check incoming frames (0: one per core).
   int ingest_threads = 0;
   // Called with episodes.id once an episode's end is durable, on the
@@ -39,7 +46,24 @@ struct DemonstrationServiceOptions {
   std::function<void(int64_t)> on_episode_ended;
 };
 
-class DemonstrationServiceImpl final : public v1::DemonstrationService::CallbackService {
+// The generated CallbackService with Record taken raw (ByteBuffer in and
+// out): gRPC reports a request that does not parse exactly as it reports a
+// half-close (OnReadDone(false)), so the stream would end OK and silently
+// drop everything after it. Record parses its requests itself and ends the
+// stream with INVALID_ARGUMENT instead. A method added to the service must
+// be added here too (the compiler says so: its handler would be missing).
+using DemonstrationCallbackBase = v1::DemonstrationService::WithCallbackMethod_CreateTask<
+    v1::DemonstrationService::WithCallbackMethod_GetTask<
+        v1::DemonstrationService::WithCallbackMethod_ListTasks<
+            v1::DemonstrationService::WithRawCallbackMethod_Record<
+                v1::DemonstrationService::WithCallbackMethod_ListEpisodes<
+                    v1::DemonstrationService::WithCallbackMethod_GetEpisode<
+                        v1::DemonstrationService::WithCallbackMethod_ReadSteps<
+                            v1::DemonstrationService::WithCallbackMethod_DeleteEpisode<
+                                v1::DemonstrationService::WithCallbackMethod_GetStats<
+                                    v1::DemonstrationService::Service>>>>>>>>>;
+
+class DemonstrationServiceImpl final : public DemonstrationCallbackBase {
  public:
   DemonstrationServiceImpl(storage::Store* store, DemonstrationServiceOptions options);
   ~DemonstrationServiceImpl() override;
@@ -52,7 +76,9 @@ class DemonstrationServiceImpl final : public v1::DemonstrationService::Callback
   grpc::ServerUnaryReactor* ListTasks(grpc::CallbackServerContext* context,
                                       const v1::ListTasksRequest* request,
                                       v1::ListTasksResponse* response) override;
-  grpc::ServerBidiReactor<v1::RecordRequest, v1::RecordAck>* Record(
+  // Requests arrive as RecordRequest bytes and acks leave as RecordAck
+  // bytes (see DemonstrationCallbackBase).
+  grpc::ServerBidiReactor<grpc::ByteBuffer, grpc::ByteBuffer>* Record(
       grpc::CallbackServerContext* context) override;
   grpc::ServerUnaryReactor* ListEpisodes(grpc::CallbackServerContext* context,
                                          const v1::ListEpisodesRequest* request,

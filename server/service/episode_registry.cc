@@ -47,9 +47,6 @@ absl::StatusOr<std::shared_ptr<EpisodeState>> EpisodeRegistry::Find(const std::s
   return FindLocked(episode_id);
 }
 
-namespace {
-
-// Two starts describe the same episode if everything but the id matches.
 absl::Status SameStart(const v1::EpisodeStart& existing, const v1::EpisodeStart& request) {
   auto mismatch = [&](absl::string_view field, auto have, auto want) {
     return absl::AlreadyExistsError(absl::StrCat(
@@ -75,8 +72,6 @@ absl::Status SameStart(const v1::EpisodeStart& existing, const v1::EpisodeStart&
   }
   return absl::OkStatus();
 }
-
-}  // namespace
 
 absl::StatusOr<EpisodeRegistry::Opened> EpisodeRegistry::Open(const v1::EpisodeStart& start,
                                                               const MakeDone& make_done) {

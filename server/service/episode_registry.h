@@ -56,6 +56,12 @@ struct EpisodeState {
   v1::RecordAck Ack() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu);
 };
 
+// Two starts describe the same episode if everything but the id matches:
+// task, trial, source, policy version and labels. ALREADY_EXISTS naming the
+// first field that differs, with both values. Used for a start on a new
+// stream (against the stored episode) and a repeated start on the same one.
+absl::Status SameStart(const v1::EpisodeStart& existing, const v1::EpisodeStart& request);
+
 class EpisodeRegistry {
  public:
   explicit EpisodeRegistry(storage::Store* store) : store_(store) {}

@@ -360,12 +360,9 @@ absl::Status RecordSession::ApplyStart(const v1::EpisodeStart& start) {
 
   if (auto it = open_.find(start.episode_id()); it != open_.end()) {
     // Started again on the same stream: allowed if identical (a client that
-    // re-sends its start to learn the resume point).
-    if (it->second->start.task() != start.task()) {
-      return absl::AlreadyExistsError(absl::StrCat("start.episode_id: episode '", start.episode_id(),
-                                                   "' already exists on task '",
-                                                   it->second->start.task(), "'"));
-    }
+    // re-sends its start to learn the resume point), refused with the answer
+    // a new stream would get otherwise.
+    RETURN_IF_ERROR(SameStart(it->second->start, start));
     store_->AfterQueuedWrites(AfterWrite(it->second, nullptr));
     return absl::OkStatus();
   }

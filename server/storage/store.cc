@@ -76,10 +76,18 @@ absl::Status Store::Init() {
           absl::StrCat("db: cannot create directory '", parent.string(), "': ", ec.message()));
     }
   }
+  // Before the first connection: a second server must not even migrate a
+  // database that another one serves.
+  ASSIGN_OR_RETURN(lock_, FileLock::Acquire(options_.path + ".lock"));
   OpenOptions open;
   open.synchronous = options_.synchronous;
-  ASSIGN_OR_RETURN(writer_db_, Database::Open(options_.path, open));
-  RETURN_IF_ERROR(Migrate(*writer_db_));
+  // Errors here are the operator's to fix (a corrupt or unwritable file):
+  // name the file.
+  const std::string what = absl::StrCat("db '", options_.path, "'");
+  absl::StatusOr<std::unique_ptr<Database>> db = Database::Open(options_.path, open);
+  if (!db.ok()) return Annotate(db.status(), what);
+  writer_db_ = *std::move(db);
+  if (absl::Status migrated = Migrate(*writer_db_); !migrated.ok()) return Annotate(migrated, what);
   ASSIGN_OR_RETURN(int64_t max_episode, writer_db_->QueryInt("SELECT IFNULL(MAX(id), 0) FROM episodes"));
   next_episode_id_.store(max_episode + 1);
   {
@@ -196,6 +204,7 @@ void Store::RecordCommit(int64_t steps) {
   absl::MutexLock lock(&stats_mu_);
   committed_steps_ += steps;
   ++transactions_;
+  if (steps > 0) ++step_transactions_;
   const int slot = static_cast<int>(second % kRateSeconds);
   if (rate_second_[slot] != second) {
     rate_second_[slot] = second;
@@ -210,6 +219,7 @@ WriterStats Store::writer_stats() const {
   WriterStats stats;
   stats.committed_steps = committed_steps_;
   stats.transactions = transactions_;
+  stats.step_transactions = step_transactions_;
   int64_t last10 = 0, last60 = 0;
   // Whole seconds before the current (partial) one.
   for (int i = 0; i < kRateSeconds; ++i) {
@@ -650,7 +660,8 @@ absl::StatusOr<std::vector<v1::Episode>> Store::ListEpisodes(absl::string_view t
 }
 
 absl::StatusOr<std::vector<v1::Step>> Store::ReadSteps(absl::string_view episode_key, int64_t from,
-                                                       int64_t max_steps, bool skip_observations) {
+                                                       int64_t max_steps, bool skip_observations,
+                                                       int64_t max_bytes) {
   ASSIGN_OR_RETURN(ReaderLease db, AcquireReader());
   ASSIGN_OR_RETURN(StatementLease q, db->Prepare(
       "SELECT s.idx, s.timestamp_ns, s.expert_action, s.agent_action, s.expert_in_control, "
@@ -662,9 +673,15 @@ absl::StatusOr<std::vector<v1::Step>> Store::ReadSteps(absl::string_view episode
   q->BindInt(3, max_steps);
   q->BindInt(4, skip_observations ? 1 : 0);
   std::vector<v1::Step> steps;
+  int64_t bytes = 0;
   while (true) {
     ASSIGN_OR_RETURN(bool row, q->Step());
     if (!row) break;
+    if (!skip_observations) {
+      const int64_t obs_bytes = static_cast<int64_t>(q->ColumnBlob(8).size());
+      if (!steps.empty() && bytes + obs_bytes > max_bytes) break;
+      bytes += obs_bytes;
+    }
     v1::Step& step = steps.emplace_back();
     step.set_episode_id(std::string(episode_key));
     step.set_index(q->ColumnInt(0));
@@ -721,8 +738,10 @@ absl::StatusOr<v1::GetStatsResponse> Store::Stats() {
   stats.set_ingest_steps_per_second_60s(writer.steps_per_second_60s);
   stats.set_committed_steps_since_start(writer.committed_steps);
   stats.set_write_transactions_since_start(writer.transactions);
+  stats.set_step_transactions_since_start(writer.step_transactions);
   stats.set_mean_steps_per_transaction(
-      writer.transactions > 0 ? double(writer.committed_steps) / writer.transactions : 0.0);
+      writer.step_transactions > 0 ? double(writer.committed_steps) / writer.step_transactions
+                                   : 0.0);
   *stats.mutable_server_start_time() = ToTimestamp(start_time_ns_);
   return stats;
 }

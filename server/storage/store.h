@@ -34,6 +34,7 @@
 #include "absl/synchronization/mutex.h"
 #include "metaadapt/v1/demonstration.pb.h"
 #include "server/storage/schema.h"
+#include "server/storage/file_lock.h"
 #include "server/storage/sqlite.h"
 
 namespace metaadapt::storage {
@@ -101,6 +102,9 @@ struct EpisodeRow {
 struct WriterStats {
   int64_t committed_steps = 0;
   int64_t transactions = 0;
+  // Transactions that committed at least one step: the denominator of the
+  // writer's batching (steps per transaction).
+  int64_t step_transactions = 0;
   double steps_per_second_10s = 0;
   double steps_per_second_60s = 0;
 };
@@ -109,8 +113,9 @@ class Store {
  public:
   using Done = std::function<void(const absl::Status&)>;
 
-  // Opens or creates the file, migrates it, loads the task table and starts
-  // the writer thread.
+  // Takes the database's lock ("<path>.lock", see file_lock.h), opens or
+  // creates the file, migrates it, loads the task table and starts the
+  // writer thread. FAILED_PRECONDITION if another Store holds the lock.
   static absl::StatusOr<std::unique_ptr<Store>> Open(const StoreOptions& options);
   // Commits everything queued, stops the writer, closes the connections.
   ~Store();
@@ -157,9 +162,13 @@ class Store {
   absl::StatusOr<std::vector<v1::OverrideEvent>> GetOverrides(absl::string_view episode_key);
   // All episodes, or those of one task (empty name), in id order.
   absl::StatusOr<std::vector<v1::Episode>> ListEpisodes(absl::string_view task);
-  // Up to max_steps committed steps from index `from`, in index order.
+  // Up to max_steps committed steps from index `from`, in index order, and
+  // no more observation bytes than max_bytes: the steps stop before the one
+  // that would pass it, but the first step is always returned, so a reader
+  // always makes progress.
   absl::StatusOr<std::vector<v1::Step>> ReadSteps(absl::string_view episode_key, int64_t from,
-                                                  int64_t max_steps, bool skip_observations);
+                                                  int64_t max_steps, bool skip_observations,
+                                                  int64_t max_bytes = INT64_MAX);
   absl::StatusOr<v1::GetStatsResponse> Stats();
   WriterStats writer_stats() const;
   const std::string& path() const { return options_.path; }
@@ -188,6 +197,7 @@ class Store {
   absl::StatusOr<v1::Episode> EpisodeFromRow(Statement& row);
 
   const StoreOptions options_;
+  std::optional<FileLock> lock_;  // held from Init until the connections close
   std::unique_ptr<Database> writer_db_;  // writer thread only
   std::thread writer_thread_;
   std::atomic<int64_t> next_episode_id_{1};
@@ -206,6 +216,7 @@ class Store {
   mutable absl::Mutex stats_mu_;  // guards the ingest counters
   int64_t committed_steps_ ABSL_GUARDED_BY(stats_mu_) = 0;
   int64_t transactions_ ABSL_GUARDED_BY(stats_mu_) = 0;
+  int64_t step_transactions_ ABSL_GUARDED_BY(stats_mu_) = 0;
   absl::Status first_write_error_ ABSL_GUARDED_BY(stats_mu_);  // for Flush
   // Steps committed per wall-clock second, for the last kRateSeconds seconds.
   static constexpr int kRateSeconds = 64;
