@@ -9,6 +9,7 @@
 #include <cerrno>
 #include <cstring>
 #include <fstream>
+#include <limits>
 
 #include <grpcpp/ext/proto_server_reflection_plugin.h>
 #include <grpcpp/health_check_service_interface.h>
@@ -25,6 +26,8 @@
 namespace metaadapt {
 
 namespace {
+
+constexpr int kTransportHeadroomBytes = 1 << 20;
 
 // Why a listening address could not be bound, found by binding it once
 // more by hand: gRPC reports only that it failed.
@@ -130,7 +133,12 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
   // gRPC sets SO_REUSEPORT by default, which lets a second server bind the
   // same port and take half of the new connections to another database.
   builder.AddChannelArgument(GRPC_ARG_ALLOW_REUSEPORT, 0);
-  builder.SetMaxReceiveMessageSize(options.max_message_bytes);
+  // The transport's limit is a little above --max_message_bytes so that
+  // Record can refuse a large request itself, naming its size and the flag
+  // (gRPC's own refusal names neither); the headroom bounds what a hostile
+  // message costs. Unary requests are small by design.
+  builder.SetMaxReceiveMessageSize(static_cast<int>(std::min<int64_t>(
+      std::numeric_limits<int>::max(), int64_t{options.max_message_bytes} + kTransportHeadroomBytes)));
   // A Record stream carries megabytes per second: let HTTP/2 flow control
   // run far enough ahead that a sender is not stalled waiting for window
   // updates between two batches.

@@ -2,6 +2,7 @@
 # and the model fetchers, synthetic scenes.
 add_library(metaadapt_client_lib STATIC
   agent.cc
+  channel.cc
   recorder.cc
   synthetic.cc
 )

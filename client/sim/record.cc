@@ -9,6 +9,7 @@
 #include "absl/strings/str_format.h"
 #include "absl/time/clock.h"
 #include "client/lib/agent.h"
+#include "client/lib/channel.h"
 #include "client/sim/policy_driver.h"
 #include "common/observation.h"
 #include "common/status.h"
@@ -99,8 +100,8 @@ absl::StatusOr<std::vector<RecordedEpisode>> RecordEpisodes(const CliOptions& op
   if (plan.driver == nullptr) return absl::InvalidArgumentError("RecordEpisodes: no driver");
   if (plan.tasks.empty()) return absl::InvalidArgumentError("RecordEpisodes: no tasks");
   if (options.episodes < 1) return absl::InvalidArgumentError("--episodes must be >= 1");
-  auto stub = v1::DemonstrationService::NewStub(
-      grpc::CreateChannel(options.server, grpc::InsecureChannelCredentials()));
+  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> stub_channel, client::ConnectToServer(options.server));
+  auto stub = v1::DemonstrationService::NewStub(stub_channel);
   for (const TaskSpec& t : plan.tasks) RETURN_IF_ERROR(EnsureServerTask(*stub, t));
   client::RecorderOptions recorder_options;
   recorder_options.target = options.server;
@@ -239,8 +240,9 @@ absl::StatusOr<TrialResult> RunTrialEpisodes(const CliOptions& options, std::ost
   ASSIGN_OR_RETURN(std::vector<TaskSpec> all, LoadTasks(options));
   ASSIGN_OR_RETURN(TaskSpec task, FindTask(all, options.task));
 
-  auto models = v1::ModelService::NewStub(
-      grpc::CreateChannel(options.server, grpc::InsecureChannelCredentials()));
+  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> models_channel, client::ConnectToServer(options.server));
+
+  auto models = v1::ModelService::NewStub(models_channel);
   ASSIGN_OR_RETURN(v1::Policy policy, FetchTrialPolicy(*models, options));
   const int64_t wm_version = policy.provenance().world_model_version();
   if (wm_version == 0) {

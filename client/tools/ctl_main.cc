@@ -31,6 +31,7 @@
 #include "absl/strings/str_split.h"
 #include "absl/time/clock.h"
 #include "client/lib/agent.h"
+#include "client/lib/channel.h"
 #include "client/lib/recorder.h"
 #include "client/lib/synthetic.h"
 #include "common/status.h"
@@ -101,8 +102,8 @@ absl::Status EnsureTask(v1::DemonstrationService::Stub& stub, const std::string&
 }
 
 absl::Status Demo(const std::string& target, int episodes, int steps) {
-  auto stub = v1::DemonstrationService::NewStub(
-      grpc::CreateChannel(target, grpc::InsecureChannelCredentials()));
+  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> stub_channel, client::ConnectToServer(target));
+  auto stub = v1::DemonstrationService::NewStub(stub_channel);
   const std::vector<std::pair<std::string, v1::Split>> tasks = {
       {"demo-train-a", v1::SPLIT_TRAIN}, {"demo-train-b", v1::SPLIT_TRAIN}, {"demo-test", v1::SPLIT_TEST}};
   for (const auto& [name, split] : tasks) RETURN_IF_ERROR(EnsureTask(*stub, name, split));
@@ -150,8 +151,8 @@ absl::Status Demo(const std::string& target, int episodes, int steps) {
 }
 
 absl::Status Stats(const std::string& target) {
-  auto stub = v1::DemonstrationService::NewStub(
-      grpc::CreateChannel(target, grpc::InsecureChannelCredentials()));
+  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> stub_channel, client::ConnectToServer(target));
+  auto stub = v1::DemonstrationService::NewStub(stub_channel);
   grpc::ClientContext context;
   v1::GetStatsResponse stats;
   RETURN_IF_ERROR(FromGrpcStatus(stub->GetStats(&context, v1::GetStatsRequest(), &stats)));
@@ -187,7 +188,7 @@ absl::Status PrintWeights(v1::ModelService::Stub& models, const std::string& tes
 }
 
 absl::Status AdaptDemo(const std::string& target) {
-  auto channel = grpc::CreateChannel(target, grpc::InsecureChannelCredentials());
+  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> channel, client::ConnectToServer(target));
   auto demos = v1::DemonstrationService::NewStub(channel);
   auto training = v1::TrainingService::NewStub(channel);
   auto models = v1::ModelService::NewStub(channel);
@@ -283,8 +284,8 @@ absl::Status AdaptDemo(const std::string& target) {
 }
 
 absl::Status Tasks(const std::string& target) {
-  auto stub = v1::DemonstrationService::NewStub(
-      grpc::CreateChannel(target, grpc::InsecureChannelCredentials()));
+  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> stub_channel, client::ConnectToServer(target));
+  auto stub = v1::DemonstrationService::NewStub(stub_channel);
   grpc::ClientContext context;
   v1::ListTasksResponse tasks;
   RETURN_IF_ERROR(FromGrpcStatus(stub->ListTasks(&context, v1::ListTasksRequest(), &tasks)));
@@ -301,7 +302,8 @@ std::vector<std::string> TaskList() {
 }
 
 absl::Status TrainWorldModel(const std::string& target) {
-  auto training = v1::TrainingService::NewStub(grpc::CreateChannel(target, grpc::InsecureChannelCredentials()));
+  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> training_channel, client::ConnectToServer(target));
+  auto training = v1::TrainingService::NewStub(training_channel);
   grpc::ClientContext context;
   v1::TrainWorldModelRequest request;
   for (const std::string& t : TaskList()) request.add_tasks(t);
@@ -342,7 +344,8 @@ absl::Status TrainWorldModel(const std::string& target) {
 }
 
 absl::Status WorldModel(const std::string& target) {
-  auto models = v1::ModelService::NewStub(grpc::CreateChannel(target, grpc::InsecureChannelCredentials()));
+  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> models_channel, client::ConnectToServer(target));
+  auto models = v1::ModelService::NewStub(models_channel);
   const std::string sheet_path = absl::GetFlag(FLAGS_sheet);
   std::string sheet;
   ASSIGN_OR_RETURN(v1::WorldModel model, client::FetchWorldModel(*models, absl::GetFlag(FLAGS_version),
@@ -361,7 +364,8 @@ absl::Status WorldModel(const std::string& target) {
 }
 
 absl::Status TrainPolicy(const std::string& target) {
-  auto training = v1::TrainingService::NewStub(grpc::CreateChannel(target, grpc::InsecureChannelCredentials()));
+  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> channel, client::ConnectToServer(target));
+  auto training = v1::TrainingService::NewStub(channel);
   grpc::ClientContext context;
   v1::TrainPolicyRequest request;
   for (const std::string& t : TaskList()) request.add_train_tasks(t);
@@ -371,7 +375,7 @@ absl::Status TrainPolicy(const std::string& target) {
   v1::JobProgress progress, last;
   while (reader->Read(&progress)) last = progress;
   RETURN_IF_ERROR(FromGrpcStatus(reader->Finish()));
-  auto models = v1::ModelService::NewStub(grpc::CreateChannel(target, grpc::InsecureChannelCredentials()));
+  auto models = v1::ModelService::NewStub(channel);
   ASSIGN_OR_RETURN(v1::Policy policy, client::FetchPolicy(*models, "", last.policy_version()));
   std::printf("theta*: global policy version %lld on %lld samples, states of %s (%d values), train loss %.3f\n",
               static_cast<long long>(policy.version()),
@@ -384,7 +388,7 @@ absl::Status TrainPolicy(const std::string& target) {
 }
 
 absl::Status Adapt(const std::string& target) {
-  auto channel = grpc::CreateChannel(target, grpc::InsecureChannelCredentials());
+  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> channel, client::ConnectToServer(target));
   auto training = v1::TrainingService::NewStub(channel);
   auto models = v1::ModelService::NewStub(channel);
   const std::string test = absl::GetFlag(FLAGS_test_task);

@@ -7,6 +7,7 @@
 #include "absl/strings/str_cat.h"
 #include "common/log.h"
 #include "common/status.h"
+#include "common/time.h"
 #include "server/service/reactors.h"
 
 namespace metaadapt::service {
@@ -63,20 +64,23 @@ class RecordReactor final : public grpc::ServerBidiReactor<grpc::ByteBuffer, grp
       return MaybeFinishLocked();
     }
     ++requests_read_;
+    // The transport lets a little more than the limit through (server.cc),
+    // so that the refusal can name the request and the limit.
+    const int64_t size = static_cast<int64_t>(read_buffer_.Length());
+    if (size > service_->options_.max_message_bytes) {
+      return RefuseLocked(absl::ResourceExhaustedError(absl::StrCat(
+          "request ", requests_read_, " on this stream is ", size,
+          " bytes, more than the server's limit of ", service_->options_.max_message_bytes,
+          " bytes (--max_message_bytes); the stream ends here")));
+    }
     auto request = std::make_unique<v1::RecordRequest>();
     const grpc::Status parsed =
         grpc::SerializationTraits<v1::RecordRequest>::Deserialize(&read_buffer_, request.get());
     if (!parsed.ok()) {
-      // Requests before this one are still applied and acked; nothing after
-      // it is read. The client learns where to resume from the acks.
-      const absl::Status status = absl::InvalidArgumentError(absl::StrCat(
+      return RefuseLocked(absl::InvalidArgumentError(absl::StrCat(
           "request ", requests_read_, " on this stream does not parse as metaadapt.v1.RecordRequest",
           parsed.error_message().empty() ? "" : absl::StrCat(" (", parsed.error_message(), ")"),
-          "; the stream ends here"));
-      METAADAPT_LOG(INFO) << "Record stream from " << peer_ << " rejected a request: " << status;
-      if (finish_status_.ok()) finish_status_ = status;
-      stop_reading_ = true;
-      return MaybeFinishLocked();
+          "; the stream ends here")));
     }
     session_->Submit(std::move(request));
     MaybeReadLocked();
@@ -146,6 +150,16 @@ class RecordReactor final : public grpc::ServerBidiReactor<grpc::ByteBuffer, grp
   }
 
  private:
+  // A request that never reaches the session (too large, does not parse):
+  // the requests before it are still applied and acked, nothing after it is
+  // read, and the client learns where to resume from the acks.
+  void RefuseLocked(const absl::Status& status) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_) {
+    METAADAPT_LOG(INFO) << "Record stream from " << peer_ << " rejected a request: " << status;
+    if (finish_status_.ok()) finish_status_ = status;
+    stop_reading_ = true;
+    MaybeFinishLocked();
+  }
+
   void StartReadLocked() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_) {
     reading_ = true;
     read_buffer_.Clear();
@@ -430,14 +444,20 @@ grpc::ServerUnaryReactor* DemonstrationServiceImpl::DeleteEpisode(
   return reactor;
 }
 
+grpc::ServerUnaryReactor* DemonstrationServiceImpl::GetServerInfo(
+    grpc::CallbackServerContext* context, const v1::GetServerInfoRequest* /*request*/,
+    v1::ServerInfo* response) {
+  response->set_max_message_bytes(options_.max_message_bytes);
+  response->set_read_ahead_bytes(options_.read_ahead_bytes_per_stream);
+  *response->mutable_server_start_time() = ToTimestamp(store_->start_time_ns());
+  return FinishNow(context, absl::OkStatus());
+}
+
 grpc::ServerUnaryReactor* DemonstrationServiceImpl::GetStats(grpc::CallbackServerContext* context,
                                                              const v1::GetStatsRequest* request,
                                                              v1::GetStatsResponse* response) {
   absl::StatusOr<v1::GetStatsResponse> stats = store_->Stats();
-  if (stats.ok()) {
-    *response = *std::move(stats);
-    response->set_max_message_bytes(options_.max_message_bytes);
-  }
+  if (stats.ok()) *response = *std::move(stats);
   return FinishNow(context, stats.status());
 }
 

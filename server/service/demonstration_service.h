@@ -35,8 +35,8 @@ struct DemonstrationServiceOptions {
   // client (at least one step's): bounds what a reader that stops reading
   // pins, whatever the frame size.
   int64_t read_ahead_bytes_per_stream = 8 << 20;
-  // The server's --max_message_bytes, reported by GetStats so that clients
-  // can size their receive limit.
+  // The largest Record request (the server's --max_message_bytes); also
+  // reported by GetServerInfo so that clients can size their receive limit.
   int64_t max_message_bytes = 16 << 20;
   // Threads that decode and check incoming frames (0: one per core).
   int ingest_threads = 0;
@@ -60,8 +60,9 @@ using DemonstrationCallbackBase = v1::DemonstrationService::WithCallbackMethod_C
                     v1::DemonstrationService::WithCallbackMethod_GetEpisode<
                         v1::DemonstrationService::WithCallbackMethod_ReadSteps<
                             v1::DemonstrationService::WithCallbackMethod_DeleteEpisode<
-                                v1::DemonstrationService::WithCallbackMethod_GetStats<
-                                    v1::DemonstrationService::Service>>>>>>>>>;
+                                v1::DemonstrationService::WithCallbackMethod_GetServerInfo<
+                                    v1::DemonstrationService::WithCallbackMethod_GetStats<
+                                        v1::DemonstrationService::Service>>>>>>>>>>;
 
 class DemonstrationServiceImpl final : public DemonstrationCallbackBase {
  public:
@@ -91,6 +92,9 @@ class DemonstrationServiceImpl final : public DemonstrationCallbackBase {
   grpc::ServerUnaryReactor* DeleteEpisode(grpc::CallbackServerContext* context,
                                           const v1::DeleteEpisodeRequest* request,
                                           v1::DeleteEpisodeResponse* response) override;
+  grpc::ServerUnaryReactor* GetServerInfo(grpc::CallbackServerContext* context,
+                                          const v1::GetServerInfoRequest* request,
+                                          v1::ServerInfo* response) override;
   grpc::ServerUnaryReactor* GetStats(grpc::CallbackServerContext* context,
                                      const v1::GetStatsRequest* request,
                                      v1::GetStatsResponse* response) override;

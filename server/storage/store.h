@@ -172,6 +172,8 @@ class Store {
   absl::StatusOr<v1::GetStatsResponse> Stats();
   WriterStats writer_stats() const;
   const std::string& path() const { return options_.path; }
+  // When this Store was opened (the server's start), ns since the epoch.
+  int64_t start_time_ns() const { return start_time_ns_; }
 
  private:
   struct WriteOp {

@@ -1,0 +1,51 @@
+// Channels to a metaadapt server whose message limits match the server's.
+//
+// gRPC clients refuse, by default, to receive a message over 4 MiB, while
+// the server accepts frames up to its --max_message_bytes (16 MiB by
+// default) and sends them back in ReadSteps. A channel from ConnectToServer
+// asks the server for that limit once (GetServerInfo) and sets its own
+// receive and send limits to match, so that every frame the server took can
+// be read back.
+//
+//   ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> channel, client::ConnectToServer(target));
+//   auto demos = v1::DemonstrationService::NewStub(channel);
+//
+// Thread safety: the functions keep no state; the channel is gRPC's (thread
+// safe).
+#ifndef METAADAPT_CLIENT_LIB_CHANNEL_H_
+#define METAADAPT_CLIENT_LIB_CHANNEL_H_
+
+#include <memory>
+#include <string>
+
+#include <grpcpp/grpcpp.h>
+
+#include "absl/status/statusor.h"
+#include "absl/time/time.h"
+#include "metaadapt/v1/demonstration.pb.h"
+
+namespace metaadapt::client {
+
+struct ChannelOptions {
+  // nullptr: plaintext (InsecureChannelCredentials).
+  std::shared_ptr<grpc::ChannelCredentials> credentials;
+  // How long the GetServerInfo call may take, connecting included.
+  absl::Duration timeout = absl::Seconds(10);
+};
+
+// The server's ServerInfo, over a short-lived channel.
+absl::StatusOr<v1::ServerInfo> GetServerInfo(const std::string& target,
+                                             const ChannelOptions& options = {});
+
+// Arguments for a channel to a server whose limit is max_message_bytes:
+// receive and send limits at that size plus gRPC's framing.
+grpc::ChannelArguments ServerChannelArguments(int64_t max_message_bytes);
+
+// A channel sized from the server's GetServerInfo. UNAVAILABLE (naming the
+// target) if the server does not answer within options.timeout.
+absl::StatusOr<std::shared_ptr<grpc::Channel>> ConnectToServer(const std::string& target,
+                                                               const ChannelOptions& options = {});
+
+}  // namespace metaadapt::client
+
+#endif  // METAADAPT_CLIENT_LIB_CHANNEL_H_
