@@ -179,6 +179,7 @@ class RecordReactor final : public grpc::ServerBidiReactor<grpc::ByteBuffer, grp
   void StartNextWriteLocked() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_) {
     if (writing_ || finished_ || client_gone_ || acks_.empty()) return;
     writing_ = true;
+    write_buffer_.Clear();  // the previous ack's write is done; Serialize needs it empty
     bool own_buffer = false;
     const grpc::Status serialized =
         grpc::SerializationTraits<v1::RecordAck>::Serialize(acks_.front(), &write_buffer_, &own_buffer);

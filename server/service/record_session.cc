@@ -362,7 +362,9 @@ absl::Status RecordSession::ApplyStart(const v1::EpisodeStart& start) {
     // Started again on the same stream: allowed if identical (a client that
     // re-sends its start to learn the resume point), refused with the answer
     // a new stream would get otherwise.
-    RETURN_IF_ERROR(SameStart(it->second->start, start));
+    if (absl::Status same = SameStart(it->second->start, start); !same.ok()) {
+      return Annotate(same, absl::StrCat("start of episode '", start.episode_id(), "'"));
+    }
     store_->AfterQueuedWrites(AfterWrite(it->second, nullptr));
     return absl::OkStatus();
   }

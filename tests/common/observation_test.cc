@@ -13,11 +13,16 @@
 #include <gtest/gtest.h>
 #include <opencv2/imgcodecs.hpp>
 
+#include "absl/strings/str_cat.h"
+#include "tests/testing/image_bytes.h"
 #include "tests/testing/status_matchers.h"
 
 namespace metaadapt {
 namespace {
 
+using ::metaadapt::testing::JpegHeaderClaiming;
+using ::metaadapt::testing::PngHeaderClaiming;
+using ::metaadapt::testing::PngHeaderWith;
 using ::metaadapt::testing::StatusIs;
 using ::testing::HasSubstr;
 
@@ -59,31 +64,6 @@ std::string TestPng(int width, int height) {
   absl::StatusOr<std::string> png = EncodePngRgb(TestRgb(width, height));
   EXPECT_TRUE(png.ok()) << png.status();
   return png.ok() ? *png : std::string();
-}
-
-uint32_t Crc32(const std::string& bytes) {
-  uint32_t crc = 0xFFFFFFFFu;
-  for (unsigned char b : bytes) {
-    crc ^= b;
-    for (int k = 0; k < 8; ++k) crc = (crc >> 1) ^ (0xEDB88320u & (0u - (crc & 1u)));
-  }
-  return ~crc;
-}
-
-std::string BigEndian32(uint32_t v) {
-  return {static_cast<char>(v >> 24), static_cast<char>(v >> 16), static_cast<char>(v >> 8),
-          static_cast<char>(v)};
-}
-
-std::string PngChunk(const std::string& type, const std::string& body) {
-  return BigEndian32(static_cast<uint32_t>(body.size())) + type + body + BigEndian32(Crc32(type + body));
-}
-
-// A well-formed PNG header (signature, IHDR with a valid CRC, IEND) that
-// claims width x height RGB pixels and carries none.
-std::string PngHeaderClaiming(uint32_t width, uint32_t height) {
-  const std::string ihdr = BigEndian32(width) + BigEndian32(height) + std::string("\x08\x02\x00\x00\x00", 5);
-  return std::string("\x89PNG\r\n\x1a\n", 8) + PngChunk("IHDR", ihdr) + PngChunk("IEND", "");
 }
 
 void ExpectSameRgb(const cv::Mat& actual, const cv::Mat& expected) {
@@ -219,6 +199,73 @@ TEST(ObservationTest, HugePngHeaderIsRefusedFromTheHeaderAlone) {
   // One side too large is enough.
   EXPECT_THAT(ValidateImage(Image(v1::IMAGE_ENCODING_PNG, PngHeaderClaiming(4097, 1))),
               StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("4097x1")));
+}
+
+TEST(ObservationTest, ACorruptFrameIsRefusedAfterAValidOneDecodedOnTheSameThread) {
+  // OpenCV returns without touching its output when it cannot read a
+  // header; a decode buffer kept across calls handed back the last good
+  // frame, so these were accepted as 16x16 after a valid 16x16 frame (and
+  // refused on a fresh thread).
+  const v1::EncodedImage good_png = Image(v1::IMAGE_ENCODING_PNG, TestPng(16, 16));
+  const v1::EncodedImage good_jpeg =
+      Image(v1::IMAGE_ENCODING_JPEG, OpenCvEncode(cv::Mat(16, 16, CV_8UC3, cv::Scalar(9, 9, 9)), ".jpg"));
+  const std::vector<v1::EncodedImage> corrupt = {
+      Image(v1::IMAGE_ENCODING_PNG, PngHeaderClaiming(64, 48) + std::string(64, '\x5a')),
+      Image(v1::IMAGE_ENCODING_PNG, PngHeaderClaiming(16, 16) + std::string(64, '\x5a')),
+      Image(v1::IMAGE_ENCODING_JPEG, JpegHeaderClaiming(640, 480)),
+      Image(v1::IMAGE_ENCODING_JPEG, JpegHeaderClaiming(16, 16)),
+  };
+  for (size_t i = 0; i < corrupt.size(); ++i) {
+    SCOPED_TRACE(absl::StrCat("corrupt frame ", i));
+    for (const v1::EncodedImage& good : {good_png, good_jpeg}) {
+      ASSERT_TRUE(ValidateImage(good).ok());
+      EXPECT_THAT(ValidateImage(corrupt[i]),
+                  StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("does not decode")));
+      ASSERT_TRUE(DecodeImageRgb(good).ok());
+      EXPECT_THAT(DecodeImageRgb(corrupt[i]),
+                  StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("does not decode")));
+    }
+  }
+}
+
+TEST(ObservationTest, SixteenBitPngIsRefusedFromItsHeaderBeforeDecoding) {
+  // A header alone (no image data): only a check of the header can name the
+  // bit depth; decoding would first allocate 128 MiB for 4096x4096 RGBA16.
+  EXPECT_THAT(ValidateImage(Image(v1::IMAGE_ENCODING_PNG, PngHeaderWith(4096, 4096, 16, 6))),
+              StatusIs(absl::StatusCode::kInvalidArgument,
+                       HasSubstr("PNG of 16-bit samples; only 8-bit images are accepted")));
+  // A real 16-bit PNG too.
+  const std::string png16 = OpenCvEncode(cv::Mat(8, 8, CV_16UC3, cv::Scalar(1000, 2000, 3000)), ".png");
+  EXPECT_THAT(ValidateImage(Image(v1::IMAGE_ENCODING_PNG, png16)),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("16-bit samples")));
+  EXPECT_THAT(DecodeImageRgb(Image(v1::IMAGE_ENCODING_PNG, png16)),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("16-bit samples")));
+}
+
+TEST(ObservationTest, PngWithAnInvalidColourTypeIsRefusedFromItsHeader) {
+  EXPECT_THAT(ValidateImage(Image(v1::IMAGE_ENCODING_PNG, PngHeaderWith(8, 8, 8, 5))),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("PNG colour type 5")));
+}
+
+TEST(ObservationTest, BilevelPngIsAcceptedAsEightBitGray) {
+  // 1-bit gray decodes to 8 bits: the header check must let it through.
+  const std::string bilevel =
+      OpenCvEncode(cv::Mat(6, 10, CV_8UC1, cv::Scalar(255)), ".png");  // reference 8-bit
+  std::vector<uchar> out;
+  ASSERT_TRUE(cv::imencode(".png", cv::Mat(6, 10, CV_8UC1, cv::Scalar(255)), out,
+                           {cv::IMWRITE_PNG_BILEVEL, 1}));
+  const std::string one_bit(out.begin(), out.end());
+  ASSERT_EQ(static_cast<int>(one_bit[24]), 1);  // IHDR bit depth
+  absl::StatusOr<ImageShape> shape = ValidateImage(Image(v1::IMAGE_ENCODING_PNG, one_bit));
+  ASSERT_TRUE(shape.ok()) << shape.status();
+  EXPECT_EQ(*shape, (ImageShape{10, 6, 1}));
+  EXPECT_TRUE(ValidateImage(Image(v1::IMAGE_ENCODING_PNG, bilevel)).ok());
+}
+
+TEST(ObservationTest, TwelveBitJpegIsRefusedFromItsHeader) {
+  EXPECT_THAT(ValidateImage(Image(v1::IMAGE_ENCODING_JPEG, JpegHeaderClaiming(64, 64, 12))),
+              StatusIs(absl::StatusCode::kInvalidArgument,
+                       HasSubstr("JPEG of 12-bit samples; only 8-bit images are accepted")));
 }
 
 // ---- malformed frames: each is INVALID_ARGUMENT naming the field ----

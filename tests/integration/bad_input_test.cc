@@ -10,8 +10,11 @@
 
 #include <google/protobuf/util/message_differencer.h>
 
+#include <opencv2/imgcodecs.hpp>
+
 #include "client/lib/synthetic.h"
 #include "tests/integration/integration_util.h"
+#include "tests/testing/image_bytes.h"
 #include "tests/testing/server_process.h"
 #include "tests/testing/status_matchers.h"
 
@@ -137,6 +140,113 @@ TEST_F(BadInputTest, GarbageBytesAreNotAnImage) {
                                  AllOf(HasSubstr("step 0"), HasSubstr("observation.image.data"))));
 }
 
+TEST_F(BadInputTest, ACorruptFrameAfterValidFramesIsRefusedNotStoredAsTheirShape) {
+  // Valid 16x16 frames first, so that the ingest threads have decoded one;
+  // then frames whose headers OpenCV cannot read. They were answered OK and
+  // stored as 16x16x3, the previous frame's shape.
+  auto stub = MakeStub(server_->address());
+  const std::string good = Id();
+  std::vector<v1::RecordRequest> requests = {StartRequest(good, "train-a")};
+  for (int i = 0; i < 8; ++i) requests.push_back(AsRequest(client::SyntheticPngStep(good, 3, i, 16)));
+  requests.push_back(EndRequest(good, 8));
+  StreamResult ok = RunStream(*stub, requests);
+  ASSERT_TRUE(ok.status.ok()) << ok.status.error_message();
+  const std::vector<std::pair<v1::ImageEncoding, std::string>> corrupt = {
+      {v1::IMAGE_ENCODING_PNG, PngHeaderClaiming(64, 48) + std::string(64, '\x5a')},
+      {v1::IMAGE_ENCODING_PNG, PngHeaderClaiming(16, 16) + std::string(64, '\x5a')},
+      {v1::IMAGE_ENCODING_JPEG, JpegHeaderClaiming(640, 480)},
+  };
+  for (const auto& [encoding, data] : corrupt) {
+    const std::string id = Id();
+    SCOPED_TRACE(id);
+    v1::Step bad = client::SyntheticPngStep(id, 3, 0, 16);
+    bad.mutable_observation()->mutable_image()->set_encoding(encoding);
+    bad.mutable_observation()->mutable_image()->set_data(data);
+    StreamResult r = RunStream(*stub, {StartRequest(id, "train-a"), AsRequest(bad), EndRequest(id, 1)});
+    EXPECT_THAT(r.status, StatusIs(absl::StatusCode::kInvalidArgument,
+                                   AllOf(HasSubstr("step 0"), HasSubstr("does not decode"))));
+    EXPECT_EQ(ReadAll(*stub, id).size(), 0u);
+  }
+}
+
+TEST_F(BadInputTest, SixteenBitPngIsRefusedNamingItsBitDepth) {
+  auto stub = MakeStub(server_->address());
+  const std::string id = Id();
+  v1::Step bad = client::SyntheticPngStep(id, 3, 0, 16);
+  std::vector<uchar> png16;
+  ASSERT_TRUE(cv::imencode(".png", cv::Mat(64, 64, CV_16UC4, cv::Scalar(1, 2, 3, 4)), png16));
+  bad.mutable_observation()->mutable_image()->set_data(std::string(png16.begin(), png16.end()));
+  StreamResult r = RunStream(*stub, {StartRequest(id, "train-a"), AsRequest(bad)});
+  EXPECT_THAT(r.status, StatusIs(absl::StatusCode::kInvalidArgument,
+                                 AllOf(HasSubstr("step 0"), HasSubstr("16-bit samples"))));
+}
+
+TEST_F(BadInputTest, AnUnparseableRequestEndsTheStreamWithInvalidArgument) {
+  // A raw Record stream, so that bytes that are no RecordRequest can be
+  // sent: 0a ff ff 03 opens field 1 (start) with a length of 65535 bytes
+  // that never come. It ended the stream with OK, silently dropping the
+  // step and the end after it.
+  auto channel = grpc::CreateChannel(server_->address(), grpc::InsecureChannelCredentials());
+  grpc::ClientContext context;
+  context.set_deadline(In(30));
+  std::unique_ptr<grpc::ClientReaderWriter<grpc::ByteBuffer, grpc::ByteBuffer>> stream(
+      grpc::internal::ClientReaderWriterFactory<grpc::ByteBuffer, grpc::ByteBuffer>::Create(
+          channel.get(),
+          grpc::internal::RpcMethod("/metaadapt.v1.DemonstrationService/Record",
+                                    grpc::internal::RpcMethod::BIDI_STREAMING),
+          &context));
+  const std::string id = Id();
+  auto bytes_of = [](const v1::RecordRequest& request) {
+    grpc::ByteBuffer buffer;
+    bool own = false;
+    EXPECT_TRUE(grpc::SerializationTraits<v1::RecordRequest>::Serialize(request, &buffer, &own).ok());
+    return buffer;
+  };
+  const std::string junk("\x0a\xff\xff\x03", 4);
+  grpc::Slice slice(junk);
+  const std::vector<grpc::ByteBuffer> messages = {
+      bytes_of(StartRequest(id, "train-a")), bytes_of(AsRequest(FeatureStep(id, 0))),
+      grpc::ByteBuffer(&slice, 1), bytes_of(AsRequest(FeatureStep(id, 1))), bytes_of(EndRequest(id, 2))};
+  for (const grpc::ByteBuffer& message : messages) {
+    if (!stream->Write(message)) break;
+  }
+  stream->WritesDone();
+  grpc::ByteBuffer ack;
+  while (stream->Read(&ack)) {
+  }
+  const grpc::Status status = stream->Finish();
+  EXPECT_THAT(status, StatusIs(absl::StatusCode::kInvalidArgument,
+                               AllOf(HasSubstr("request 3"), HasSubstr("does not parse"))));
+  // What came before it is stored; nothing after it.
+  auto stub = MakeStub(server_->address());
+  EXPECT_EQ(ReadAll(*stub, id).size(), 1u);
+  grpc::ClientContext get_context;
+  v1::GetEpisodeRequest get;
+  get.set_episode_id(id);
+  v1::GetEpisodeResponse episode;
+  ASSERT_TRUE(stub->GetEpisode(&get_context, get, &episode).ok());
+  EXPECT_FALSE(episode.episode().ended());
+}
+
+TEST_F(BadInputTest, ASecondStartOnTheSameStreamWithAnotherTrialIsAlreadyExists) {
+  auto stub = MakeStub(server_->address());
+  const std::string id = Id();
+  StreamResult r = RunStream(*stub, {StartRequest(id, "train-a", 0), AsRequest(FeatureStep(id, 0)),
+                                     StartRequest(id, "train-a", 2)});
+  EXPECT_THAT(r.status, StatusIs(absl::StatusCode::kAlreadyExists,
+                                 AllOf(HasSubstr(id), HasSubstr("trial 0"), HasSubstr("says 2"))));
+  // The same answer as on a new stream, and the stored start is unchanged.
+  StreamResult other = RunStream(*stub, {StartRequest(id, "train-a", 2)});
+  EXPECT_EQ(other.status.error_code(), r.status.error_code());
+  EXPECT_EQ(other.status.error_message(), r.status.error_message());
+  grpc::ClientContext context;
+  v1::GetEpisodeRequest get;
+  get.set_episode_id(id);
+  v1::GetEpisodeResponse episode;
+  ASSERT_TRUE(stub->GetEpisode(&context, get, &episode).ok());
+  EXPECT_EQ(episode.episode().trial(), 0);
+}
+
 TEST_F(BadInputTest, ImageOfAnotherSizeThanTheFirstFrameNamesBothSizes) {
   auto stub = MakeStub(server_->address());
   const std::string id = Id();
@@ -220,7 +330,12 @@ TEST_F(BadInputTest, OversizedMessageIsResourceExhaustedAndEarlierStepsStay) {
   while (stream->Read(&ack)) {
   }
   grpc::Status status = stream->Finish();
-  EXPECT_EQ(status.error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED) << status.error_message();
+  // The refusal names the request, its size, the limit and the flag.
+  EXPECT_THAT(status, StatusIs(absl::StatusCode::kResourceExhausted,
+                               AllOf(HasSubstr("request 3"),
+                                     HasSubstr(std::to_string(AsRequest(big).ByteSizeLong())),
+                                     HasSubstr(std::to_string(kMaxMessageBytes)),
+                                     HasSubstr("--max_message_bytes"))));
   EXPECT_EQ(ReadAll(*stub, id).size(), 1u);
 }
 

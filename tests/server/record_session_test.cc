@@ -265,6 +265,30 @@ TEST_F(RecordSessionTest, StartsMustMatchAnExistingEpisode) {
   EXPECT_THAT(other->Handle(Start("e", "missing")), StatusIs(absl::StatusCode::kNotFound, HasSubstr("missing")));
 }
 
+TEST_F(RecordSessionTest, ASecondStartOnTheSameStreamGetsTheAnswerANewStreamWould) {
+  // Only the task was compared on the same stream: another trial, source,
+  // policy version or labels were accepted and the stored start kept.
+  ASSERT_OK(session_->Handle(Start("e", "t")));
+  ASSERT_OK(session_->Handle(Start("e", "t")));  // identical: the resume point, fine
+  v1::RecordRequest trial = Start("e", "t");
+  trial.mutable_start()->set_trial(3);
+  EXPECT_THAT(session_->Handle(trial),
+              StatusIs(absl::StatusCode::kAlreadyExists, AllOf(HasSubstr("trial 0"), HasSubstr("says 3"))));
+  v1::RecordRequest source = Start("e", "t");
+  source.mutable_start()->set_source(v1::SOURCE_HUMAN);
+  EXPECT_THAT(session_->Handle(source),
+              StatusIs(absl::StatusCode::kAlreadyExists, HasSubstr("source SOURCE_AGENT")));
+  v1::RecordRequest policy = Start("e", "t");
+  policy.mutable_start()->set_policy_version(7);
+  EXPECT_THAT(session_->Handle(policy),
+              StatusIs(absl::StatusCode::kAlreadyExists, HasSubstr("policy_version")));
+  v1::RecordRequest labels = Start("e", "t");
+  (*labels.mutable_start()->mutable_labels())["weather"] = "rain";
+  EXPECT_THAT(session_->Handle(labels), StatusIs(absl::StatusCode::kAlreadyExists, HasSubstr("labels")));
+  EXPECT_THAT(session_->Handle(Start("e", "u")),
+              StatusIs(absl::StatusCode::kAlreadyExists, HasSubstr("task 't'")));
+}
+
 TEST_F(RecordSessionTest, StepBatchesBehaveAsSingleSteps) {
   ASSERT_OK(session_->Handle(Start("e", "t")));
   v1::RecordRequest batch;

@@ -2,6 +2,8 @@
 // commit), reads on pooled reader connections.
 #include "server/storage/store.h"
 
+#include <unistd.h>
+
 #include <atomic>
 #include <bit>
 #include <cstring>
@@ -33,6 +35,7 @@ namespace {
 
 using ::google::protobuf::util::MessageDifferencer;
 using ::metaadapt::testing::StatusIs;
+using ::testing::AllOf;
 using ::testing::ElementsAre;
 using ::testing::HasSubstr;
 
@@ -794,9 +797,12 @@ TEST_F(StoreTest, StatsCountPerTaskAndSplitWithTotals) {
   EXPECT_EQ(stats.train_steps(), 9);
   EXPECT_EQ(stats.test_steps(), 1);
   EXPECT_EQ(stats.committed_steps_since_start(), 10);
-  EXPECT_GT(stats.write_transactions_since_start(), 0);
-  EXPECT_DOUBLE_EQ(stats.mean_steps_per_transaction(),
-                   10.0 / stats.write_transactions_since_start());
+  // Each step was awaited alone: ten transactions of one step each. The
+  // tasks, episodes and overrides are transactions too, but write no step:
+  // the batching figure must not count them (it read 0.42 when it did).
+  EXPECT_EQ(stats.step_transactions_since_start(), 10);
+  EXPECT_GT(stats.write_transactions_since_start(), 10);
+  EXPECT_DOUBLE_EQ(stats.mean_steps_per_transaction(), 1.0);
   EXPECT_GT(stats.database_bytes(), 0);
   EXPECT_GT(stats.server_start_time().seconds(), 0);
 
@@ -916,6 +922,49 @@ TEST_F(StoreTest, DestroyingTheStoreCommitsEverythingQueued) {
   ASSERT_OK(Reopen());
   ASSERT_OK_AND_ASSIGN(std::vector<v1::Step> read, store_->ReadSteps("ep-1", 0, 1000, false));
   ExpectSameSteps(read, steps);
+}
+
+TEST_F(StoreTest, ReadStepsStopsAtTheByteBoundButAlwaysReturnsOneStep) {
+  ASSERT_OK(CreateTask("train-a", v1::SPLIT_TRAIN));
+  ASSERT_OK_AND_ASSIGN(int64_t e1, CreateEpisode("e1", "train-a"));
+  std::vector<v1::Step> steps;
+  for (int i = 0; i < 10; ++i) {
+    v1::Step step = Step("e1", i, 1, std::nullopt, true);
+    v1::EncodedImage* image = step.mutable_observation()->mutable_image();
+    image->set_encoding(v1::IMAGE_ENCODING_RAW_RGB8);
+    image->set_width(10);
+    image->set_height(10);
+    image->set_data(std::string(300, static_cast<char>('a' + i)));  // 300 bytes a frame
+    steps.push_back(step);
+  }
+  ASSERT_OK(WriteSteps(e1, steps));
+  // 1,000 bytes hold three 300-byte frames, not four.
+  ASSERT_OK_AND_ASSIGN(std::vector<v1::Step> three, store_->ReadSteps("e1", 2, 64, false, 1000));
+  ASSERT_EQ(three.size(), 3u);
+  EXPECT_EQ(three.front().index(), 2);
+  ExpectSameSteps(three, {steps[2], steps[3], steps[4]});
+  // A bound below one frame still returns that frame.
+  ASSERT_OK_AND_ASSIGN(std::vector<v1::Step> one, store_->ReadSteps("e1", 9, 64, false, 1));
+  ASSERT_EQ(one.size(), 1u);
+  EXPECT_EQ(one[0].index(), 9);
+  // Without observations there are no bytes to bound.
+  ASSERT_OK_AND_ASSIGN(std::vector<v1::Step> all, store_->ReadSteps("e1", 0, 64, true, 1));
+  EXPECT_EQ(all.size(), 10u);
+}
+
+TEST_F(StoreTest, ASecondStoreOnTheSameFileIsRefusedUntilTheFirstCloses) {
+  // store_ holds the lock.
+  absl::StatusOr<std::unique_ptr<Store>> second = Store::Open(options_);
+  EXPECT_THAT(second.status(),
+              StatusIs(absl::StatusCode::kFailedPrecondition,
+                       AllOf(HasSubstr("in use by another metaadapt server"),
+                             HasSubstr(absl::StrCat("pid ", ::getpid())),
+                             HasSubstr(options_.path + ".lock"))));
+  // Refused before touching the file: the first store still writes.
+  ASSERT_OK(CreateTask("train-a", v1::SPLIT_TRAIN));
+  store_.reset();
+  ASSERT_OK(Reopen());
+  EXPECT_TRUE(store_->FindTask("train-a").ok());
 }
 
 TEST_F(StoreTest, FileFromANewerServerIsRefused) {

@@ -27,17 +27,24 @@ std::string MakeTempDir(const std::string& prefix) {
   return dir != nullptr ? std::string(dir) : std::string();
 }
 
+namespace {
+
+int ExitStatus(int status) { return WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status); }
+
+}  // namespace
+
 ServerProcess::ServerProcess(std::string binary, std::string db_path,
-                             std::vector<std::string> extra_args)
+                             std::vector<std::string> extra_args, std::string name)
     : binary_(std::move(binary)), db_path_(std::move(db_path)), extra_args_(std::move(extra_args)) {
-  port_file_ = db_path_ + ".port";
-  log_path_ = db_path_ + ".log";
+  port_file_ = db_path_ + name + ".port";
+  log_path_ = db_path_ + name + ".log";
 }
 
 ServerProcess::~ServerProcess() { Kill(); }
 
 absl::Status ServerProcess::Start() {
   if (pid_ > 0) return absl::FailedPreconditionError("already running");
+  exit_status_ = -1;
   std::filesystem::remove(port_file_);
   std::vector<std::string> args = {binary_, "--listen=127.0.0.1:0", "--db=" + db_path_,
                                    "--port_file=" + port_file_};
@@ -66,7 +73,9 @@ absl::Status ServerProcess::Start() {
     int status = 0;
     if (::waitpid(pid_, &status, WNOHANG) == pid_) {
       pid_ = -1;
-      return absl::InternalError(absl::StrCat("metaadapt-server exited at start: ", ReadLog()));
+      exit_status_ = ExitStatus(status);
+      return absl::InternalError(absl::StrCat("metaadapt-server exited at start (status ",
+                                              exit_status_, "): ", ReadLog()));
     }
     std::ifstream in(port_file_);
     int port = 0;
@@ -91,7 +100,8 @@ absl::StatusOr<int> ServerProcess::Stop() {
   while (std::chrono::steady_clock::now() < deadline) {
     if (::waitpid(pid_, &status, WNOHANG) == pid_) {
       pid_ = -1;
-      return WIFEXITED(status) ? WEXITSTATUS(status) : 128 + WTERMSIG(status);
+      exit_status_ = ExitStatus(status);
+      return exit_status_;
     }
     std::this_thread::sleep_for(std::chrono::milliseconds(10));
   }

@@ -20,8 +20,12 @@ std::string MakeTempDir(const std::string& prefix);
 
 class ServerProcess {
  public:
-  // binary: path of metaadapt-server. extra_args are appended.
-  ServerProcess(std::string binary, std::string db_path, std::vector<std::string> extra_args = {});
+  // binary: path of metaadapt-server. extra_args are appended (a flag given
+  // again overrides the default, e.g. --listen). The port and log files are
+  // db_path + name + ".port" / ".log", so that two servers started on one
+  // database (to test that the second is refused) keep their own.
+  ServerProcess(std::string binary, std::string db_path, std::vector<std::string> extra_args = {},
+                std::string name = "");
   ~ServerProcess();  // kills the process if still running
 
   // Starts and waits (up to 20 s) until the port is known and the server
@@ -32,6 +36,11 @@ class ServerProcess {
   // SIGKILL and wait: a crash.
   void Kill();
   bool running() const { return pid_ > 0; }
+  pid_t pid() const { return pid_; }
+  // How the process ended when Start failed because it exited, or when Stop
+  // returned: its exit code, or 128 + the signal that killed it; -1 if it
+  // has not ended.
+  int exit_status() const { return exit_status_; }
 
   int port() const { return port_; }
   std::string address() const { return "127.0.0.1:" + std::to_string(port_); }
@@ -43,6 +52,7 @@ class ServerProcess {
   std::vector<std::string> extra_args_;
   pid_t pid_ = -1;
   int port_ = 0;
+  int exit_status_ = -1;
 };
 
 }  // namespace metaadapt::testing
