@@ -11,3 +11,13 @@ add_dependencies(training_test metaadapt-server)
 metaadapt_test(world_model_integration_test SOURCES world_model_test.cc
   LIBS metaadapt::client_lib metaadapt::proto metaadapt::server_lib)
 add_dependencies(world_model_integration_test metaadapt-server)
+metaadapt_test(server_lifecycle_test SOURCES server_lifecycle_test.cc
+  LIBS metaadapt::client_lib metaadapt::proto metaadapt::health_proto)
+add_dependencies(server_lifecycle_test metaadapt-server metaadapt-ctl)
+target_compile_definitions(server_lifecycle_test PRIVATE
+  METAADAPT_CTL_BINARY="$<TARGET_FILE:metaadapt-ctl>")
+if(METAADAPT_BUILD_SIM)
+  add_dependencies(server_lifecycle_test metaadapt-sim)
+  target_compile_definitions(server_lifecycle_test PRIVATE
+    METAADAPT_SIM_BINARY="$<TARGET_FILE:metaadapt-sim>")
+endif()
