@@ -37,9 +37,8 @@ std::string DiagnoseBind(const ListenAddress& listen) {
   hints.ai_socktype = SOCK_STREAM;
   hints.ai_flags = AI_PASSIVE;
   addrinfo* found = nullptr;
-  const std::string host = listen.host == "*" ? "" : listen.host;
-  const int rc = ::getaddrinfo(host.empty() ? nullptr : host.c_str(),
-                               std::to_string(listen.port).c_str(), &hints, &found);
+  const int rc =
+      ::getaddrinfo(listen.host.c_str(), std::to_string(listen.port).c_str(), &hints, &found);
   if (rc != 0) return absl::StrCat("host '", listen.host, "' does not resolve (", gai_strerror(rc), ")");
   std::string reason = "gRPC could not bind it";
   for (addrinfo* a = found; a != nullptr; a = a->ai_next) {
