@@ -358,6 +358,11 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
   VectorF loss_train(B), g_test, phi_step;
   Workspace workspace;
   GradientMatcher matcher(context.pool, &workspace);
+  // Per-sample weights take the single-pass p-steps (K + 1 passes over S
+  // per outer iteration); shared ones the two-pass matcher (2K + 2).
+  const bool single_pass = options.single_pass && !layout.shared();
+  SinglePassWeights fused(context.pool, &workspace);
+  VectorF P_now;  // single pass: P at a progress report
 
   const int32_t* index =
       full_train ? (layout.shared() ? layout.group_of().data() : nullptr) : index_batch.data();
@@ -373,8 +378,7 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
   result.policy = base;
   result.gamma_used = gamma_step;
   SoftmaxPolicy& phi = result.policy;
-  auto weighted_loss = [&](const float* loss) {
-    const ConstVectorFMap P = matcher.P();
+  auto weighted_loss = [](const ConstVectorRef& P, const float* loss) {
     double sum = 0.0;
     for (int64_t n = 0; n < P.size(); ++n) sum += double{P[n]} * loss[n];
     return sum;
@@ -399,14 +403,19 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
         if (layout.shared()) offset_batch[i] = layout.offset(rows[i]);
       }
     }
-    ComputeResiduals(phi, S_in, a_in, &R_train, &loss_train, context.pool);
-    // K updates p <- p - gamma grad_p (J + kl_weight KL)   (Eqs. 5 to 8).
-    for (int k = 0; k < options.inner_steps; ++k) {
-      matcher.Evaluate(S_in, R_train, g_test, index, offset, p, options.kl_weight, true);
-      p -= gamma_step * matcher.grad_p();
+    // K updates p <- p - gamma grad_p (J + kl_weight KL)   (Eqs. 5 to 8),
+    // then sum_n P_n g_n at the final P (and J there).
+    if (single_pass) {
+      fused.Begin(phi, S_in, a_in, index, g_test, options.kl_weight, &p, &R_train, &loss_train);
+      for (int k = 0; k < options.inner_steps; ++k) fused.Step(gamma_step);
+    } else {
+      ComputeResiduals(phi, S_in, a_in, &R_train, &loss_train, context.pool);
+      for (int k = 0; k < options.inner_steps; ++k) {
+        matcher.Evaluate(S_in, R_train, g_test, index, offset, p, options.kl_weight, true);
+        p -= gamma_step * matcher.grad_p();
+      }
+      matcher.Evaluate(S_in, R_train, g_test, index, offset, p, options.kl_weight, false);
     }
-    // sum_n P_n g_n at the final P (and J there).
-    matcher.Evaluate(S_in, R_train, g_test, index, offset, p, options.kl_weight, false);
     if (it % options.progress_every == 0) {
       if (!full_test) {
         test_eval = ComputeResiduals(phi, S_test, test.a(), &R_test_full, nullptr, context.pool);
@@ -414,17 +423,21 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
       Progress progress;
       progress.iteration = it;
       progress.iterations = options.iterations;
-      progress.J = matcher.J();
-      progress.kl = matcher.kl();
-      progress.weighted_train_loss = weighted_loss(loss_train.data());
+      if (single_pass) P_now = fused.P();
+      progress.J = single_pass ? fused.J() : matcher.J();
+      progress.kl = single_pass ? fused.kl() : matcher.kl();
+      progress.weighted_train_loss =
+          weighted_loss(single_pass ? ConstVectorRef(P_now) : ConstVectorRef(matcher.P()),
+                        loss_train.data());
       progress.test_loss = test_eval.mean_loss;
       progress.test_accuracy = test_eval.accuracy;
-      progress.effective_sample_size = matcher.effective_sample_size();
+      progress.effective_sample_size =
+          single_pass ? fused.effective_sample_size() : matcher.effective_sample_size();
       progress.elapsed_seconds = SecondsSince(start);
       if (!Report(context, progress)) return CancelledError(it);
     }
     // phi <- phi - beta (sum_n P_n g_n(phi) + lambda g_test)   (Algorithm 1, line 24)
-    phi_step = matcher.GtP();
+    phi_step = single_pass ? fused.GtP() : matcher.GtP();
     if (options.lambda != 0.0f) phi_step += options.lambda * g_test;
     phi.mutable_parameters() -= options.beta * phi_step;
   }
@@ -444,7 +457,7 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
   final_progress.iteration = final_progress.iterations = options.iterations;
   final_progress.J = matcher.J();
   final_progress.kl = matcher.kl();
-  final_progress.weighted_train_loss = weighted_loss(loss_full.data());
+  final_progress.weighted_train_loss = weighted_loss(matcher.P(), loss_full.data());
   final_progress.test_loss = test_eval.mean_loss;
   final_progress.test_accuracy = test_eval.accuracy;
   final_progress.effective_sample_size = matcher.effective_sample_size();

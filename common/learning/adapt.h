@@ -144,6 +144,12 @@ struct AdaptOptions {
   // WEIGHTED: one logit per sample (the paper's), per episode or per task
   // (the training rows' episode_ids / task_ids).
   WeightSharing sharing = WeightSharing::kPerSample;
+  // WEIGHTED, per-sample weights: the single-pass p-steps (SinglePassWeights,
+  // K + 1 passes over S per outer iteration); false takes the two-pass
+  // GradientMatcher (2K + 2), the same math in another order: kept as the
+  // baseline that tests and benchmarks compare against. Shared weights
+  // always take the two-pass path.
+  bool single_pass = true;
   uint64_t seed = 1;            // minibatches
   int64_t progress_every = 10;  // report every this many iterations (and the last)
   int summary_rows = 10;        // WEIGHTED: lowest / highest rows in the summary

@@ -181,6 +181,191 @@ void GradientMatcher::Evaluate(const ConstMatrixRef& S, const ConstMatrixRef& R,
   }
 }
 
+namespace {
+
+// Rows per sub-block of a fused pass: a sub-block's rows of S (at d = 288,
+// 295 KB) stay in L2 between the two kernels that read them.
+constexpr int64_t kSubBlockRows = 256;
+
+}  // namespace
+
+Evaluation SinglePassWeights::Begin(const SoftmaxPolicy& phi, const ConstMatrixRef& S,
+                                    const ConstVectorIRef& actions, const int32_t* index,
+                                    const ConstVectorRef& g_test, float kl_weight, VectorF* p,
+                                    MatrixRM* R, VectorF* loss) {
+  S_ = S.data();
+  lds_ = S.outerStride();
+  rows_ = S.rows();
+  d_ = static_cast<int>(S.cols());
+  A_ = phi.num_actions();
+  index_ = index;
+  p_ = p->data();
+  g_test_ = g_test;
+  kl_weight_ = kl_weight;
+  R->resize(rows_, A_);
+  if (loss != nullptr) loss->resize(rows_);
+  R_ = R->data();
+  const int M = std::max(A_ - 1, 0);
+  const int64_t blocks = NumBlocks(rows_);
+  L_ = workspace_->Buffer(Workspace::kSinglePassLogits, rows_);
+  C_ = workspace_->Buffer(Workspace::kSinglePassCoefficients, rows_ * std::max(M, 1));
+  T_ = workspace_->Buffer(Workspace::kSinglePassT, rows_ * std::max(M, 1));
+  acc_ = workspace_->Buffer(Workspace::kSinglePassPartials, blocks * (int64_t{M} * d_ + A_));
+  blocks_.assign(blocks, BlockSums());
+  residual_sums_.assign(blocks, internal::ResidualSums());
+  float* R_rows = R->data();
+  float* loss_rows = loss != nullptr ? loss->data() : nullptr;
+  ForEachBlock(pool_, rows_, [&](int64_t block, int64_t begin, int64_t end) {
+    for (int64_t s = begin; s < end; s += kSubBlockRows) {
+      const int64_t e = std::min(end, s + kSubBlockRows);
+      // r_n at phi (ComputeResiduals' rows), then, with s_n still in cache,
+      // their share of G^T P at the current logits.
+      const internal::ResidualSums sums = internal::ResidualRows(
+          phi, S_ + s * lds_, lds_, e - s, actions.data() + s, R_rows + s * A_,
+          loss_rows != nullptr ? loss_rows + s : nullptr);
+      residual_sums_[block].loss += sums.loss;
+      residual_sums_[block].correct += sums.correct;
+      for (int64_t n = s; n < e; ++n) L_[n] = p_[index_ != nullptr ? index_[n] : n];
+      AccumulateRows(block, s, e);
+    }
+  });
+  Finish();
+  Evaluation evaluation;
+  double loss_sum = 0.0;
+  int64_t correct = 0;
+  for (const internal::ResidualSums& sums : residual_sums_) {
+    loss_sum += sums.loss;
+    correct += sums.correct;
+  }
+  if (rows_ > 0) {
+    evaluation.mean_loss = loss_sum / static_cast<double>(rows_);
+    evaluation.accuracy = static_cast<double>(correct) / static_cast<double>(rows_);
+  }
+  return evaluation;
+}
+
+void SinglePassWeights::Step(float gamma) {
+  const int A = A_;
+  const int M = std::max(A - 1, 0);
+  const int d = d_;
+  const float* u_b = u_.data() + int64_t{A} * d;
+  const float m = m_;
+  const float log_Z = static_cast<float>(std::log(Z_));
+  const float log_N = static_cast<float>(std::log(static_cast<double>(rows_)));
+  const float c = static_cast<float>(Pv_);
+  blocks_.assign(blocks_.size(), BlockSums());
+  ForEachBlock(pool_, rows_, [&](int64_t block, int64_t begin, int64_t end) {
+    for (int64_t s = begin; s < end; s += kSubBlockRows) {
+      const int64_t e = std::min(end, s + kSubBlockRows);
+      // (G u)_n = sum_{a < A-1} R[n, a] (U'_a . s_n) + r_n^T u_b
+      if (M > 0) internal::RowDots(S_ + s * lds_, lds_, e - s, d, Uprime_.data(), M, T_ + s * M, M);
+      for (int64_t n = s; n < e; ++n) {
+        const float* r = R_ + n * A;
+        float v = 0.0f;
+        for (int a = 0; a < M; ++a) v += r[a] * T_[n * M + a];
+        for (int a = 0; a < A; ++a) v += r[a] * u_b[a];
+        const float log_P = L_[n] - m - log_Z;
+        if (kl_weight_ != 0.0f) v += kl_weight_ * (log_P + log_N + 1.0f);  // grad_P KL = log(N P_n) + 1
+        // grad_p = P .* (v - <P, v>)   (Eqs. 7, 8); row n owns its logit.
+        const float grad_p = std::exp(log_P) * (v - c);
+        const int64_t i = index_ != nullptr ? index_[n] : n;
+        p_[i] -= gamma * grad_p;
+        L_[n] = p_[i];
+      }
+      AccumulateRows(block, s, e);
+    }
+  });
+  Finish();
+}
+
+void SinglePassWeights::AccumulateRows(int64_t block, int64_t begin, int64_t end) {
+  const int A = A_;
+  const int M = std::max(A - 1, 0);
+  const int64_t partial_size = int64_t{M} * d_ + A;
+  float* acc = acc_ + block * partial_size;
+  BlockSums& sums = blocks_[block];
+  if (begin == block * internal::kBlockRows) std::fill(acc, acc + partial_size, 0.0f);
+  float sub_max = -INFINITY;
+  for (int64_t n = begin; n < end; ++n) sub_max = std::max(sub_max, L_[n]);
+  if (sub_max > sums.m) {
+    // The running max rises: rescale what the block has so far to it
+    // (nothing yet if this is the block's first sub-block).
+    if (sums.Z > 0.0) {
+      const float f = std::exp(sums.m - sub_max);
+      for (int64_t k = 0; k < partial_size; ++k) acc[k] *= f;
+      sums.W1 = f * (sums.W1 + double{sums.m - sub_max} * sums.Z);
+      sums.Z *= f;
+      sums.W2 *= double{f} * f;
+    }
+    sums.m = sub_max;
+  }
+  float* acc_b = acc + int64_t{M} * d_;
+  for (int64_t n = begin; n < end; ++n) {
+    const float w = std::exp(L_[n] - sums.m);
+    const float* r = R_ + n * A;
+    for (int a = 0; a < M; ++a) C_[n * M + a] = w * r[a];
+    for (int a = 0; a < A; ++a) acc_b[a] += w * r[a];
+    sums.Z += w;
+    sums.W1 += double{w} * (L_[n] - sums.m);
+    sums.W2 += double{w} * w;
+  }
+  if (M > 0) {
+    internal::AccumulateWeightedRows(S_ + begin * lds_, lds_, end - begin, d_, C_ + begin * M, M, M,
+                                     acc);
+  }
+}
+
+void SinglePassWeights::Finish() {
+  const int A = A_;
+  const int M = std::max(A - 1, 0);
+  const int d = d_;
+  const int64_t partial_size = int64_t{M} * d + A;
+  float m = -INFINITY;
+  for (const BlockSums& b : blocks_) m = std::max(m, b.m);
+  // Blocks in order, each scaled from its own max to the common one.
+  double Z = 0.0, W1 = 0.0, W2 = 0.0;
+  GtP_.setZero(int64_t{A} * (d + 1));
+  float* g = GtP_.data();
+  for (size_t b = 0; b < blocks_.size(); ++b) {
+    const BlockSums& sums = blocks_[b];
+    if (sums.Z == 0.0) continue;
+    const float f = std::exp(sums.m - m);
+    Z += f * sums.Z;
+    W1 += f * (sums.W1 + double{sums.m - m} * sums.Z);
+    W2 += double{f} * f * sums.W2;
+    const float* acc = acc_ + b * partial_size;
+    for (int64_t k = 0; k < int64_t{M} * d; ++k) g[k] += f * acc[k];
+    for (int a = 0; a < A; ++a) g[int64_t{A} * d + a] += f * acc[int64_t{M} * d + a];
+  }
+  m_ = m;
+  Z_ = Z;
+  // G^T P = [R^T diag(w) S ; R^T w] / Z; row A-1 of the W part is minus the
+  // sum of the others (rows of R sum to 0).
+  GtP_ *= static_cast<float>(1.0 / Z);
+  float* last = g + int64_t{M} * d;
+  for (int a = 0; a < M; ++a) {
+    for (int j = 0; j < d; ++j) last[j] -= g[int64_t{a} * d + j];
+  }
+  u_ = GtP_ - g_test_;
+  J_ = 0.5 * u_.cast<double>().squaredNorm();
+  // KL = sum P_n log(N P_n) = W1 / Z - log Z + log N; ESS = Z^2 / W2.
+  kl_ = W1 / Z - std::log(Z) + std::log(static_cast<double>(rows_));
+  ess_ = W2 > 0.0 ? Z * Z / W2 : 0.0;
+  // For the next Step: U'_a = U_W[a] - U_W[A-1] and <P, v>.
+  Uprime_.resize(int64_t{M} * d);
+  for (int a = 0; a < M; ++a) {
+    Uprime_.segment(int64_t{a} * d, d) = u_.segment(int64_t{a} * d, d) - u_.segment(int64_t{M} * d, d);
+  }
+  Pv_ = u_.cast<double>().dot(GtP_.cast<double>()) + double{kl_weight_} * (kl_ + 1.0);
+}
+
+VectorF SinglePassWeights::P() const {
+  VectorF P(rows_);
+  const double inv_Z = 1.0 / Z_;
+  for (int64_t n = 0; n < rows_; ++n) P[n] = static_cast<float>(std::exp(double{L_[n]} - m_) * inv_Z);
+  return P;
+}
+
 WeightsSummary SummarizeWeights(const ConstVectorRef& P, const int32_t* task_ids,
                                 const int32_t* episode_ids, int k) {
   WeightsSummary summary;

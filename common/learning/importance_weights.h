@@ -37,6 +37,7 @@
 #ifndef METAADAPT_COMMON_LEARNING_IMPORTANCE_WEIGHTS_H_
 #define METAADAPT_COMMON_LEARNING_IMPORTANCE_WEIGHTS_H_
 
+#include <cmath>
 #include <cstdint>
 #include <vector>
 
@@ -153,6 +154,99 @@ class GradientMatcher {
   VectorF Uprime_;                // U'_a = U_W[a] - U_W[A-1], a < A-1: x d
   VectorF grad_p_;                // grad_p objective
   std::vector<double> partials_;  // per-block partial sums
+};
+
+// Per-sample weights with one pass over S per p-step (issue 10): the
+// updates of GradientMatcher followed by p <- p - gamma grad_p, rearranged
+// (not approximated) by three identities, so that the pass that moves p
+// also yields the next step's G^T P:
+//   <P, v>         = u . G^T P          (v = G u, u = G^T P - g_test; Eq. 8's <P, v>)
+//   <P, grad_P KL> = KL + 1
+//   G^T P'         = (sum_n w_n g_n) / sum_n w_n,   w_n = exp(l'_n - m)
+// Row n's step needs only s_n, r_n and scalars of the previous pass; while
+// s_n is in cache its share of the next G^T P is added. The softmax is
+// accumulated online per block of rows (a running max m; accumulators
+// rescaled when it rises), and blocks combine in block order, so results do
+// not depend on the number of threads.
+//
+// One outer iteration: Begin (r_n at phi and G^T P at the current logits,
+// one pass), then Step() K times (one pass each); GtP() is then
+// sum_n P_n g_n for the phi step. K + 1 passes over S instead of the
+// 2K + 2 of ComputeResiduals + K x Evaluate(gradient) + Evaluate.
+//
+// Only per-sample weights (each row its own logit): with shared logits a
+// group's step needs all its rows first, so AdaptWeighted keeps
+// GradientMatcher for them. One object per job; not thread safe; S, the
+// actions, `index` and *p must stay valid from Begin to the last Step.
+class SinglePassWeights {
+ public:
+  // pool may be null (calling thread only); workspace must outlive this.
+  SinglePassWeights(ThreadPool* pool, Workspace* workspace) : pool_(pool), workspace_(workspace) {}
+
+  // S: n x d; actions: n; g_test: D = A (d + 1); index: n distinct logit
+  // indices into *p (null: row n uses (*p)[n]). Writes R (n x A) and loss
+  // (n; may be null) exactly as ComputeResiduals does, and computes G^T P,
+  // J, KL and the ESS at P = softmax_n(p[index[n]]). Returns the rows' mean
+  // loss and accuracy at phi.
+  Evaluation Begin(const SoftmaxPolicy& phi, const ConstMatrixRef& S, const ConstVectorIRef& actions,
+                   const int32_t* index, const ConstVectorRef& g_test, float kl_weight, VectorF* p,
+                   MatrixRM* R, VectorF* loss);
+  // p <- p - gamma grad_p (J + kl_weight KL) at the current P (Eqs. 5 to 8),
+  // then G^T P, J, KL and the ESS at the new P. One pass over S.
+  void Step(float gamma);
+
+  double J() const { return J_; }                        // 1/2 ||G^T P - g_test||^2
+  double kl() const { return kl_; }                      // KL(P || uniform)
+  double objective() const { return J_ + double{kl_weight_} * kl_; }
+  double effective_sample_size() const { return ess_; }  // 1 / sum P_n^2
+  const VectorF& GtP() const { return GtP_; }            // G^T P (D)
+  // P_n at the current logits (n entries), formed on each call.
+  VectorF P() const;
+
+ private:
+  // Per block: the online softmax's running max and sums, relative to it.
+  struct BlockSums {
+    float m = -INFINITY;  // max of the block's logits so far
+    double Z = 0.0;       // sum_n w_n,              w_n = exp(l_n - m)
+    double W1 = 0.0;      // sum_n w_n (l_n - m)     (for KL)
+    double W2 = 0.0;      // sum_n w_n^2             (for the ESS)
+  };
+  // Adds rows [begin, end) of block `block` at logits L_: w_n r_n s_n^T and
+  // w_n r_n into the block's accumulators, rescaling them if the max rises.
+  void AccumulateRows(int64_t block, int64_t begin, int64_t end);
+  // Combines the blocks into G^T P, J, KL, ESS and prepares the next Step.
+  void Finish();
+
+  ThreadPool* pool_;
+  Workspace* workspace_;
+  // The rows of this outer iteration (Begin's arguments).
+  const float* S_ = nullptr;
+  int64_t lds_ = 0;
+  int64_t rows_ = 0;
+  int d_ = 0;
+  int A_ = 0;
+  const float* R_ = nullptr;
+  const int32_t* index_ = nullptr;
+  float* p_ = nullptr;
+  VectorF g_test_;
+  float kl_weight_ = 0.0f;
+  // Buffers in workspace_: L_ (n): current logits; C_ (n x ): w_n r_n;
+  // T_ (n x ): U' s_n; acc_ (blocks x ((A-1) d + A)): the blocks'
+  // sums of w_n r_n s_n^T (A-1 rows) and w_n r_n.
+  float* L_ = nullptr;
+  float* C_ = nullptr;
+  float* T_ = nullptr;
+  float* acc_ = nullptr;
+  std::vector<BlockSums> blocks_;
+  std::vector<internal::ResidualSums> residual_sums_;
+  // At the current P = exp(l - m_) / Z_:
+  float m_ = 0.0f;
+  double Z_ = 1.0;
+  double J_ = 0.0, kl_ = 0.0, ess_ = 0.0;
+  VectorF GtP_;     // G^T P
+  VectorF u_;       // u = G^T P - g_test
+  VectorF Uprime_;  // U'_a = U_W[a] - U_W[A-1], (A-1) x d
+  double Pv_ = 0.0;  // <P, v> = u . G^T P + kl_weight (KL + 1)
 };
 
 // Audit of the weights over D_train (GetImportanceWeights' summary).

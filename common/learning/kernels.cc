@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <atomic>
+#include <vector>
 
 namespace metaadapt::learning::internal {
 namespace {
@@ -14,6 +15,7 @@ namespace {
 // lowering a vector type's alignment do not survive as template arguments.
 typedef float Vec4 __attribute__((vector_size(16)));
 typedef float Vec8 __attribute__((vector_size(32)));
+typedef float Vec16 __attribute__((vector_size(64)));
 #define METAADAPT_LOADU(V, name, src) \
   V name;                             \
   __builtin_memcpy(&name, (src), sizeof(V))
@@ -170,15 +172,42 @@ __attribute__((target("avx2,fma"))) void RowDotsAvx2(const float* S, int64_t lds
                                                      const float* U, int m, float* T, int64_t ldt) {
   RowDotsDispatch<Vec8>(S, lds, n, d, U, m, T, ldt);
 }
+// AVX-512F with 16-lane vectors: S rows of d = 288 are 18 vectors each.
+__attribute__((target("avx512f,avx2,fma"))) void AccumulateAvx512(const float* S, int64_t lds,
+                                                                  int64_t n, int d, const float* C,
+                                                                  int64_t ldc, int m, float* acc) {
+  AccumulateDispatch<Vec16>(S, lds, n, d, C, ldc, m, acc);
+}
+__attribute__((target("avx512f,avx2,fma"))) void RowDotsAvx512(const float* S, int64_t lds,
+                                                               int64_t n, int d, const float* U,
+                                                               int m, float* T, int64_t ldt) {
+  RowDotsDispatch<Vec16>(S, lds, n, d, U, m, T, ldt);
+}
 bool CpuHasAvx2Fma() {
   __builtin_cpu_init();  // in case this runs before the runtime's own initialisation
   return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
 }
+bool CpuHasAvx512() {
+  __builtin_cpu_init();
+  return CpuHasAvx2Fma() && __builtin_cpu_supports("avx512f");
+}
 #else
 bool CpuHasAvx2Fma() { return false; }
+bool CpuHasAvx512() { return false; }
 #endif
 
-Isa BestIsa() { return CpuHasAvx2Fma() ? Isa::kAvx2Fma : Isa::kGeneric; }
+bool CpuHas(Isa isa) {
+  switch (isa) {
+    case Isa::kGeneric: return true;
+    case Isa::kAvx2Fma: return CpuHasAvx2Fma();
+    case Isa::kAvx512: return CpuHasAvx512();
+  }
+  return false;
+}
+
+Isa BestIsa() {
+  return CpuHasAvx512() ? Isa::kAvx512 : CpuHasAvx2Fma() ? Isa::kAvx2Fma : Isa::kGeneric;
+}
 
 std::atomic<Isa>& ActiveIsa() {
   static std::atomic<Isa> isa{BestIsa()};
@@ -202,12 +231,27 @@ void ForEachBlock(ThreadPool* pool, int64_t n,
   pool->ParallelFor(blocks, 1, run);
 }
 
-const char* IsaName(Isa isa) { return isa == Isa::kAvx2Fma ? "avx2+fma" : "generic (sse2)"; }
+const char* IsaName(Isa isa) {
+  switch (isa) {
+    case Isa::kGeneric: return "generic (4 lanes)";
+    case Isa::kAvx2Fma: return "avx2+fma (8 lanes)";
+    case Isa::kAvx512: return "avx512f (16 lanes)";
+  }
+  return "unknown";
+}
 
 Isa CurrentIsa() { return ActiveIsa().load(std::memory_order_relaxed); }
 
+std::vector<Isa> SupportedIsas() {
+  std::vector<Isa> isas;
+  for (Isa isa : {Isa::kGeneric, Isa::kAvx2Fma, Isa::kAvx512}) {
+    if (CpuHas(isa)) isas.push_back(isa);
+  }
+  return isas;
+}
+
 bool SetIsa(Isa isa) {
-  if (isa == Isa::kAvx2Fma && !CpuHasAvx2Fma()) return false;
+  if (!CpuHas(isa)) return false;
   ActiveIsa().store(isa, std::memory_order_relaxed);
   return true;
 }
@@ -215,7 +259,11 @@ bool SetIsa(Isa isa) {
 void AccumulateWeightedRows(const float* S, int64_t lds, int64_t n, int d, const float* C,
                             int64_t ldc, int m, float* acc) {
 #ifdef METAADAPT_HAVE_AVX2_KERNELS
-  if (CurrentIsa() == Isa::kAvx2Fma) return AccumulateAvx2(S, lds, n, d, C, ldc, m, acc);
+  switch (CurrentIsa()) {
+    case Isa::kAvx512: return AccumulateAvx512(S, lds, n, d, C, ldc, m, acc);
+    case Isa::kAvx2Fma: return AccumulateAvx2(S, lds, n, d, C, ldc, m, acc);
+    case Isa::kGeneric: break;
+  }
 #endif
   AccumulateGeneric(S, lds, n, d, C, ldc, m, acc);
 }
@@ -223,7 +271,11 @@ void AccumulateWeightedRows(const float* S, int64_t lds, int64_t n, int d, const
 void RowDots(const float* S, int64_t lds, int64_t n, int d, const float* U, int m, float* T,
              int64_t ldt) {
 #ifdef METAADAPT_HAVE_AVX2_KERNELS
-  if (CurrentIsa() == Isa::kAvx2Fma) return RowDotsAvx2(S, lds, n, d, U, m, T, ldt);
+  switch (CurrentIsa()) {
+    case Isa::kAvx512: return RowDotsAvx512(S, lds, n, d, U, m, T, ldt);
+    case Isa::kAvx2Fma: return RowDotsAvx2(S, lds, n, d, U, m, T, ldt);
+    case Isa::kGeneric: break;
+  }
 #endif
   RowDotsGeneric(S, lds, n, d, U, m, T, ldt);
 }

@@ -7,12 +7,13 @@
 // with m = A or A - 1 (a handful of actions), d in the hundreds, n in the
 // tens of thousands. Both read S once and do m multiply-adds per element.
 //
-// Instruction sets: the library is compiled for baseline x86-64 (SSE2), as
-// the machines that run it may differ from the one that builds it. On x86
-// the kernels are compiled a second time for AVX2 + FMA and the wider code
-// is chosen at run time when the CPU supports it (CurrentIsa()). The two
-// variants round differently (FMA), so results are bitwise reproducible on
-// one machine, not across machines with different instruction sets.
+// Instruction sets: one source, written with GCC vector extensions, is
+// compiled three times: 4 lanes (the build's baseline, x86-64-v3 by default:
+// METAADAPT_MARCH), 8 lanes for AVX2 + FMA and 16 lanes for AVX-512F. The
+// widest the CPU supports is chosen at run time (CurrentIsa()), so one
+// binary uses what each machine has. The variants add in different orders
+// (lane count, FMA), so results are bitwise reproducible on one machine and
+// instruction set, not across them.
 //
 // Internal to common/learning: callers use policy.h and importance_weights.h.
 #ifndef METAADAPT_COMMON_LEARNING_KERNELS_H_
@@ -20,6 +21,7 @@
 
 #include <cstdint>
 #include <functional>
+#include <vector>
 
 #include "common/thread_pool.h"
 
@@ -37,12 +39,15 @@ inline int64_t NumBlocks(int64_t n) { return (n + kBlockRows - 1) / kBlockRows; 
 void ForEachBlock(ThreadPool* pool, int64_t n,
                   const std::function<void(int64_t block, int64_t begin, int64_t end)>& fn);
 
-enum class Isa { kGeneric, kAvx2Fma };
+enum class Isa { kGeneric, kAvx2Fma, kAvx512 };
 const char* IsaName(Isa isa);
 // The instruction set the kernels run with: the best the CPU supports,
-// unless overridden. SetIsa fails (returns false) if the CPU lacks it.
+// unless overridden. SetIsa fails (returns false) if the CPU lacks it; it
+// is process-wide (tests and benchmarks use it to compare variants).
 Isa CurrentIsa();
 bool SetIsa(Isa isa);
+// Every instruction set this CPU can run, narrowest first.
+std::vector<Isa> SupportedIsas();
 
 // acc[a, j] += sum_i C[i, a] * S[i, j]   for a < m, j < d, i < n.
 // S: n x d with row stride lds; C: n x m with row stride ldc; acc: m x d

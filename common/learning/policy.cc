@@ -83,57 +83,65 @@ float* Workspace::Buffer(Slot slot, int64_t n) {
   return buffer.data();
 }
 
+namespace internal {
+
+ResidualSums ResidualRows(const SoftmaxPolicy& policy, const float* S, int64_t lds, int64_t n,
+                          const int32_t* actions, float* R, float* loss) {
+  const int A = policy.num_actions();
+  const int d = policy.state_dim();
+  const ConstVectorFMap bias = policy.b();
+  // Logits z_n = W s_n + b, written into R's rows, then replaced by r_n.
+  RowDots(S, lds, n, d, policy.parameters().data(), A, R, A);
+  ResidualSums sums;
+  for (int64_t i = 0; i < n; ++i) {
+    float* z = R + i * A;
+    const int label = actions[i];
+    int argmax = 0;
+    for (int a = 0; a < A; ++a) {
+      z[a] += bias[a];
+      if (z[a] > z[argmax]) argmax = a;
+    }
+    const float z_max = z[argmax];
+    float sum = 0.0f;
+    for (int a = 0; a < A; ++a) sum += std::exp(z[a] - z_max);
+    // L_n = logsumexp(z) - z[label], without forming log(pi).
+    const float loss_n = z_max + std::log(sum) - z[label];
+    float last = 0.0f;
+    for (int a = 0; a < A; ++a) {
+      z[a] = std::exp(z[a] - z_max) / sum - (a == label ? 1.0f : 0.0f);  // r_n = pi_n - y_n
+      if (a < A - 1) last += z[a];
+    }
+    z[A - 1] = -last;  // rows of R sum to exactly 0
+    if (loss != nullptr) loss[i] = loss_n;
+    sums.loss += loss_n;
+    sums.correct += argmax == label;
+  }
+  return sums;
+}
+
+}  // namespace internal
+
 Evaluation ComputeResiduals(const SoftmaxPolicy& policy, const ConstMatrixRef& S,
                             const ConstVectorIRef& actions, MatrixRM* R, VectorF* loss,
                             ThreadPool* pool) {
   const int64_t N = S.rows();
   const int A = policy.num_actions();
-  const int d = policy.state_dim();
   R->resize(N, A);
   if (loss != nullptr) loss->resize(N);
   Evaluation evaluation;
   if (N == 0) return evaluation;
-  const ConstVectorFMap bias = policy.b();
   // Per-block partial sums, added in block order (thread-count independent).
-  std::vector<double> block_loss(NumBlocks(N), 0.0);
-  std::vector<int64_t> block_correct(NumBlocks(N), 0);
+  std::vector<internal::ResidualSums> block_sums(NumBlocks(N));
   ForEachBlock(pool, N, [&](int64_t block, int64_t begin, int64_t end) {
-    // Logits z_n = W s_n + b, written into R's rows, then replaced by r_n.
-    internal::RowDots(S.data() + begin * S.outerStride(), S.outerStride(), end - begin, d,
-                      policy.parameters().data(), A, R->data() + begin * A, A);
-    double loss_sum = 0.0;
-    int64_t correct = 0;
-    for (int64_t n = begin; n < end; ++n) {
-      float* z = R->data() + n * A;
-      const int label = actions[n];
-      int argmax = 0;
-      for (int a = 0; a < A; ++a) {
-        z[a] += bias[a];
-        if (z[a] > z[argmax]) argmax = a;
-      }
-      const float z_max = z[argmax];
-      float sum = 0.0f;
-      for (int a = 0; a < A; ++a) sum += std::exp(z[a] - z_max);
-      // L_n = logsumexp(z) - z[label], without forming log(pi).
-      const float loss_n = z_max + std::log(sum) - z[label];
-      float last = 0.0f;
-      for (int a = 0; a < A; ++a) {
-        z[a] = std::exp(z[a] - z_max) / sum - (a == label ? 1.0f : 0.0f);  // r_n = pi_n - y_n
-        if (a < A - 1) last += z[a];
-      }
-      z[A - 1] = -last;  // rows of R sum to exactly 0
-      if (loss != nullptr) (*loss)[n] = loss_n;
-      loss_sum += loss_n;
-      correct += argmax == label;
-    }
-    block_loss[block] = loss_sum;
-    block_correct[block] = correct;
+    block_sums[block] = internal::ResidualRows(
+        policy, S.data() + begin * S.outerStride(), S.outerStride(), end - begin,
+        actions.data() + begin, R->data() + begin * A, loss != nullptr ? loss->data() + begin : nullptr);
   });
   double loss_sum = 0.0;
   int64_t correct = 0;
-  for (size_t b = 0; b < block_loss.size(); ++b) {
-    loss_sum += block_loss[b];
-    correct += block_correct[b];
+  for (const internal::ResidualSums& sums : block_sums) {
+    loss_sum += sums.loss;
+    correct += sums.correct;
   }
   evaluation.mean_loss = loss_sum / static_cast<double>(N);
   evaluation.accuracy = static_cast<double>(correct) / static_cast<double>(N);

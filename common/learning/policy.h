@@ -82,6 +82,10 @@ class Workspace {
     kMatchLogits,               // importance weights: l_n, then P_n
     kMatchV,                    // importance weights: v_n = (grad_P J)_n
     kMatchT,                    // importance weights: T = S U'^T, N x
+    kSinglePassLogits,          // SinglePassWeights: l_n
+    kSinglePassCoefficients,    // SinglePassWeights: w_n r_n, N x
+    kSinglePassT,               // SinglePassWeights: U' s_n, N x
+    kSinglePassPartials,        // SinglePassWeights: per-block accumulators
     kNumSlots
   };
   // A float buffer of at least n entries for `slot`. Buffers only grow
@@ -118,6 +122,20 @@ void WeightedGradient(const ConstMatrixRef& S, const ConstMatrixRef& R, const fl
                       float uniform_weight, VectorF* grad, Workspace* workspace,
                       ThreadPool* pool = nullptr);
 
+namespace internal {
+
+// ComputeResiduals on n consecutive rows, for passes that fuse it with more
+// work on the same rows while they are in cache (importance_weights.cc).
+// S: n x d with row stride lds; actions: n; R: n x A (contiguous); loss: n
+// or null. Returns the rows' summed loss and correct count.
+struct ResidualSums {
+  double loss = 0.0;
+  int64_t correct = 0;
+};
+ResidualSums ResidualRows(const SoftmaxPolicy& policy, const float* S, int64_t lds, int64_t n,
+                          const int32_t* actions, float* R, float* loss);
+
+}  // namespace internal
 }  // namespace metaadapt::learning
 
 #endif  // METAADAPT_COMMON_LEARNING_POLICY_H_

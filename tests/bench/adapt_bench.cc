@@ -61,11 +61,37 @@ double Millis(Fn&& fn, int calls = 4) {
 bool g_judge = true;  // false in --smoke: the sizes are too small to judge
 const char* Verdict(bool met) { return !g_judge ? "n/a (smoke)" : met ? "MET" : "NOT MET"; }
 
+// One paper-scale Adapt through the public API; seconds, or -1 on error.
+double TimeAdapt(const SoftmaxPolicy& theta, const MatrixRM& S, const VectorI& a,
+                 const MatrixRM& S_test, const VectorI& a_test, const Config& config,
+                 bool single_pass, AdaptResult* out) {
+  ThreadPool pool(1, "adapt-bench");
+  AdaptOptions options;
+  options.iterations = config.adapt_iterations;
+  options.inner_steps = config.K;
+  options.scale_free_gamma = true;
+  options.single_pass = single_pass;
+  options.progress_every = config.adapt_iterations;
+  ImportanceWeights weights;
+  RunContext context;
+  context.pool = &pool;
+  const Clock::time_point start = Clock::now();
+  absl::StatusOr<AdaptResult> result = Adapt(theta, Demonstrations::Of(S, a),
+                                             Demonstrations::Of(S_test, a_test), options, &weights,
+                                             context);
+  const double seconds = Seconds(Clock::now() - start);
+  if (!result.ok()) {
+    std::printf("Adapt failed: %s\n", result.status().ToString().c_str());
+    return -1.0;
+  }
+  *out = *std::move(result);
+  return seconds;
+}
+
 int Run(const Config& config) {
-  std::printf("adapt_bench: N = %lld, d = %d, A = %d, D = %lld, K = %d, reps = %d, kernels: %s\n",
+  std::printf("adapt_bench: N = %lld, d = %d, A = %d, D = %lld, K = %d, reps = %d\n",
               static_cast<long long>(config.N), config.d, config.A,
-              static_cast<long long>(config.A) * (config.d + 1), config.K, config.reps,
-              internal::IsaName(internal::CurrentIsa()));
+              static_cast<long long>(config.A) * (config.d + 1), config.K, config.reps);
   std::mt19937_64 rng(1);
   std::normal_distribution<float> normal(0.0f, 1.0f);
   std::uniform_int_distribution<int32_t> action(0, config.A - 1);
@@ -76,25 +102,31 @@ int Run(const Config& config) {
   for (auto& x : a) x = action(rng);
   for (auto& x : a_test) x = action(rng);
   const SoftmaxPolicy theta = SoftmaxPolicy::Random(config.A, config.d, 0.05f, 2);
+  const std::vector<internal::Isa> isas = internal::SupportedIsas();
+  const internal::Isa best = isas.back();
 
   bool all_met = true;
-  double fast_step_2 = 0, fast_iteration_2 = 0;
+  double fused_step_2 = 0, two_pass_step_2 = 0, floor_once_2 = 0;
   for (int threads : {1, 2}) {
     std::unique_ptr<ThreadPool> pool_owner =
         threads > 1 ? std::make_unique<ThreadPool>(threads - 1, "adapt-bench") : nullptr;
     ThreadPool* pool = pool_owner.get();
     Workspace workspace;
     GradientMatcher matcher(pool, &workspace);
-    MatrixRM R, R_test;
-    VectorF g_test, loss, step;
+    SinglePassWeights fused(pool, &workspace);
+    MatrixRM R, R_fused, R_test;
+    VectorF g_test, loss, loss_fused;
     ComputeResiduals(theta, S_test, a_test, &R_test, nullptr, pool);
     WeightedGradient(S_test, R_test, nullptr, 1.0f / config.test_rows, &g_test, &workspace, pool);
     ComputeResiduals(theta, S, a, &R, nullptr, pool);
     reference::MaterializedWeights materialized;
     materialized.Form(theta, S, a);
-    VectorF p_fast = VectorF::Zero(config.N), p_mat = VectorF::Zero(config.N);
+    VectorF p_two = VectorF::Zero(config.N), p_fused = VectorF::Zero(config.N),
+            p_mat = VectorF::Zero(config.N);
     const float gamma = 0.05f * config.N;
-    // The floor: two passes reading S (row sums through the same kernels).
+    fused.Begin(theta, S, a, nullptr, g_test, 0.0f, &p_fused, &R_fused, &loss_fused);
+    // The floor: reading S (row sums through the same kernels, so the same
+    // instruction set), once and twice.
     VectorF ones = VectorF::Ones(config.d), row_sums(config.N);
     auto read_S = [&] {
       internal::ForEachBlock(pool, config.N, [&](int64_t, int64_t begin, int64_t end) {
@@ -102,102 +134,83 @@ int Run(const Config& config) {
                           1, row_sums.data() + begin, 1);
       });
     };
-    SoftmaxPolicy phi_fast = theta, phi_mat = theta;
-    auto fast_iteration = [&] {
-      ComputeResiduals(phi_fast, S_test, a_test, &R_test, nullptr, pool);
-      WeightedGradient(S_test, R_test, nullptr, 1.0f / config.test_rows, &g_test, &workspace, pool);
-      ComputeResiduals(phi_fast, S, a, &R, &loss, pool);
-      for (int k = 0; k < config.K; ++k) {
-        matcher.Evaluate(S, R, g_test, nullptr, nullptr, p_fast, 0.0f, true);
-        p_fast -= gamma * matcher.grad_p();
+    auto two_pass_step = [&] {
+      matcher.Evaluate(S, R, g_test, nullptr, nullptr, p_two, 0.0f, true);
+      p_two -= gamma * matcher.grad_p();
+    };
+    auto fused_step = [&] { fused.Step(gamma); };
+    std::printf("\n%d thread%s\n", threads, threads > 1 ? "s" : "");
+    for (internal::Isa isa : isas) {
+      internal::SetIsa(isa);
+      read_S();
+      two_pass_step();
+      fused_step();
+      std::vector<double> once_ms, twice_ms, two_ms, fused_ms;
+      for (int rep = 0; rep < config.reps; ++rep) {
+        once_ms.push_back(Millis(read_S));
+        twice_ms.push_back(Millis([&] {
+          read_S();
+          read_S();
+        }));
+        two_ms.push_back(Millis(two_pass_step));
+        fused_ms.push_back(Millis(fused_step));
       }
-      matcher.Evaluate(S, R, g_test, nullptr, nullptr, p_fast, 0.0f, false);
-      phi_fast.mutable_parameters() -= 0.01f * matcher.GtP();
-    };
-    auto materialized_iteration = [&] {
-      ComputeResiduals(phi_mat, S_test, a_test, &R_test, nullptr, pool);
-      WeightedGradient(S_test, R_test, nullptr, 1.0f / config.test_rows, &g_test, &workspace, pool);
-      materialized.Form(phi_mat, S, a);
-      for (int k = 0; k < config.K; ++k) materialized.Step(g_test, gamma, &p_mat, pool);
-      phi_mat.mutable_parameters() -= 0.01f * materialized.WeightedGradient(p_mat, pool);
-    };
-    // Warm up (page faults, caches), then interleaved repetitions.
-    read_S();
-    matcher.Evaluate(S, R, g_test, nullptr, nullptr, p_fast, 0.0f, true);
+      const double once = Median(once_ms), twice = Median(twice_ms);
+      const double two = Median(two_ms), one = Median(fused_ms);
+      std::printf("  %-20s read S once %7.3f ms, twice %7.3f ms | p-step: two-pass %7.3f ms"
+                  " (%.2fx read-twice), single-pass %7.3f ms (%.2fx read-once)  single/two %.2fx\n",
+                  internal::IsaName(isa), once, twice, two, two / twice, one, one / once, two / one);
+      if (threads == 2 && isa == best) {
+        fused_step_2 = one;
+        two_pass_step_2 = two;
+        floor_once_2 = once;
+      }
+    }
+    internal::SetIsa(best);
+    std::vector<double> mat_ms;
     materialized.Step(g_test, gamma, &p_mat, pool);
-    std::vector<double> floor_ms, fast_ms, mat_ms, fast_it_ms, mat_it_ms;
-    for (int rep = 0; rep < config.reps; ++rep) {
-      floor_ms.push_back(Millis([&] {
-        read_S();
-        read_S();
-      }));
-      fast_ms.push_back(Millis([&] {
-        matcher.Evaluate(S, R, g_test, nullptr, nullptr, p_fast, 0.0f, true);
-        p_fast -= gamma * matcher.grad_p();
-      }));
+    for (int rep = 0; rep < std::max(3, config.reps / 3); ++rep) {
       mat_ms.push_back(Millis([&] { materialized.Step(g_test, gamma, &p_mat, pool); }));
     }
-    for (int rep = 0; rep < std::max(3, config.reps / 3); ++rep) {
-      fast_it_ms.push_back(Millis(fast_iteration, 2));
-      mat_it_ms.push_back(Millis(materialized_iteration, 1));
-    }
-    const double floor = Median(floor_ms), fast = Median(fast_ms), mat = Median(mat_ms);
-    const double fast_it = Median(fast_it_ms), mat_it = Median(mat_it_ms);
-    const bool speedup_met = mat / fast >= 5.0;
-    const bool floor_met = fast / floor <= 2.0;
-    std::printf("\n%d thread%s\n", threads, threads > 1 ? "s" : "");
-    std::printf("  read S twice (floor)          %8.3f ms\n", floor);
-    std::printf("  p-step, fast (factored)       %8.3f ms   %.2fx the floor   target <= 2x: %s\n",
-                fast, fast / floor, Verdict(floor_met));
-    std::printf(
-        "  p-step, materialised G        %8.3f ms   fast is %.1fx faster   target >= 5x: %s\n", mat,
-        mat / fast, Verdict(speedup_met));
-    std::printf("  outer iteration (K = %d), fast          %8.2f ms\n", config.K, fast_it);
-    std::printf("  outer iteration (K = %d), materialised  %8.2f ms   ratio %.1fx\n", config.K,
-                mat_it, mat_it / fast_it);
-    std::printf("  raw p-step ms, fast: %s\n", Join(fast_ms, "%.3f").c_str());
-    if (threads == 2) {
-      fast_step_2 = fast;
-      fast_iteration_2 = fast_it;
-      all_met = all_met && speedup_met && floor_met;
-    }
+    const double mat = Median(mat_ms);
+    std::printf("  materialised G (Eigen GEMV)  p-step %7.3f ms: single-pass is %.1fx faster\n", mat,
+                mat / (threads == 2 ? fused_step_2 : mat));
   }
+  const bool floor_met = fused_step_2 / floor_once_2 <= 2.0;
+  all_met = all_met && floor_met;
+  std::printf("\n2 threads, %s: single-pass p-step %.3f ms, %.2fx reading S once (target <= 2x: %s);"
+              " %.2fx faster than two-pass\n",
+              internal::IsaName(best), fused_step_2, fused_step_2 / floor_once_2, Verdict(floor_met),
+              two_pass_step_2 / fused_step_2);
 
-  // A whole adaptation at the paper's settings, through the public API.
+  // Whole adaptations at the paper's settings, through the public API, back
+  // to back: the two-pass baseline, then the single-pass default.
   if (config.adapt_iterations > 0) {
-    ThreadPool pool(1, "adapt-bench");
-    AdaptOptions options;
-    options.iterations = config.adapt_iterations;
-    options.inner_steps = config.K;
-    options.scale_free_gamma = true;
-    options.progress_every = config.adapt_iterations;
-    ImportanceWeights weights;
-    RunContext context;
-    context.pool = &pool;
-    const Clock::time_point start = Clock::now();
-    absl::StatusOr<AdaptResult> result =
-        Adapt(theta, Demonstrations::Of(S, a), Demonstrations::Of(S_test, a_test), options,
-              &weights, context);
-    const double seconds = Seconds(Clock::now() - start);
-    if (!result.ok()) {
-      std::printf("Adapt failed: %s\n", result.status().ToString().c_str());
-      return 1;
-    }
-    const bool met = seconds < 30.0;
+    AdaptResult two_result, one_result;
+    const double two_s = TimeAdapt(theta, S, a, S_test, a_test, config, false, &two_result);
+    const double one_s = TimeAdapt(theta, S, a, S_test, a_test, config, true, &one_result);
+    if (two_s < 0 || one_s < 0) return 1;
+    const bool met = one_s < 15.0;
     all_met = all_met && (config.adapt_iterations < 4000 || met);
-    std::printf(
-        "\nAdapt, WEIGHTED, tau^ = %lld, K = %d, 2 threads: %.2f s (%.2f ms/iteration;"
-        " the per-iteration loop above predicts %.2f s)   target < 30 s: %s\n",
-        static_cast<long long>(config.adapt_iterations), config.K, seconds,
-        1e3 * seconds / config.adapt_iterations, fast_iteration_2 * config.adapt_iterations / 1e3,
-        config.adapt_iterations >= 4000 ? Verdict(met) : "(not paper scale)");
-    std::printf("  final J %.4g, ESS %.1f of %lld\n", result->final_progress.J,
-                result->final_progress.effective_sample_size, static_cast<long long>(config.N));
+    std::printf("\nAdapt, WEIGHTED, tau^ = %lld, K = %d, 2 threads, %s:\n",
+                static_cast<long long>(config.adapt_iterations), config.K, internal::IsaName(best));
+    std::printf("  two-pass p-steps     %7.2f s (%.2f ms/iteration)\n", two_s,
+                1e3 * two_s / config.adapt_iterations);
+    std::printf("  single-pass p-steps  %7.2f s (%.2f ms/iteration)   %.2fx faster   target < 15 s: %s\n",
+                one_s, 1e3 * one_s / config.adapt_iterations, two_s / one_s,
+                config.adapt_iterations >= 4000 ? Verdict(met) : "(not paper scale)");
+    const double dphi = (one_result.policy.parameters() - two_result.policy.parameters())
+                            .cwiseAbs()
+                            .maxCoeff();
+    const double dP = (one_result.P - two_result.P).cwiseAbs().maxCoeff();
+    std::printf("  single vs two-pass: max |d phi| %.3g (max |phi| %.3g), max |d P| %.3g (max P %.3g);"
+                " final J %.4g vs %.4g, ESS %.1f vs %.1f of %lld\n",
+                dphi, one_result.policy.parameters().cwiseAbs().maxCoeff(), dP, one_result.P.maxCoeff(),
+                one_result.final_progress.J, two_result.final_progress.J,
+                one_result.final_progress.effective_sample_size,
+                two_result.final_progress.effective_sample_size, static_cast<long long>(config.N));
   }
-  std::printf("\n2-thread p-step %.3f ms; all targets %s\n", fast_step_2,
-              !g_judge  ? "n/a (smoke)"
-              : all_met ? "met"
-                        : "NOT all met");
+  std::printf("\nall targets %s\n", !g_judge ? "n/a (smoke)" : all_met ? "met" : "NOT all met");
   return 0;
 }
 

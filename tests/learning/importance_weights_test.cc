@@ -3,7 +3,9 @@
 // GradientMatcher against the reference.
 #include "common/learning/importance_weights.h"
 
+#include <algorithm>
 #include <cmath>
+#include <numeric>
 #include <random>
 #include <tuple>
 #include <vector>
@@ -196,8 +198,8 @@ TEST_P(GradientMatcherTest, EqualsTheReference) {
   const VectorD GtP = problem.G.transpose() * P;
 
   ThreadPool pool(1);
-  for (internal::Isa isa : {internal::Isa::kGeneric, internal::Isa::kAvx2Fma}) {
-    if (!internal::SetIsa(isa)) continue;
+  for (internal::Isa isa : internal::SupportedIsas()) {
+    ASSERT_TRUE(internal::SetIsa(isa));
     for (ThreadPool* threads : {static_cast<ThreadPool*>(nullptr), &pool}) {
       SCOPED_TRACE(::testing::Message()
                    << internal::IsaName(isa) << (threads ? " 2 threads" : " 1 thread"));
@@ -216,7 +218,7 @@ TEST_P(GradientMatcherTest, EqualsTheReference) {
       EXPECT_LT(RelativeError(matcher.grad_p().cast<double>(), grad_p), 2e-3);
     }
   }
-  internal::SetIsa(internal::Isa::kAvx2Fma) || internal::SetIsa(internal::Isa::kGeneric);
+  internal::SetIsa(internal::SupportedIsas().back());  // back to the best
 }
 
 INSTANTIATE_TEST_SUITE_P(Sizes, GradientMatcherTest,
@@ -272,6 +274,152 @@ TEST(GradientMatcherTest, IsBitwiseDeterministicAndThreadCountIndependent) {
   const auto first = run(&pool);
   EXPECT_EQ(first, run(&pool));
   EXPECT_EQ(first, run(nullptr));
+}
+
+// ---------------------------------------------------------------------------
+// SinglePassWeights: K p-steps with one pass over S each, against the
+// reference (double, explicit G) step by step, every ISA, 1 and 2 threads,
+// KL on and off, rows on their own logits or on a minibatch's (indexed).
+
+struct SinglePassCase {
+  int64_t N;
+  int d, A;
+  float kl_weight;
+  bool indexed;  // rows use logits index[n] of a longer p (a minibatch's rows)
+};
+
+class SinglePassWeightsTest : public ::testing::TestWithParam<SinglePassCase> {};
+
+TEST_P(SinglePassWeightsTest, EqualsTheReferenceStepByStep) {
+  const auto [N, d, A, kl_weight, indexed] = GetParam();
+  const Problem problem = MakeProblem(N, d, A, 3 * N + d);
+  const int64_t num_logits = indexed ? N + 11 : N;
+  // Indexed: N distinct logits out of num_logits, in shuffled order.
+  std::vector<int32_t> index(num_logits);
+  std::iota(index.begin(), index.end(), 0);
+  std::mt19937_64 shuffle_rng(N);
+  std::shuffle(index.begin(), index.end(), shuffle_rng);
+  index.resize(N);
+  const int32_t* row_index = indexed ? index.data() : nullptr;
+  const VectorD p0 = RandomLogits(num_logits, 0.7, N + 1);
+  // The scale-free step of Adapt's default (gamma 0.05 times the rows): in
+  // a stable regime, where float and double runs stay close. (At ten
+  // times that, J jumps between steps and any two roundings diverge
+  // exponentially, the two-pass matcher's as much.)
+  const int K = 3;
+  const double gamma = 0.05 * N;
+
+  // The reference: P, J, KL, G^T P at each of the K + 1 logit vectors.
+  struct At {
+    VectorD P, GtP;
+    double J, kl;
+  };
+  std::vector<At> expected;
+  std::vector<VectorD> logits = {p0};
+  VectorD p_ref = p0;
+  for (int k = 0; k <= K; ++k) {
+    const VectorD P = reference::RowWeights(p_ref, N, row_index, nullptr);
+    expected.push_back({P, problem.G.transpose() * P, reference::J(problem.G, P, problem.g_test),
+                        reference::KlToUniform(P)});
+    VectorD grad_P = reference::GradJWrtP(problem.G, P, problem.g_test);
+    if (kl_weight != 0.0f) grad_P += kl_weight * reference::GradKlWrtP(P);
+    const VectorD per_row = P.array() * (grad_P.array() - P.dot(grad_P));
+    for (int64_t n = 0; n < N; ++n) p_ref[row_index != nullptr ? row_index[n] : n] -= gamma * per_row[n];
+    logits.push_back(p_ref);
+  }
+
+  ThreadPool pool(1);
+  for (internal::Isa isa : internal::SupportedIsas()) {
+    ASSERT_TRUE(internal::SetIsa(isa));
+    for (ThreadPool* threads : {static_cast<ThreadPool*>(nullptr), &pool}) {
+      SCOPED_TRACE(::testing::Message()
+                   << internal::IsaName(isa) << (threads ? " 2 threads" : " 1 thread"));
+      Workspace workspace;
+      SinglePassWeights fused(threads, &workspace);
+      VectorF p = p0.cast<float>();
+      MatrixRM R;
+      VectorF loss;
+      const Evaluation evaluation =
+          fused.Begin(problem.policy, problem.S, problem.a, row_index, problem.g_test_f, kl_weight,
+                      &p, &R, &loss);
+      // Its residuals are ComputeResiduals', bit for bit.
+      MatrixRM R_alone;
+      VectorF loss_alone;
+      const Evaluation alone =
+          ComputeResiduals(problem.policy, problem.S, problem.a, &R_alone, &loss_alone, threads);
+      EXPECT_EQ(R, R_alone);
+      EXPECT_EQ(loss, loss_alone);
+      EXPECT_EQ(evaluation.mean_loss, alone.mean_loss);
+      EXPECT_EQ(evaluation.accuracy, alone.accuracy);
+      for (int k = 0; k <= K; ++k) {
+        SCOPED_TRACE(::testing::Message() << "after " << k << " steps");
+        if (k > 0) fused.Step(static_cast<float>(gamma));
+        const At& want = expected[k];
+        const double tolerance = 1e-4 * (1 + k);
+        EXPECT_NEAR(fused.J(), want.J, tolerance * want.J);
+        EXPECT_NEAR(fused.kl(), want.kl, tolerance * (1e-3 + want.kl));
+        EXPECT_NEAR(fused.effective_sample_size(), 1.0 / want.P.squaredNorm(),
+                    tolerance / want.P.squaredNorm());
+        EXPECT_LT(RelativeError(fused.GtP().cast<double>(), want.GtP), tolerance);
+        EXPECT_LT(RelativeError(fused.P().cast<double>(), want.P), tolerance);
+        EXPECT_LT(RelativeError(p.cast<double>(), logits[k]), tolerance);
+      }
+      // The steps did move p (they cannot with one row, or with one action,
+      // where every r_n is 0).
+      if (N > 1 && A > 1) EXPECT_GT((logits[K] - p0).cwiseAbs().maxCoeff(), 1e-3);
+    }
+  }
+  internal::SetIsa(internal::SupportedIsas().back());
+}
+
+INSTANTIATE_TEST_SUITE_P(Sizes, SinglePassWeightsTest,
+                         ::testing::Values(SinglePassCase{1, 3, 2, 0.0f, false},
+                                           SinglePassCase{7, 5, 3, 0.2f, false},
+                                           SinglePassCase{7, 5, 3, 0.0f, true},
+                                           SinglePassCase{33, 17, 5, 0.5f, true},
+                                           SinglePassCase{1023, 24, 5, 0.0f, false},
+                                           SinglePassCase{1025, 9, 4, 0.1f, true},
+                                           SinglePassCase{2049, 33, 5, 0.05f, false},
+                                           SinglePassCase{5000, 40, 5, 0.0f, true},
+                                           SinglePassCase{5000, 288, 5, 0.01f, false},
+                                           SinglePassCase{3001, 7, 1, 0.0f, false}));
+
+TEST(SinglePassWeightsTest, IsBitwiseDeterministicAndThreadCountIndependent) {
+  const Problem problem = MakeProblem(5000, 40, 5, 19);
+  const VectorF p0 = RandomLogits(5000, 1.0, 20).cast<float>();
+  ThreadPool pool(1);
+  auto run = [&](ThreadPool* threads) {
+    Workspace workspace;
+    SinglePassWeights fused(threads, &workspace);
+    VectorF p = p0;
+    MatrixRM R;
+    fused.Begin(problem.policy, problem.S, problem.a, nullptr, problem.g_test_f, 0.1f, &p, &R, nullptr);
+    for (int k = 0; k < 4; ++k) fused.Step(900.0f);
+    return std::make_tuple(fused.J(), fused.kl(), fused.GtP(), p);
+  };
+  const auto first = run(&pool);
+  EXPECT_EQ(first, run(&pool));
+  EXPECT_EQ(first, run(nullptr));
+}
+
+TEST(SinglePassWeightsTest, LogitsThatOverflowWithoutTheRunningMaxAreExact) {
+  // Logits rising along the rows to 600 (exp(600) overflows float and
+  // double): every sub-block raises the block's max, so the accumulators
+  // are rescaled again and again; nothing may overflow or lose mass.
+  const int64_t N = 3000;
+  const Problem problem = MakeProblem(N, 12, 4, 23);
+  VectorD p0(N);
+  for (int64_t n = 0; n < N; ++n) p0[n] = 600.0 * n / N + 0.3 * std::sin(n * 1.7);
+  const VectorD P = reference::RowWeights(p0, N, nullptr, nullptr);
+  Workspace workspace;
+  SinglePassWeights fused(nullptr, &workspace);
+  VectorF p = p0.cast<float>();
+  MatrixRM R;
+  fused.Begin(problem.policy, problem.S, problem.a, nullptr, problem.g_test_f, 0.0f, &p, &R, nullptr);
+  ASSERT_TRUE(std::isfinite(fused.J()));
+  EXPECT_LT(RelativeError(fused.GtP().cast<double>(), problem.G.transpose() * P), 1e-4);
+  EXPECT_LT(RelativeError(fused.P().cast<double>(), P), 1e-4);
+  EXPECT_NEAR(fused.kl(), reference::KlToUniform(P), 1e-3 * reference::KlToUniform(P));
 }
 
 TEST(WeightLayoutTest, SharedLayoutNeedsIdsAndRejectsNegativeOnes) {

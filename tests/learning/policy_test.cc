@@ -120,8 +120,8 @@ TEST_P(FastPassTest, ResidualsAndWeightedGradientEqualTheReference) {
   const double loss_ref = reference::MeanLoss(theta, A, d, S, a);
 
   ThreadPool pool(1);  // with the caller: 2 threads
-  for (internal::Isa isa : {internal::Isa::kGeneric, internal::Isa::kAvx2Fma}) {
-    if (!internal::SetIsa(isa)) continue;
+  for (internal::Isa isa : internal::SupportedIsas()) {
+    ASSERT_TRUE(internal::SetIsa(isa));
     for (ThreadPool* p : {static_cast<ThreadPool*>(nullptr), &pool}) {
       SCOPED_TRACE(::testing::Message()
                    << internal::IsaName(isa) << (p ? " 2 threads" : " 1 thread"));
@@ -143,7 +143,7 @@ TEST_P(FastPassTest, ResidualsAndWeightedGradientEqualTheReference) {
       EXPECT_LT(RelativeError(mean.cast<double>(), mean_ref), 1e-4);
     }
   }
-  internal::SetIsa(internal::Isa::kAvx2Fma) || internal::SetIsa(internal::Isa::kGeneric);
+  internal::SetIsa(internal::SupportedIsas().back());  // back to the best
 }
 
 INSTANTIATE_TEST_SUITE_P(Sizes, FastPassTest,
