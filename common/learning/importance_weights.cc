@@ -259,18 +259,25 @@ void SinglePassWeights::Step(float gamma) {
       const int64_t e = std::min(end, s + kSubBlockRows);
       // (G u)_n = sum_{a < A-1} R[n, a] (U'_a . s_n) + r_n^T u_b
       if (M > 0) internal::RowDots(S_ + s * lds_, lds_, e - s, d, Uprime_.data(), M, T_ + s * M, M);
-      for (int64_t n = s; n < e; ++n) {
+      // log P_n at the previous logits, then P_n, exponentiated together
+      // (Eigen's vectorised exp).
+      const int64_t count = e - s;
+      float log_P[kSubBlockRows];
+      float P[kSubBlockRows];
+      for (int64_t i = 0; i < count; ++i) log_P[i] = L_[s + i] - m - log_Z;
+      Eigen::Map<Eigen::ArrayXf>(P, count) = Eigen::Map<const Eigen::ArrayXf>(log_P, count).exp();
+      for (int64_t i = 0; i < count; ++i) {
+        const int64_t n = s + i;
         const float* r = R_ + n * A;
         float v = 0.0f;
         for (int a = 0; a < M; ++a) v += r[a] * T_[n * M + a];
         for (int a = 0; a < A; ++a) v += r[a] * u_b[a];
-        const float log_P = L_[n] - m - log_Z;
-        if (kl_weight_ != 0.0f) v += kl_weight_ * (log_P + log_N + 1.0f);  // grad_P KL = log(N P_n) + 1
+        if (kl_weight_ != 0.0f) v += kl_weight_ * (log_P[i] + log_N + 1.0f);  // grad_P KL = log(N P_n) + 1
         // grad_p = P .* (v - <P, v>)   (Eqs. 7, 8); row n owns its logit.
-        const float grad_p = std::exp(log_P) * (v - c);
-        const int64_t i = index_ != nullptr ? index_[n] : n;
-        p_[i] -= gamma * grad_p;
-        L_[n] = p_[i];
+        const float grad_p = P[i] * (v - c);
+        const int64_t k = index_ != nullptr ? index_[n] : n;
+        p_[k] -= gamma * grad_p;
+        L_[n] = p_[k];
       }
       AccumulateRows(block, s, e);
     }
@@ -300,8 +307,12 @@ void SinglePassWeights::AccumulateRows(int64_t block, int64_t begin, int64_t end
     sums.m = sub_max;
   }
   float* acc_b = acc + int64_t{M} * d_;
+  const int64_t count = end - begin;
+  float weights[kSubBlockRows];  // w_n = exp(l_n - m), vectorised
+  Eigen::Map<Eigen::ArrayXf>(weights, count) =
+      (Eigen::Map<const Eigen::ArrayXf>(L_ + begin, count) - sums.m).exp();
   for (int64_t n = begin; n < end; ++n) {
-    const float w = std::exp(L_[n] - sums.m);
+    const float w = weights[n - begin];
     const float* r = R_ + n * A;
     for (int a = 0; a < M; ++a) C_[n * M + a] = w * r[a];
     for (int a = 0; a < A; ++a) acc_b[a] += w * r[a];

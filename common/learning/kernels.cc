@@ -70,14 +70,62 @@ METAADAPT_ALWAYS_INLINE void AccumulateImpl(const float* __restrict S, int64_t l
   }
 }
 
-// One row at a time, m vector accumulators: U (m x d) stays in L1.
+// The sum of a vector's lanes, folding halves (16 -> 8 -> 4 lanes) with
+// vector adds, then 4 scalar adds: a scalar loop over 16 lanes would cost
+// as much as the dot product it finishes.
+template <typename V>
+METAADAPT_ALWAYS_INLINE float HorizontalSum(V v) {
+  constexpr int L = sizeof(V) / sizeof(float);
+  if constexpr (L == 16) {
+    Vec8 lo, hi;
+    __builtin_memcpy(&lo, &v, sizeof(Vec8));
+    __builtin_memcpy(&hi, reinterpret_cast<const char*>(&v) + sizeof(Vec8), sizeof(Vec8));
+    return HorizontalSum<Vec8>(lo + hi);
+  } else if constexpr (L == 8) {
+    Vec4 lo, hi;
+    __builtin_memcpy(&lo, &v, sizeof(Vec4));
+    __builtin_memcpy(&hi, reinterpret_cast<const char*>(&v) + sizeof(Vec4), sizeof(Vec4));
+    return HorizontalSum<Vec4>(lo + hi);
+  } else {
+    return (v[0] + v[2]) + (v[1] + v[3]);
+  }
+}
+
+// RB rows at a time, RB x m vector accumulators: each load of U (m x d,
+// in L1) serves RB multiply-adds, so the loop is not bound by loads.
+// RB = 4 where there are 32 vector registers (AVX-512), 2 otherwise.
 template <typename V, int M>
 METAADAPT_ALWAYS_INLINE void RowDotsImpl(const float* __restrict S, int64_t lds, int64_t n, int d,
                                          const float* __restrict U, float* __restrict T,
                                          int64_t ldt) {
   constexpr int L = sizeof(V) / sizeof(float);
+  constexpr int RB = L == 16 ? 4 : 2;
   const int dv = d / L * L;
-  for (int64_t i = 0; i < n; ++i) {
+  int64_t i = 0;
+  for (; i + RB <= n; i += RB) {
+    const float* s[RB];
+    for (int r = 0; r < RB; ++r) s[r] = S + (i + r) * lds;
+    V t[RB][M];
+    for (int r = 0; r < RB; ++r) {
+      for (int a = 0; a < M; ++a) t[r][a] = V{};
+    }
+    for (int j = 0; j < dv; j += L) {
+      V x[RB];
+      for (int r = 0; r < RB; ++r) __builtin_memcpy(&x[r], s[r] + j, sizeof(V));
+      for (int a = 0; a < M; ++a) {
+        METAADAPT_LOADU(V, u, U + a * d + j);
+        for (int r = 0; r < RB; ++r) t[r][a] += u * x[r];
+      }
+    }
+    for (int r = 0; r < RB; ++r) {
+      for (int a = 0; a < M; ++a) {
+        float sum = HorizontalSum(t[r][a]);
+        for (int j = dv; j < d; ++j) sum += U[a * d + j] * s[r][j];
+        T[(i + r) * ldt + a] = sum;
+      }
+    }
+  }
+  for (; i < n; ++i) {
     const float* s = S + i * lds;
     V t[M];
     for (int a = 0; a < M; ++a) t[a] = V{};
@@ -89,8 +137,7 @@ METAADAPT_ALWAYS_INLINE void RowDotsImpl(const float* __restrict S, int64_t lds,
       }
     }
     for (int a = 0; a < M; ++a) {
-      float sum = 0.0f;
-      for (int k = 0; k < L; ++k) sum += t[a][k];
+      float sum = HorizontalSum(t[a]);
       for (int j = dv; j < d; ++j) sum += U[a * d + j] * s[j];
       T[i * ldt + a] = sum;
     }
