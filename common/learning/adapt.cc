@@ -244,6 +244,16 @@ absl::Status AdaptOptions::Validate() const {
         absl::StrCat("progress_every: must be >= 1, got ", progress_every));
   }
   if (summary_rows < 0) return Negative("summary_rows", summary_rows);
+  if (state_precision != StatePrecision::kFloat32 && state_precision != StatePrecision::kBfloat16) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("state_precision: unknown value ", static_cast<int>(state_precision)));
+  }
+  if (state_precision == StatePrecision::kBfloat16 && method == Method::kWeighted &&
+      (sharing != WeightSharing::kPerSample || !single_pass)) {
+    return absl::InvalidArgumentError(
+        "state_precision: BFLOAT16 needs per-sample weights (sharing PER_SAMPLE) and the "
+        "single-pass p-steps");
+  }
   return absl::OkStatus();
 }
 
@@ -363,6 +373,10 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
   const bool single_pass = options.single_pass && !layout.shared();
   SinglePassWeights fused(context.pool, &workspace);
   VectorF P_now;  // single pass: P at a progress report
+  // bfloat16: the rows of D_train rounded once, and a minibatch's gathered.
+  const bool bf16 = options.state_precision == StatePrecision::kBfloat16;
+  const Bf16States S16 = bf16 ? Bf16States::From(S_train) : Bf16States();
+  Bf16States S16_batch;
 
   const int32_t* index =
       full_train ? (layout.shared() ? layout.group_of().data() : nullptr) : index_batch.data();
@@ -398,6 +412,7 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
     if (!full_train) {
       const int64_t* rows = train_sampler.Next();
       Gather(S_train, train.actions, rows, B, &S_batch, &a_batch);
+      if (bf16) S16_batch.Gather(S16, rows, B);
       for (int64_t i = 0; i < B; ++i) {
         index_batch[i] = layout.index(rows[i]);
         if (layout.shared()) offset_batch[i] = layout.offset(rows[i]);
@@ -406,7 +421,12 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
     // K updates p <- p - gamma grad_p (J + kl_weight KL)   (Eqs. 5 to 8),
     // then sum_n P_n g_n at the final P (and J there).
     if (single_pass) {
-      fused.Begin(phi, S_in, a_in, index, g_test, options.kl_weight, &p, &R_train, &loss_train);
+      if (bf16) {
+        fused.Begin(phi, full_train ? S16 : S16_batch, a_in, index, g_test, options.kl_weight, &p,
+                    &R_train, &loss_train);
+      } else {
+        fused.Begin(phi, S_in, a_in, index, g_test, options.kl_weight, &p, &R_train, &loss_train);
+      }
       for (int k = 0; k < options.inner_steps; ++k) fused.Step(gamma_step);
     } else {
       ComputeResiduals(phi, S_in, a_in, &R_train, &loss_train, context.pool);

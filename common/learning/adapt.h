@@ -117,6 +117,13 @@ absl::StatusOr<TrainPolicyResult> TrainPolicy(const Demonstrations& train, int n
                                               const RunContext& context);
 
 enum class Method { kDagger, kFinetune, kWeighted };
+
+// How WEIGHTED's passes over D_train's states read them.
+enum class StatePrecision {
+  kFloat32,   // as given
+  kBfloat16,  // a bfloat16 copy, made once per run: half the bytes per pass,
+              // each s_n[j] rounded to 8 significant bits, sums in float32
+};
 absl::string_view MethodName(Method method);
 
 // Adaptation to one test task, PAPER.md sections 4 and 5. Defaults are the
@@ -150,6 +157,10 @@ struct AdaptOptions {
   // baseline that tests and benchmarks compare against. Shared weights
   // always take the two-pass path.
   bool single_pass = true;
+  // WEIGHTED: the precision of D_train's states in the p-steps, the r_n
+  // and the phi step (bfloat16 needs per-sample weights and single_pass).
+  // D_test, g_test and the final report stay float32.
+  StatePrecision state_precision = StatePrecision::kFloat32;
   uint64_t seed = 1;            // minibatches
   int64_t progress_every = 10;  // report every this many iterations (and the last)
   int summary_rows = 10;        // WEIGHTED: lowest / highest rows in the summary

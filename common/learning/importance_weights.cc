@@ -189,14 +189,53 @@ constexpr int64_t kSubBlockRows = 256;
 
 }  // namespace
 
+Bf16States Bf16States::From(const ConstMatrixRef& S) {
+  Bf16States out;
+  out.rows = S.rows();
+  out.cols = static_cast<int>(S.cols());
+  out.values.resize(out.rows * out.cols);
+  for (int64_t n = 0; n < out.rows; ++n) {
+    for (int j = 0; j < out.cols; ++j) out.values[n * out.cols + j] = internal::ToBf16(S(n, j));
+  }
+  return out;
+}
+
+void Bf16States::Gather(const Bf16States& from, const int64_t* rows_in, int64_t count) {
+  rows = count;
+  cols = from.cols;
+  values.resize(count * cols);
+  for (int64_t i = 0; i < count; ++i) {
+    std::copy_n(from.values.data() + rows_in[i] * cols, cols, values.data() + i * cols);
+  }
+}
+
 Evaluation SinglePassWeights::Begin(const SoftmaxPolicy& phi, const ConstMatrixRef& S,
                                     const ConstVectorIRef& actions, const int32_t* index,
                                     const ConstVectorRef& g_test, float kl_weight, VectorF* p,
                                     MatrixRM* R, VectorF* loss) {
   S_ = S.data();
+  S16_ = nullptr;
   lds_ = S.outerStride();
   rows_ = S.rows();
   d_ = static_cast<int>(S.cols());
+  return BeginRows(phi, actions, index, g_test, kl_weight, p, R, loss);
+}
+
+Evaluation SinglePassWeights::Begin(const SoftmaxPolicy& phi, const Bf16States& S,
+                                    const ConstVectorIRef& actions, const int32_t* index,
+                                    const ConstVectorRef& g_test, float kl_weight, VectorF* p,
+                                    MatrixRM* R, VectorF* loss) {
+  S_ = nullptr;
+  S16_ = S.values.data();
+  lds_ = S.cols;
+  rows_ = S.rows;
+  d_ = S.cols;
+  return BeginRows(phi, actions, index, g_test, kl_weight, p, R, loss);
+}
+
+Evaluation SinglePassWeights::BeginRows(const SoftmaxPolicy& phi, const ConstVectorIRef& actions,
+                                        const int32_t* index, const ConstVectorRef& g_test,
+                                        float kl_weight, VectorF* p, MatrixRM* R, VectorF* loss) {
   A_ = phi.num_actions();
   index_ = index;
   p_ = p->data();
@@ -220,9 +259,12 @@ Evaluation SinglePassWeights::Begin(const SoftmaxPolicy& phi, const ConstMatrixR
       const int64_t e = std::min(end, s + kSubBlockRows);
       // r_n at phi (ComputeResiduals' rows), then, with s_n still in cache,
       // their share of G^T P at the current logits.
-      const internal::ResidualSums sums = internal::ResidualRows(
-          phi, S_ + s * lds_, lds_, e - s, actions.data() + s, R_rows + s * A_,
-          loss_rows != nullptr ? loss_rows + s : nullptr);
+      float* loss_out = loss_rows != nullptr ? loss_rows + s : nullptr;
+      const internal::ResidualSums sums =
+          S16_ != nullptr ? internal::ResidualRows(phi, S16_ + s * lds_, lds_, e - s,
+                                                   actions.data() + s, R_rows + s * A_, loss_out)
+                          : internal::ResidualRows(phi, S_ + s * lds_, lds_, e - s,
+                                                   actions.data() + s, R_rows + s * A_, loss_out);
       residual_sums_[block].loss += sums.loss;
       residual_sums_[block].correct += sums.correct;
       for (int64_t n = s; n < e; ++n) L_[n] = p_[index_ != nullptr ? index_[n] : n];
@@ -258,7 +300,11 @@ void SinglePassWeights::Step(float gamma) {
     for (int64_t s = begin; s < end; s += kSubBlockRows) {
       const int64_t e = std::min(end, s + kSubBlockRows);
       // (G u)_n = sum_{a < A-1} R[n, a] (U'_a . s_n) + r_n^T u_b
-      if (M > 0) internal::RowDots(S_ + s * lds_, lds_, e - s, d, Uprime_.data(), M, T_ + s * M, M);
+      if (M > 0 && S16_ != nullptr) {
+        internal::RowDots(S16_ + s * lds_, lds_, e - s, d, Uprime_.data(), M, T_ + s * M, M);
+      } else if (M > 0) {
+        internal::RowDots(S_ + s * lds_, lds_, e - s, d, Uprime_.data(), M, T_ + s * M, M);
+      }
       // log P_n at the previous logits, then P_n, exponentiated together
       // (Eigen's vectorised exp).
       const int64_t count = e - s;
@@ -320,7 +366,10 @@ void SinglePassWeights::AccumulateRows(int64_t block, int64_t begin, int64_t end
     sums.W1 += double{w} * (L_[n] - sums.m);
     sums.W2 += double{w} * w;
   }
-  if (M > 0) {
+  if (M > 0 && S16_ != nullptr) {
+    internal::AccumulateWeightedRows(S16_ + begin * lds_, lds_, end - begin, d_, C_ + begin * M, M,
+                                     M, acc);
+  } else if (M > 0) {
     internal::AccumulateWeightedRows(S_ + begin * lds_, lds_, end - begin, d_, C_ + begin * M, M, M,
                                      acc);
   }

@@ -178,6 +178,19 @@ class GradientMatcher {
 // group's step needs all its rows first, so AdaptWeighted keeps
 // GradientMatcher for them. One object per job; not thread safe; S, the
 // actions, `index` and *p must stay valid from Begin to the last Step.
+// States stored as bfloat16 for SinglePassWeights' passes (an Adapt
+// option, off by default): half the bytes per pass over S, products and
+// sums still in float32; each s_n[j] is rounded to 8 significant bits.
+struct Bf16States {
+  std::vector<uint16_t> values;  // rows x cols, row-major
+  int64_t rows = 0;
+  int cols = 0;
+  // Rounds every entry of S (n x d) to the nearest bfloat16.
+  static Bf16States From(const ConstMatrixRef& S);
+  // Rows `rows` of `from`, in that order (a minibatch), into this (resized).
+  void Gather(const Bf16States& from, const int64_t* rows, int64_t count);
+};
+
 class SinglePassWeights {
  public:
   // pool may be null (calling thread only); workspace must outlive this.
@@ -189,6 +202,10 @@ class SinglePassWeights {
   // J, KL and the ESS at P = softmax_n(p[index[n]]). Returns the rows' mean
   // loss and accuracy at phi.
   Evaluation Begin(const SoftmaxPolicy& phi, const ConstMatrixRef& S, const ConstVectorIRef& actions,
+                   const int32_t* index, const ConstVectorRef& g_test, float kl_weight, VectorF* p,
+                   MatrixRM* R, VectorF* loss);
+  // The same with S stored as bfloat16 (it must stay valid, like S).
+  Evaluation Begin(const SoftmaxPolicy& phi, const Bf16States& S, const ConstVectorIRef& actions,
                    const int32_t* index, const ConstVectorRef& g_test, float kl_weight, VectorF* p,
                    MatrixRM* R, VectorF* loss);
   // p <- p - gamma grad_p (J + kl_weight KL) at the current P (Eqs. 5 to 8),
@@ -214,13 +231,18 @@ class SinglePassWeights {
   // Adds rows [begin, end) of block `block` at logits L_: w_n r_n s_n^T and
   // w_n r_n into the block's accumulators, rescaling them if the max rises.
   void AccumulateRows(int64_t block, int64_t begin, int64_t end);
+  // Begin's work once the rows' source (S_ or S16_) is set.
+  Evaluation BeginRows(const SoftmaxPolicy& phi, const ConstVectorIRef& actions, const int32_t* index,
+                       const ConstVectorRef& g_test, float kl_weight, VectorF* p, MatrixRM* R,
+                       VectorF* loss);
   // Combines the blocks into G^T P, J, KL, ESS and prepares the next Step.
   void Finish();
 
   ThreadPool* pool_;
   Workspace* workspace_;
   // The rows of this outer iteration (Begin's arguments).
-  const float* S_ = nullptr;
+  const float* S_ = nullptr;       // float32 rows, or
+  const uint16_t* S16_ = nullptr;  // bfloat16 rows
   int64_t lds_ = 0;
   int64_t rows_ = 0;
   int d_ = 0;

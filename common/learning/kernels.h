@@ -20,6 +20,7 @@
 #define METAADAPT_COMMON_LEARNING_KERNELS_H_
 
 #include <cstdint>
+#include <cstring>
 #include <functional>
 #include <vector>
 
@@ -60,6 +61,30 @@ void AccumulateWeightedRows(const float* S, int64_t lds, int64_t n, int d, const
 // stride ldt.
 void RowDots(const float* S, int64_t lds, int64_t n, int d, const float* U, int m, float* T,
              int64_t ldt);
+
+// The same two kernels over S stored as bfloat16 (the high 16 bits of each
+// float32; ToBf16 below): half the bytes per pass, products and sums in
+// float32. Only S is reduced; C, U, acc and T stay float32.
+void AccumulateWeightedRows(const uint16_t* S, int64_t lds, int64_t n, int d, const float* C,
+                            int64_t ldc, int m, float* acc);
+void RowDots(const uint16_t* S, int64_t lds, int64_t n, int d, const float* U, int m, float* T,
+             int64_t ldt);
+
+// float32 -> bfloat16, rounding to nearest even (NaN stays NaN); and back
+// (exact).
+inline uint16_t ToBf16(float x) {
+  uint32_t bits;
+  std::memcpy(&bits, &x, sizeof(bits));
+  if ((bits & 0x7fffffffu) > 0x7f800000u) return static_cast<uint16_t>((bits >> 16) | 0x40);
+  bits += 0x7fffu + ((bits >> 16) & 1u);
+  return static_cast<uint16_t>(bits >> 16);
+}
+inline float Bf16ToFloat(uint16_t h) {
+  const uint32_t bits = uint32_t{h} << 16;
+  float x;
+  std::memcpy(&x, &bits, sizeof(x));
+  return x;
+}
 
 }  // namespace metaadapt::learning::internal
 

@@ -85,8 +85,11 @@ float* Workspace::Buffer(Slot slot, int64_t n) {
 
 namespace internal {
 
-ResidualSums ResidualRows(const SoftmaxPolicy& policy, const float* S, int64_t lds, int64_t n,
-                          const int32_t* actions, float* R, float* loss) {
+namespace {
+
+template <typename E>
+ResidualSums ResidualRowsOf(const SoftmaxPolicy& policy, const E* S, int64_t lds, int64_t n,
+                            const int32_t* actions, float* R, float* loss) {
   const int A = policy.num_actions();
   const int d = policy.state_dim();
   const ConstVectorFMap bias = policy.b();
@@ -117,6 +120,17 @@ ResidualSums ResidualRows(const SoftmaxPolicy& policy, const float* S, int64_t l
     sums.correct += argmax == label;
   }
   return sums;
+}
+
+}  // namespace
+
+ResidualSums ResidualRows(const SoftmaxPolicy& policy, const float* S, int64_t lds, int64_t n,
+                          const int32_t* actions, float* R, float* loss) {
+  return ResidualRowsOf(policy, S, lds, n, actions, R, loss);
+}
+ResidualSums ResidualRows(const SoftmaxPolicy& policy, const uint16_t* S, int64_t lds, int64_t n,
+                          const int32_t* actions, float* R, float* loss) {
+  return ResidualRowsOf(policy, S, lds, n, actions, R, loss);
 }
 
 }  // namespace internal

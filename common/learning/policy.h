@@ -134,6 +134,9 @@ struct ResidualSums {
 };
 ResidualSums ResidualRows(const SoftmaxPolicy& policy, const float* S, int64_t lds, int64_t n,
                           const int32_t* actions, float* R, float* loss);
+// The same over S stored as bfloat16 (kernels.h).
+ResidualSums ResidualRows(const SoftmaxPolicy& policy, const uint16_t* S, int64_t lds, int64_t n,
+                          const int32_t* actions, float* R, float* loss);
 
 }  // namespace internal
 }  // namespace metaadapt::learning

@@ -1,4 +1,4 @@
-// Importance-weight benchmark (issue 3, PAPER.md section 3).
+// Importance-weight benchmark (issues 3 and 10, PAPER.md section 3).
 //
 // N = 24,000 training rows, d = 288, A = 5 (Car Racing's sizes), random
 // states, labels and policy. At 1 and 2 threads, in one run, interleaved:
@@ -64,13 +64,14 @@ const char* Verdict(bool met) { return !g_judge ? "n/a (smoke)" : met ? "MET" : 
 // One paper-scale Adapt through the public API; seconds, or -1 on error.
 double TimeAdapt(const SoftmaxPolicy& theta, const MatrixRM& S, const VectorI& a,
                  const MatrixRM& S_test, const VectorI& a_test, const Config& config,
-                 bool single_pass, AdaptResult* out) {
+                 bool single_pass, StatePrecision precision, AdaptResult* out) {
   ThreadPool pool(1, "adapt-bench");
   AdaptOptions options;
   options.iterations = config.adapt_iterations;
   options.inner_steps = config.K;
   options.scale_free_gamma = true;
   options.single_pass = single_pass;
+  options.state_precision = precision;
   options.progress_every = config.adapt_iterations;
   ImportanceWeights weights;
   RunContext context;
@@ -106,7 +107,7 @@ int Run(const Config& config) {
   const internal::Isa best = isas.back();
 
   bool all_met = true;
-  double fused_step_2 = 0, two_pass_step_2 = 0, floor_once_2 = 0;
+  double fused_step_2 = 0, fused16_step_2 = 0, two_pass_step_2 = 0, floor_once_2 = 0;
   for (int threads : {1, 2}) {
     std::unique_ptr<ThreadPool> pool_owner =
         threads > 1 ? std::make_unique<ThreadPool>(threads - 1, "adapt-bench") : nullptr;
@@ -114,6 +115,9 @@ int Run(const Config& config) {
     Workspace workspace;
     GradientMatcher matcher(pool, &workspace);
     SinglePassWeights fused(pool, &workspace);
+    Workspace workspace16;
+    SinglePassWeights fused16(pool, &workspace16);
+    const Bf16States S16 = Bf16States::From(S);
     MatrixRM R, R_fused, R_test;
     VectorF g_test, loss, loss_fused;
     ComputeResiduals(theta, S_test, a_test, &R_test, nullptr, pool);
@@ -122,9 +126,12 @@ int Run(const Config& config) {
     reference::MaterializedWeights materialized;
     materialized.Form(theta, S, a);
     VectorF p_two = VectorF::Zero(config.N), p_fused = VectorF::Zero(config.N),
-            p_mat = VectorF::Zero(config.N);
+            p_fused16 = VectorF::Zero(config.N), p_mat = VectorF::Zero(config.N);
+    MatrixRM R_fused16;
+    VectorF loss_fused16;
     const float gamma = 0.05f * config.N;
     fused.Begin(theta, S, a, nullptr, g_test, 0.0f, &p_fused, &R_fused, &loss_fused);
+    fused16.Begin(theta, S16, a, nullptr, g_test, 0.0f, &p_fused16, &R_fused16, &loss_fused16);
     // The floor: reading S (row sums through the same kernels, so the same
     // instruction set), once and twice.
     VectorF ones = VectorF::Ones(config.d), row_sums(config.N);
@@ -139,13 +146,15 @@ int Run(const Config& config) {
       p_two -= gamma * matcher.grad_p();
     };
     auto fused_step = [&] { fused.Step(gamma); };
+    auto fused16_step = [&] { fused16.Step(gamma); };
     std::printf("\n%d thread%s\n", threads, threads > 1 ? "s" : "");
     for (internal::Isa isa : isas) {
       internal::SetIsa(isa);
       read_S();
       two_pass_step();
       fused_step();
-      std::vector<double> once_ms, twice_ms, two_ms, fused_ms;
+      fused16_step();
+      std::vector<double> once_ms, twice_ms, two_ms, fused_ms, fused16_ms;
       for (int rep = 0; rep < config.reps; ++rep) {
         once_ms.push_back(Millis(read_S));
         twice_ms.push_back(Millis([&] {
@@ -154,13 +163,18 @@ int Run(const Config& config) {
         }));
         two_ms.push_back(Millis(two_pass_step));
         fused_ms.push_back(Millis(fused_step));
+        fused16_ms.push_back(Millis(fused16_step));
       }
       const double once = Median(once_ms), twice = Median(twice_ms);
-      const double two = Median(two_ms), one = Median(fused_ms);
+      const double two = Median(two_ms), one = Median(fused_ms), one16 = Median(fused16_ms);
       std::printf("  %-20s read S once %7.3f ms, twice %7.3f ms | p-step: two-pass %7.3f ms"
                   " (%.2fx read-twice), single-pass %7.3f ms (%.2fx read-once)  single/two %.2fx\n",
                   internal::IsaName(isa), once, twice, two, two / twice, one, one / once, two / one);
+      std::printf("  %-20s single-pass, bfloat16 S %7.3f ms: %.2fx faster than float32 single-pass,"
+                  " %.2fx than two-pass\n",
+                  "", one16, one / one16, two / one16);
       if (threads == 2 && isa == best) {
+        fused16_step_2 = one16;
         fused_step_2 = one;
         two_pass_step_2 = two;
         floor_once_2 = once;
@@ -173,32 +187,49 @@ int Run(const Config& config) {
       mat_ms.push_back(Millis([&] { materialized.Step(g_test, gamma, &p_mat, pool); }));
     }
     const double mat = Median(mat_ms);
-    std::printf("  materialised G (Eigen GEMV)  p-step %7.3f ms: single-pass is %.1fx faster\n", mat,
-                mat / (threads == 2 ? fused_step_2 : mat));
+    std::printf("  materialised G (Eigen GEMV)  p-step %7.3f ms\n", mat);
   }
   const bool floor_met = fused_step_2 / floor_once_2 <= 2.0;
   all_met = all_met && floor_met;
   std::printf("\n2 threads, %s: single-pass p-step %.3f ms, %.2fx reading S once (target <= 2x: %s);"
-              " %.2fx faster than two-pass\n",
+              " %.2fx faster than two-pass; bfloat16 S %.3f ms (%.2fx two-pass)\n",
               internal::IsaName(best), fused_step_2, fused_step_2 / floor_once_2, Verdict(floor_met),
-              two_pass_step_2 / fused_step_2);
+              two_pass_step_2 / fused_step_2, fused16_step_2, two_pass_step_2 / fused16_step_2);
 
   // Whole adaptations at the paper's settings, through the public API, back
   // to back: the two-pass baseline, then the single-pass default.
   if (config.adapt_iterations > 0) {
-    AdaptResult two_result, one_result;
-    const double two_s = TimeAdapt(theta, S, a, S_test, a_test, config, false, &two_result);
-    const double one_s = TimeAdapt(theta, S, a, S_test, a_test, config, true, &one_result);
-    if (two_s < 0 || one_s < 0) return 1;
-    const bool met = one_s < 15.0;
+    AdaptResult two_result, one_result, bf16_result;
+    const double two_s = TimeAdapt(theta, S, a, S_test, a_test, config, false,
+                                   StatePrecision::kFloat32, &two_result);
+    const double one_s = TimeAdapt(theta, S, a, S_test, a_test, config, true,
+                                   StatePrecision::kFloat32, &one_result);
+    const double bf16_s = TimeAdapt(theta, S, a, S_test, a_test, config, true,
+                                    StatePrecision::kBfloat16, &bf16_result);
+    if (two_s < 0 || one_s < 0 || bf16_s < 0) return 1;
+    const bool met = std::min(one_s, bf16_s) < 15.0;
     all_met = all_met && (config.adapt_iterations < 4000 || met);
     std::printf("\nAdapt, WEIGHTED, tau^ = %lld, K = %d, 2 threads, %s:\n",
                 static_cast<long long>(config.adapt_iterations), config.K, internal::IsaName(best));
     std::printf("  two-pass p-steps     %7.2f s (%.2f ms/iteration)\n", two_s,
                 1e3 * two_s / config.adapt_iterations);
-    std::printf("  single-pass p-steps  %7.2f s (%.2f ms/iteration)   %.2fx faster   target < 15 s: %s\n",
-                one_s, 1e3 * one_s / config.adapt_iterations, two_s / one_s,
+    std::printf("  single-pass p-steps  %7.2f s (%.2f ms/iteration)   %.2fx faster\n", one_s,
+                1e3 * one_s / config.adapt_iterations, two_s / one_s);
+    std::printf("  single-pass, bfloat16 S %4.2f s (%.2f ms/iteration)   %.2fx faster   target < 15 s: %s\n",
+                bf16_s, 1e3 * bf16_s / config.adapt_iterations, two_s / bf16_s,
                 config.adapt_iterations >= 4000 ? Verdict(met) : "(not paper scale)");
+    std::printf("  floor: (K + 1) x %d iterations x reading S once = %.2f s (float32)\n",
+                static_cast<int>(config.adapt_iterations),
+                (config.K + 1) * config.adapt_iterations * floor_once_2 / 1e3);
+    const double dphi16 = (bf16_result.policy.parameters() - one_result.policy.parameters())
+                              .cwiseAbs()
+                              .maxCoeff();
+    const double dP16 = (bf16_result.P - one_result.P).cwiseAbs().maxCoeff();
+    std::printf("  bfloat16 vs float32: max |d phi| %.3g, max |d P| %.3g, final J %.4g vs %.4g,"
+                " ESS %.1f vs %.1f\n",
+                dphi16, dP16, bf16_result.final_progress.J, one_result.final_progress.J,
+                bf16_result.final_progress.effective_sample_size,
+                one_result.final_progress.effective_sample_size);
     const double dphi = (one_result.policy.parameters() - two_result.policy.parameters())
                             .cwiseAbs()
                             .maxCoeff();

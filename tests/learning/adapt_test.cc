@@ -213,6 +213,78 @@ TEST(AdaptTest, FullBatchRunsAreBitwiseDeterministicAcrossThreadCounts) {
   EXPECT_EQ(first, run(nullptr));
 }
 
+// The single-pass p-steps are the two-pass ones in another order: equal up
+// to float rounding, with every option that changes the math, full batch
+// and minibatches.
+TEST(AdaptTest, SinglePassEqualsTwoPassWithMinibatchesAndThePenalty) {
+  const Data train = RandomData(2500, 12, 5, 6), test = RandomData(300, 12, 5, 7);
+  const SoftmaxPolicy base = SoftmaxPolicy::Random(5, 12, 0.2f, 8);
+  for (int64_t batch : {int64_t{0}, int64_t{700}}) {
+    SCOPED_TRACE(::testing::Message() << "train_batch_size " << batch);
+    AdaptOptions options;
+    options.iterations = 6;
+    options.inner_steps = 4;
+    options.scale_free_gamma = true;
+    options.kl_weight = 0.02f;
+    options.lambda = 0.5f;
+    options.train_batch_size = batch;
+    options.test_batch_size = batch > 0 ? 100 : 0;
+    ThreadPool pool(1);
+    RunContext context;
+    context.pool = &pool;
+    auto run = [&](bool single_pass) {
+      options.single_pass = single_pass;
+      ImportanceWeights weights;
+      absl::StatusOr<AdaptResult> result =
+          Adapt(base, train.View(), test.View(), options, &weights, context);
+      EXPECT_TRUE(result.ok()) << result.status();
+      return std::make_pair(*std::move(result), weights.p);
+    };
+    const auto [one, one_p] = run(true);
+    const auto [two, two_p] = run(false);
+    const float phi_scale = two.policy.parameters().cwiseAbs().maxCoeff();
+    EXPECT_LT((one.policy.parameters() - two.policy.parameters()).cwiseAbs().maxCoeff(),
+              1e-5f * phi_scale);
+    EXPECT_LT((one_p - two_p).cwiseAbs().maxCoeff(), 1e-4f * (1 + two_p.cwiseAbs().maxCoeff()));
+    EXPECT_GT(two_p.cwiseAbs().maxCoeff(), 1e-3f);  // the weights did move
+    EXPECT_LT((one.P - two.P).cwiseAbs().maxCoeff(), 1e-4f * two.P.maxCoeff());
+    EXPECT_NEAR(one.final_progress.J, two.final_progress.J, 1e-4 * two.final_progress.J);
+  }
+}
+
+TEST(AdaptTest, Bfloat16StatesStayCloseToFloat32AndNeedPerSampleWeights) {
+  const Data train = RandomData(2500, 40, 5, 16), test = RandomData(300, 40, 5, 17);
+  const SoftmaxPolicy base = SoftmaxPolicy::Random(5, 40, 0.2f, 18);
+  AdaptOptions options;
+  options.iterations = 8;
+  options.scale_free_gamma = true;
+  RunContext context;
+  auto run = [&](StatePrecision precision) {
+    options.state_precision = precision;
+    ImportanceWeights weights;
+    absl::StatusOr<AdaptResult> result =
+        Adapt(base, train.View(), test.View(), options, &weights, context);
+    EXPECT_TRUE(result.ok()) << result.status();
+    return *std::move(result);
+  };
+  const AdaptResult f32 = run(StatePrecision::kFloat32);
+  const AdaptResult bf16 = run(StatePrecision::kBfloat16);
+  const VectorF dphi = bf16.policy.parameters() - f32.policy.parameters();
+  const VectorF moved = f32.policy.parameters() - base.parameters();
+  // Another result (the states were rounded), but a small change next to
+  // what adaptation did.
+  EXPECT_GT(dphi.cwiseAbs().maxCoeff(), 0.0f);
+  EXPECT_LT(dphi.cwiseAbs().maxCoeff(), 0.02f * moved.cwiseAbs().maxCoeff());
+  EXPECT_LT((bf16.P - f32.P).cwiseAbs().maxCoeff(), 0.02f * f32.P.maxCoeff());
+
+  options.sharing = WeightSharing::kPerTask;
+  options.state_precision = StatePrecision::kBfloat16;
+  ImportanceWeights weights;
+  EXPECT_THAT(Adapt(base, train.View(), test.View(), options, &weights, context).status(),
+              StatusIs(absl::StatusCode::kInvalidArgument,
+                       HasSubstr("state_precision: BFLOAT16 needs per-sample weights")));
+}
+
 TEST(AdaptTest, MinibatchRunsAreDeterministicGivenTheSeed) {
   const Data train = RandomData(500, 6, 3, 9), test = RandomData(80, 6, 3, 10);
   const SoftmaxPolicy base(3, 6);

@@ -44,11 +44,20 @@ struct Problem {
   VectorF g_test_f;
 };
 
-Problem MakeProblem(int64_t N, int d, int A, uint64_t seed) {
+// bf16: the states rounded to bfloat16 first, so that a bfloat16 copy of S
+// holds them exactly and the reference applies to it as well.
+MatrixRM MaybeRounded(MatrixRM S, bool bf16) {
+  if (bf16) {
+    for (int64_t i = 0; i < S.size(); ++i) S.data()[i] = internal::Bf16ToFloat(internal::ToBf16(S.data()[i]));
+  }
+  return S;
+}
+
+Problem MakeProblem(int64_t N, int d, int A, uint64_t seed, bool bf16 = false) {
   std::mt19937_64 rng(seed);
   Problem problem{A,
                   d,
-                  RandomStates(N, d, rng),
+                  MaybeRounded(RandomStates(N, d, rng), bf16),
                   RandomActions(N, A, rng),
                   SoftmaxPolicy::Random(A, d, 0.3f, seed + 1),
                   {},
@@ -285,14 +294,16 @@ struct SinglePassCase {
   int64_t N;
   int d, A;
   float kl_weight;
-  bool indexed;  // rows use logits index[n] of a longer p (a minibatch's rows)
+  bool indexed;       // rows use logits index[n] of a longer p (a minibatch's rows)
+  bool bf16 = false;  // S as bfloat16 (the problem's states are representable)
 };
 
 class SinglePassWeightsTest : public ::testing::TestWithParam<SinglePassCase> {};
 
 TEST_P(SinglePassWeightsTest, EqualsTheReferenceStepByStep) {
-  const auto [N, d, A, kl_weight, indexed] = GetParam();
-  const Problem problem = MakeProblem(N, d, A, 3 * N + d);
+  const auto [N, d, A, kl_weight, indexed, bf16] = GetParam();
+  const Problem problem = MakeProblem(N, d, A, 3 * N + d, bf16);
+  const Bf16States S16 = Bf16States::From(problem.S);
   const int64_t num_logits = indexed ? N + 11 : N;
   // Indexed: N distinct logits out of num_logits, in shuffled order.
   std::vector<int32_t> index(num_logits);
@@ -340,17 +351,27 @@ TEST_P(SinglePassWeightsTest, EqualsTheReferenceStepByStep) {
       MatrixRM R;
       VectorF loss;
       const Evaluation evaluation =
-          fused.Begin(problem.policy, problem.S, problem.a, row_index, problem.g_test_f, kl_weight,
-                      &p, &R, &loss);
-      // Its residuals are ComputeResiduals', bit for bit.
+          bf16 ? fused.Begin(problem.policy, S16, problem.a, row_index, problem.g_test_f, kl_weight,
+                             &p, &R, &loss)
+               : fused.Begin(problem.policy, problem.S, problem.a, row_index, problem.g_test_f,
+                             kl_weight, &p, &R, &loss);
+      // Its residuals are ComputeResiduals', bit for bit on float32 states
+      // (the same kernels); on bfloat16 ones, whose values are the same,
+      // up to the order the compiler sums a row's tail in.
       MatrixRM R_alone;
       VectorF loss_alone;
       const Evaluation alone =
           ComputeResiduals(problem.policy, problem.S, problem.a, &R_alone, &loss_alone, threads);
-      EXPECT_EQ(R, R_alone);
-      EXPECT_EQ(loss, loss_alone);
-      EXPECT_EQ(evaluation.mean_loss, alone.mean_loss);
-      EXPECT_EQ(evaluation.accuracy, alone.accuracy);
+      if (bf16) {
+        EXPECT_LT(RelativeError(R.cast<double>(), R_alone.cast<double>()), 1e-5);
+        EXPECT_LT(RelativeError(loss.cast<double>(), loss_alone.cast<double>()), 1e-5);
+        EXPECT_NEAR(evaluation.mean_loss, alone.mean_loss, 1e-5 * alone.mean_loss);
+      } else {
+        EXPECT_EQ(R, R_alone);
+        EXPECT_EQ(loss, loss_alone);
+        EXPECT_EQ(evaluation.mean_loss, alone.mean_loss);
+        EXPECT_EQ(evaluation.accuracy, alone.accuracy);
+      }
       for (int k = 0; k <= K; ++k) {
         SCOPED_TRACE(::testing::Message() << "after " << k << " steps");
         if (k > 0) fused.Step(static_cast<float>(gamma));
@@ -366,7 +387,9 @@ TEST_P(SinglePassWeightsTest, EqualsTheReferenceStepByStep) {
       }
       // The steps did move p (they cannot with one row, or with one action,
       // where every r_n is 0).
-      if (N > 1 && A > 1) EXPECT_GT((logits[K] - p0).cwiseAbs().maxCoeff(), 1e-3);
+      if (N > 1 && A > 1) {
+        EXPECT_GT((logits[K] - p0).cwiseAbs().maxCoeff(), 1e-3);
+      }
     }
   }
   internal::SetIsa(internal::SupportedIsas().back());
@@ -382,7 +405,28 @@ INSTANTIATE_TEST_SUITE_P(Sizes, SinglePassWeightsTest,
                                            SinglePassCase{2049, 33, 5, 0.05f, false},
                                            SinglePassCase{5000, 40, 5, 0.0f, true},
                                            SinglePassCase{5000, 288, 5, 0.01f, false},
-                                           SinglePassCase{3001, 7, 1, 0.0f, false}));
+                                           SinglePassCase{3001, 7, 1, 0.0f, false},
+                                           SinglePassCase{1, 3, 2, 0.0f, false, true},
+                                           SinglePassCase{33, 17, 5, 0.5f, true, true},
+                                           SinglePassCase{1025, 9, 4, 0.1f, true, true},
+                                           SinglePassCase{2049, 33, 5, 0.0f, false, true},
+                                           SinglePassCase{5000, 288, 5, 0.01f, false, true}));
+
+TEST(Bf16Test, RoundsToNearestEvenAndWidensExactly) {
+  EXPECT_EQ(internal::ToBf16(1.0f), 0x3f80);
+  EXPECT_EQ(internal::Bf16ToFloat(0x3f80), 1.0f);
+  // 1 + 2^-8 is halfway between 1 and 1 + 2^-7: to even (1).
+  EXPECT_EQ(internal::ToBf16(1.0f + 1.0f / 256), 0x3f80);
+  // 1 + 3 * 2^-8 is halfway between 1 + 2^-7 and 1 + 2^-6: to even (1 + 2^-6).
+  EXPECT_EQ(internal::ToBf16(1.0f + 3.0f / 256), 0x3f82);
+  EXPECT_EQ(internal::ToBf16(-2.5f), 0xc020);
+  EXPECT_TRUE(std::isnan(internal::Bf16ToFloat(internal::ToBf16(NAN))));
+  EXPECT_EQ(internal::Bf16ToFloat(internal::ToBf16(INFINITY)), INFINITY);
+  // Relative error at most 2^-9 over a range of magnitudes.
+  for (float x : {1e-20f, 3.14159f, -123.456f, 6.02e23f}) {
+    EXPECT_LE(std::abs(internal::Bf16ToFloat(internal::ToBf16(x)) - x), std::abs(x) / 512) << x;
+  }
+}
 
 TEST(SinglePassWeightsTest, IsBitwiseDeterministicAndThreadCountIndependent) {
   const Problem problem = MakeProblem(5000, 40, 5, 19);
