@@ -267,7 +267,10 @@ Evaluation SinglePassWeights::BeginRows(const SoftmaxPolicy& phi, const ConstVec
                                                    actions.data() + s, R_rows + s * A_, loss_out);
       residual_sums_[block].loss += sums.loss;
       residual_sums_[block].correct += sums.correct;
-      for (int64_t n = s; n < e; ++n) L_[n] = p_[index_ != nullptr ? index_[n] : n];
+      for (int64_t n = s; n < e; ++n) {
+        if (n + kSubBlockRows < end) PrefetchNextRow(n + kSubBlockRows);
+        L_[n] = p_[index_ != nullptr ? index_[n] : n];
+      }
       AccumulateRows(block, s, e);
     }
   });
@@ -314,6 +317,9 @@ void SinglePassWeights::Step(float gamma) {
       Eigen::Map<Eigen::ArrayXf>(P, count) = Eigen::Map<const Eigen::ArrayXf>(log_P, count).exp();
       for (int64_t i = 0; i < count; ++i) {
         const int64_t n = s + i;
+        // The next sub-block's rows, one per row of this one, so that they
+        // arrive while this one is worked on.
+        if (n + kSubBlockRows < end) PrefetchNextRow(n + kSubBlockRows);
         const float* r = R_ + n * A;
         float v = 0.0f;
         for (int a = 0; a < M; ++a) v += r[a] * T_[n * M + a];

@@ -45,6 +45,7 @@
 #include "absl/status/statusor.h"
 #include "absl/strings/string_view.h"
 #include "common/learning/eigen.h"
+#include "common/learning/kernels.h"
 #include "common/learning/policy.h"
 #include "common/thread_pool.h"
 
@@ -235,6 +236,14 @@ class SinglePassWeights {
   Evaluation BeginRows(const SoftmaxPolicy& phi, const ConstVectorIRef& actions, const int32_t* index,
                        const ConstVectorRef& g_test, float kl_weight, VectorF* p, MatrixRM* R,
                        VectorF* loss);
+  // Prefetches row n of S (whichever precision) into L2.
+  void PrefetchNextRow(int64_t n) const {
+    if (S16_ != nullptr) {
+      internal::PrefetchRowToL2(S16_ + n * lds_, d_);
+    } else {
+      internal::PrefetchRowToL2(S_ + n * lds_, d_);
+    }
+  }
   // Combines the blocks into G^T P, J, KL, ESS and prepares the next Step.
   void Finish();
 

@@ -70,6 +70,16 @@ void AccumulateWeightedRows(const uint16_t* S, int64_t lds, int64_t n, int d, co
 void RowDots(const uint16_t* S, int64_t lds, int64_t n, int d, const float* U, int m, float* T,
              int64_t ldt);
 
+// Asks for row `row` of S (d entries of E) to be brought into L2, for a
+// caller that will read it after other work (the fused p-step prefetches
+// its next sub-block while it works on the current one).
+template <typename E>
+inline void PrefetchRowToL2(const E* row, int d) {
+  const char* p = reinterpret_cast<const char*>(row);
+  const int64_t bytes = int64_t{d} * static_cast<int64_t>(sizeof(E));
+  for (int64_t b = 0; b < bytes; b += 64) __builtin_prefetch(p + b, 0, 1);
+}
+
 // float32 -> bfloat16, rounding to nearest even (NaN stays NaN); and back
 // (exact).
 inline uint16_t ToBf16(float x) {

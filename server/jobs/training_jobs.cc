@@ -228,6 +228,14 @@ absl::StatusOr<learning::AdaptOptions> ToOptions(const v1::AdaptParameters& p, v
   o.lambda = p.lambda();
   o.kl_weight = p.kl_weight();
   o.sharing = ToSharing(p.sharing());
+  switch (p.state_precision()) {
+    case v1::STATE_PRECISION_UNSPECIFIED:
+    case v1::STATE_PRECISION_FLOAT32: o.state_precision = learning::StatePrecision::kFloat32; break;
+    case v1::STATE_PRECISION_BFLOAT16: o.state_precision = learning::StatePrecision::kBfloat16; break;
+    default:
+      return absl::InvalidArgumentError(absl::StrCat("parameters.state_precision: unknown value ",
+                                                     static_cast<int>(p.state_precision())));
+  }
   if (p.seed() != 0) o.seed = p.seed();
   RETURN_IF_ERROR(Annotate(o.Validate(), "parameters"));
   return o;

@@ -217,6 +217,18 @@ TEST_F(TrainingTest, TrainAdaptFetchWatchAndAuditTheWeights) {
   EXPECT_EQ(GetPolicy("test-a").version(), 3);
   for (const auto& [name, acc] : accuracy) std::printf("D_test accuracy, %s: %.3f\n", name.c_str(), acc);
   EXPECT_GT(accuracy["weighted"], accuracy["dagger"]);
+
+  // WEIGHTED again on bfloat16 states: it runs through the API, records the
+  // precision in the version's provenance and finds the same task.
+  v1::AdaptRequest bf16 = AdaptRequest(v1::ADAPT_METHOD_WEIGHTED, 150);
+  bf16.mutable_parameters()->set_state_precision(v1::STATE_PRECISION_BFLOAT16);
+  bf16.mutable_parameters()->set_reset_weights(true);
+  JobStream rounded = Adapt(bf16);
+  ASSERT_TRUE(rounded.status.ok()) << rounded.status.error_message();
+  const v1::Policy phi16 = GetPolicy("test-a");
+  EXPECT_EQ(phi16.version(), 4);
+  EXPECT_EQ(phi16.provenance().adapt_parameters().state_precision(), v1::STATE_PRECISION_BFLOAT16);
+  EXPECT_NEAR(rounded.last().test_accuracy(), accuracy["weighted"], 0.05);
 }
 
 // Label noise (PAPER.md section 6, claim 1): half of the training steps
@@ -405,6 +417,17 @@ TEST_F(TrainingTest, BadRequestsGetClearStatuses) {
   bad_gamma.mutable_parameters()->set_gamma(-1);
   EXPECT_THAT(Adapt(bad_gamma).status,
               StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("parameters: gamma")));
+  v1::AdaptRequest bf16_shared = AdaptRequest(v1::ADAPT_METHOD_WEIGHTED, 10);
+  bf16_shared.mutable_parameters()->set_state_precision(v1::STATE_PRECISION_BFLOAT16);
+  bf16_shared.mutable_parameters()->set_sharing(v1::WEIGHT_SHARING_PER_TASK);
+  EXPECT_THAT(Adapt(bf16_shared).status,
+              StatusIs(absl::StatusCode::kInvalidArgument,
+                       HasSubstr("parameters: state_precision: BFLOAT16 needs per-sample weights")));
+  v1::AdaptRequest bad_precision = AdaptRequest(v1::ADAPT_METHOD_WEIGHTED, 10);
+  bad_precision.mutable_parameters()->set_state_precision(static_cast<v1::StatePrecision>(9));
+  EXPECT_THAT(Adapt(bad_precision).status,
+              StatusIs(absl::StatusCode::kInvalidArgument,
+                       HasSubstr("parameters.state_precision: unknown value 9")));
   v1::AdaptRequest bad_version = AdaptRequest(v1::ADAPT_METHOD_WEIGHTED, 10);
   bad_version.set_base_version(42);
   EXPECT_THAT(Adapt(bad_version).status,
