@@ -33,6 +33,9 @@ find_package(absl CONFIG REQUIRED)
 find_package(Eigen3 3.4 CONFIG REQUIRED)
 find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs)
 find_package(SQLite3 REQUIRED)
+# libspng (Debian: libspng-dev) ships a pkg-config file, no CMake package.
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(SPNG REQUIRED IMPORTED_TARGET spng)
 
 # Warnings for the project's own targets only (generated code is exempt).
 add_library(metaadapt_warnings INTERFACE)

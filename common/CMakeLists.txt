@@ -11,7 +11,7 @@ target_include_directories(metaadapt_common PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(metaadapt_common
   PUBLIC metaadapt::proto gRPC::grpc++ absl::status absl::statusor absl::strings absl::synchronization Threads::Threads
          opencv_core opencv_imgproc opencv_imgcodecs Eigen3::Eigen
-  PRIVATE metaadapt::warnings)
+  PRIVATE PkgConfig::SPNG metaadapt::warnings)
 
 # The learning core (policy, importance weights, world model).
 if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/learning/CMakeLists.txt)

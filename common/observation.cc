@@ -1,7 +1,10 @@
 #include "common/observation.h"
 
+#include <spng.h>
+
 #include <cmath>
 #include <cstring>
+#include <memory>
 
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
@@ -153,6 +156,57 @@ absl::StatusOr<cv::Mat> DecodeCompressed(const v1::EncodedImage& image, const Im
   return decoded;
 }
 
+// Validates a PNG the way ValidateImage promises (it decodes, and its
+// header is sane and as declared) with libspng instead of OpenCV's libpng:
+// about twice as fast on small frames (ingest_bench measures both), and its
+// errors are explicit, so one decode buffer per thread can be reused safely.
+// The channel count is OpenCV's IMREAD_UNCHANGED rule, so that an episode's
+// shape does not depend on which decoder checked its first frame: gray 1;
+// RGB and palette 3, or 4 with a tRNS chunk; gray+alpha and RGBA 4.
+absl::StatusOr<ImageShape> ValidatePng(const v1::EncodedImage& image, const ImageLimits& limits) {
+  const std::string& data = image.data();
+  if (data.empty()) return absl::InvalidArgumentError("observation.image.data: empty");
+  ASSIGN_OR_RETURN(const Header header, ReadPngHeader(data, limits));
+  std::unique_ptr<spng_ctx, void (*)(spng_ctx*)> ctx(spng_ctx_new(0), spng_ctx_free);
+  if (ctx == nullptr) return absl::ResourceExhaustedError("observation.image: cannot allocate a PNG decoder");
+  // Bounds on what a hostile file can make the decoder allocate: the
+  // image's sides (also checked above) and its ancillary chunks.
+  spng_set_image_limits(ctx.get(), limits.max_side, limits.max_side);
+  spng_set_chunk_limits(ctx.get(), 1 << 20, 4 << 20);
+  auto failed = [&](int error) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "observation.image.data: does not decode as PNG (", spng_strerror(error), ")"));
+  };
+  if (int e = spng_set_png_buffer(ctx.get(), data.data(), data.size()); e != 0) return failed(e);
+  spng_ihdr ihdr{};
+  if (int e = spng_get_ihdr(ctx.get(), &ihdr); e != 0) return failed(e);
+  size_t size = 0;
+  if (int e = spng_decoded_image_size(ctx.get(), SPNG_FMT_PNG, &size); e != 0) return failed(e);
+  // Every frame is decoded in full before its ack. The buffer only grows.
+  thread_local std::vector<unsigned char> decoded;
+  if (decoded.size() < size) decoded.resize(size);
+  if (int e = spng_decode_image(ctx.get(), decoded.data(), size, SPNG_FMT_PNG, 0); e != 0) {
+    return failed(e);
+  }
+  if (static_cast<int>(ihdr.width) != header.width || static_cast<int>(ihdr.height) != header.height) {
+    return absl::InvalidArgumentError(absl::StrCat(
+        "observation.image.data: the PNG header declares ", header.width, "x", header.height,
+        " but the data decodes to ", ihdr.width, "x", ihdr.height));
+  }
+  RETURN_IF_ERROR(CheckDeclared(image, header.width, header.height));
+  spng_trns trns{};
+  const bool has_trns = spng_get_trns(ctx.get(), &trns) == 0;
+  int channels = 1;
+  switch (ihdr.color_type) {
+    case SPNG_COLOR_TYPE_TRUECOLOR:
+    case SPNG_COLOR_TYPE_INDEXED: channels = has_trns ? 4 : 3; break;
+    case SPNG_COLOR_TYPE_GRAYSCALE_ALPHA:
+    case SPNG_COLOR_TYPE_TRUECOLOR_ALPHA: channels = 4; break;
+    default: channels = 1; break;
+  }
+  return ImageShape{header.width, header.height, channels};
+}
+
 absl::Status CheckRaw(const v1::EncodedImage& image, const ImageLimits& limits) {
   if (image.width() <= 0 || image.height() <= 0 || image.width() > limits.max_side ||
       image.height() > limits.max_side) {
@@ -186,7 +240,7 @@ absl::StatusOr<ImageShape> ValidateImage(const v1::EncodedImage& image, const Im
       if (absl::Status s = CheckRaw(image, limits); !s.ok()) return s;
       return ImageShape{image.width(), image.height(), 3};
     }
-    case v1::IMAGE_ENCODING_PNG:
+    case v1::IMAGE_ENCODING_PNG: return ValidatePng(image, limits);
     case v1::IMAGE_ENCODING_JPEG: {
       absl::StatusOr<cv::Mat> decoded = DecodeCompressed(image, limits);
       if (!decoded.ok()) return decoded.status();

@@ -1,7 +1,8 @@
 // Observation codecs: validating and decoding the frames clients send, and
 // packing feature vectors into the float blobs the store keeps.
 //
-// Images are decoded with OpenCV. Decoded images are returned as 8-bit RGB
+// Images are decoded with OpenCV (PNG validation with libspng, see
+// ValidateImage). Decoded images are returned as 8-bit RGB
 // (CV_8UC3, channel order R, G, B; the world model's input convention),
 // whatever the stored channel count.
 //
@@ -38,7 +39,10 @@ struct ImageLimits {
 
 // Checks that the image decodes (PNG, JPEG) or has the right size (raw), and
 // that any declared width and height match. Errors are INVALID_ARGUMENT with
-// the field path: "observation.image.data: does not decode as PNG".
+// the field path: "observation.image.data: does not decode as PNG". The
+// header's size, bit depth and colour type are checked before decoding.
+// PNGs are decoded by libspng (faster than OpenCV's libpng on the frames
+// robots send), JPEGs by OpenCV; both decode the whole image.
 absl::StatusOr<ImageShape> ValidateImage(const v1::EncodedImage& image,
                                          const ImageLimits& limits = {});
 

@@ -18,6 +18,8 @@
 //   adapt_bench [--smoke] [--reps=15] [--adapt_iterations=4000]
 #include <cstdio>
 #include <cstdlib>
+#include <optional>
+#include <string>
 #include <cstring>
 #include <memory>
 #include <random>
@@ -37,6 +39,8 @@ using namespace ::metaadapt::learning;  // NOLINT: a benchmark's main file
 using Clock = std::chrono::steady_clock;
 
 struct Config {
+  bool torch = true;    // the PyTorch baseline (skipped in --smoke)
+  bool scaling = true;  // time per outer iteration against N (skipped in --smoke)
   int64_t N = 24000;
   int d = 288;
   int A = 5;
@@ -107,7 +111,7 @@ int Run(const Config& config) {
   const internal::Isa best = isas.back();
 
   bool all_met = true;
-  double fused_step_2 = 0, fused16_step_2 = 0, two_pass_step_2 = 0, floor_once_2 = 0;
+  double fused_step_1 = 0, fused_step_2 = 0, fused16_step_2 = 0, two_pass_step_2 = 0, floor_once_2 = 0;
   for (int threads : {1, 2}) {
     std::unique_ptr<ThreadPool> pool_owner =
         threads > 1 ? std::make_unique<ThreadPool>(threads - 1, "adapt-bench") : nullptr;
@@ -173,6 +177,7 @@ int Run(const Config& config) {
       std::printf("  %-20s single-pass, bfloat16 S %7.3f ms: %.2fx faster than float32 single-pass,"
                   " %.2fx than two-pass\n",
                   "", one16, one / one16, two / one16);
+      if (threads == 1 && isa == best) fused_step_1 = one;
       if (threads == 2 && isa == best) {
         fused16_step_2 = one16;
         fused_step_2 = one;
@@ -195,6 +200,69 @@ int Run(const Config& config) {
               " %.2fx faster than two-pass; bfloat16 S %.3f ms (%.2fx two-pass)\n",
               internal::IsaName(best), fused_step_2, fused_step_2 / floor_once_2, Verdict(floor_met),
               two_pass_step_2 / fused_step_2, fused16_step_2, two_pass_step_2 / fused16_step_2);
+
+  // The PyTorch baseline of one p-step, same sizes, as a subprocess.
+  if (config.torch) {
+    for (int threads : {1, 2}) {
+      const std::string script = std::string(METAADAPT_SOURCE_DIR) + "/tests/bench/adapt_torch_bench.py";
+      const ScriptRun run = RunScript("/usr/bin/python3 " + ShellQuote(script) + " --rows " +
+                                      std::to_string(config.N) + " --dim " + std::to_string(config.d) +
+                                      " --actions " + std::to_string(config.A) + " --threads " +
+                                      std::to_string(threads) + " --json");
+      const std::optional<std::string> mat = JsonField(run.json, "p_step_materialised_ms");
+      const std::optional<std::string> fac = JsonField(run.json, "p_step_factored_ms");
+      const std::optional<std::string> form = JsonField(run.json, "form_G_ms");
+      if (run.exit_code != 0 || !mat || !fac || !form) {
+        std::printf("\nPyTorch baseline, %d thread(s): not run (%s)\n", threads,
+                    run.exit_code == 3 ? "torch not installed: apt-get install python3-torch"
+                                       : run.Tail().c_str());
+        continue;
+      }
+      const double mine = threads == 2 ? fused_step_2 : fused_step_1;
+      std::printf("\nPyTorch %s, %d thread(s): p-step on G materialised by functorch per-sample"
+                  " gradients %.2f ms (forming G: %.1f ms per outer iteration), factored in torch"
+                  " ops %.2f ms; single-pass here %.3f ms: %.1fx and %.1fx faster\n",
+                  JsonField(run.json, "torch_version").value_or("?").c_str(), threads,
+                  std::atof(mat->c_str()), std::atof(form->c_str()), std::atof(fac->c_str()), mine,
+                  std::atof(mat->c_str()) / mine, std::atof(fac->c_str()) / mine);
+    }
+  }
+
+  // Scaling: one outer iteration (Begin + K single-pass steps), 2 threads,
+  // against N. S is N x d float32: 28 MB at 24k rows, 442 MB at 384k.
+  if (config.scaling) {
+    ThreadPool pool(1, "adapt-bench");
+    std::printf("\nScaling, one outer iteration (K = %d), 2 threads, %s:\n", config.K,
+                internal::IsaName(best));
+    double per_row_24k = 0.0;
+    for (int64_t n : {int64_t{6000}, int64_t{24000}, int64_t{96000}, int64_t{384000}}) {
+      MatrixRM S_n(n, config.d);
+      for (int64_t i = 0; i < S_n.size(); ++i) S_n.data()[i] = normal(rng);
+      VectorI a_n(n);
+      for (auto& x : a_n) x = action(rng);
+      Workspace ws;
+      SinglePassWeights stepper(&pool, &ws);
+      VectorF p_n = VectorF::Zero(n), g = VectorF::Constant(int64_t{config.A} * (config.d + 1), 0.01f);
+      MatrixRM R_n;
+      VectorF loss_n;
+      auto iteration = [&] {
+        stepper.Begin(theta, S_n, a_n, nullptr, g, 0.0f, &p_n, &R_n, &loss_n);
+        for (int k = 0; k < config.K; ++k) stepper.Step(0.05f * n);
+      };
+      std::vector<double> ms;
+      for (int rep = 0; rep < std::max(3, config.reps / 3); ++rep) ms.push_back(Millis(iteration, 1));
+      const double median = Median(ms);
+      const double ns_per_row_pass = 1e6 * median / (double(n) * (config.K + 1));
+      if (n == 24000) per_row_24k = ns_per_row_pass;
+      char relative[48] = "";
+      if (n > 24000 && per_row_24k > 0) {
+        std::snprintf(relative, sizeof(relative), " (%.2fx the 24k rate)", ns_per_row_pass / per_row_24k);
+      }
+      std::printf("  N = %7lld (S %6.1f MB): %8.2f ms/iteration, %.1f ns per row and pass%s\n",
+                  static_cast<long long>(n), 4.0 * n * config.d / 1e6, median, ns_per_row_pass,
+                  relative);
+    }
+  }
 
   // Whole adaptations at the paper's settings, through the public API, back
   // to back: the two-pass baseline, then the single-pass default.
@@ -258,6 +326,8 @@ int main(int argc, char** argv) {
       config.test_rows = 200;
       config.reps = 3;
       config.adapt_iterations = 20;
+      config.torch = false;
+      config.scaling = false;
       metaadapt::bench::g_judge = false;
     } else if (std::strncmp(argv[i], "--reps=", 7) == 0) {
       config.reps = std::max(1, std::atoi(argv[i] + 7));

@@ -23,6 +23,7 @@
 #include <vector>
 
 #include <grpcpp/grpcpp.h>
+#include <opencv2/imgcodecs.hpp>
 
 #include "absl/strings/str_cat.h"
 #include "absl/synchronization/mutex.h"
@@ -222,6 +223,36 @@ int main(int argc, char** argv) {
   std::printf("ingest benchmark: %d frames of 64x64 RGB PNG (mean %.0f bytes) per run, %d repetitions, "
               "%u hardware threads\n", total, frames.mean_png_bytes, reps,
               std::thread::hardware_concurrency());
+  if (!g_raw && !g_features) {
+    // Validation's PNG decoder against the one it replaced, on the same
+    // frames, one thread: microseconds per frame (median of reps).
+    std::vector<double> opencv_us, spng_us;
+    for (int r = 0; r < std::max(3, reps); ++r) {
+      const Clock::time_point a = Clock::now();
+      for (int k = 0; k < 4; ++k) {
+        for (const metaadapt::v1::Step& step : frames.steps) {
+          const std::string& data = step.observation().image().data();
+          const cv::Mat decoded = cv::imdecode(
+              cv::Mat(1, static_cast<int>(data.size()), CV_8U, const_cast<char*>(data.data())),
+              cv::IMREAD_UNCHANGED);
+          if (decoded.empty()) std::abort();
+        }
+      }
+      const Clock::time_point b = Clock::now();
+      for (int k = 0; k < 4; ++k) {
+        for (const metaadapt::v1::Step& step : frames.steps) {
+          if (!metaadapt::ValidateImage(step.observation().image()).ok()) std::abort();
+        }
+      }
+      const Clock::time_point c = Clock::now();
+      const double n = 4.0 * frames.steps.size();
+      opencv_us.push_back(1e6 * Seconds(b - a) / n);
+      spng_us.push_back(1e6 * Seconds(c - b) / n);
+    }
+    std::printf("PNG decode per frame, one thread: OpenCV (libpng) %.1f us, ValidateImage (libspng, with "
+                "the header checks) %.1f us: %.2fx faster\n",
+                Median(opencv_us), Median(spng_us), Median(opencv_us) / Median(spng_us));
+  }
   std::vector<double> e2e1, e2e4, same1, same4, bare512, batch1, batch4, decode_insert;
   for (int r = 0; r < reps; ++r) {
     const EndToEnd one = EndToEndRate(dir, frames, total, 1);
@@ -245,7 +276,7 @@ int main(int argc, char** argv) {
   std::printf("%-44s %12.0f\n", "bare SQLite, server's batching (1-client run)", s1);
   std::printf("%-44s %12.0f\n", "bare SQLite, server's batching (4-client run)", s4);
   std::printf("%-44s %12.0f\n", "bare SQLite, batch 512", b);
-  std::printf("%-44s %12.0f\n", "  + OpenCV decode of each frame, one thread", Median(decode_insert));
+  std::printf("%-44s %12.0f\n", "  + validation of each frame, one thread", Median(decode_insert));
   std::printf("%-44s %12.0f %9.0f%% %9s\n", "end to end, 1 client", m1, 100 * m1 / s1, ">= 70%");
   std::printf("%-44s %12.0f %9.0f%% %9s\n", "end to end, 4 clients together", m4, 100 * m4 / s4, ">= 90%");
   std::printf("%-44s %12s %9.0f%% / %.0f%%\n", "  (vs bare SQLite batch 512: 1 / 4 clients)", "",

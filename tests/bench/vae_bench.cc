@@ -144,77 +144,26 @@ struct TorchResult {
   std::string version, blas, mkldnn;
 };
 
-// The value of "key" in one line of flat JSON: a string's contents or a
-// number's (or boolean's) text. nullopt if absent.
-std::optional<std::string> JsonField(const std::string& json, const std::string& key) {
-  const std::string needle = "\"" + key + "\"";
-  size_t pos = json.find(needle);
-  if (pos == std::string::npos) return std::nullopt;
-  pos += needle.size();
-  while (pos < json.size() && (json[pos] == ' ' || json[pos] == ':')) ++pos;
-  if (pos >= json.size()) return std::nullopt;
-  std::string out;
-  if (json[pos] == '"') {
-    for (++pos; pos < json.size() && json[pos] != '"'; ++pos) {
-      if (json[pos] == '\\' && pos + 1 < json.size()) ++pos;
-      out += json[pos];
-    }
-    return out;
-  }
-  while (pos < json.size() && json[pos] != ',' && json[pos] != '}') out += json[pos++];
-  while (!out.empty() && out.back() == ' ') out.pop_back();
-  return out;
-}
-
-std::string ShellQuote(const std::string& s) {
-  std::string out = "'";
-  for (char ch : s) {
-    if (ch == '\'') out += "'\\''";
-    else out += ch;
-  }
-  return out + "'";
-}
-
 TorchResult RunTorch(const Config& config, int batch, int threads) {
   TorchResult result;
   if (!std::filesystem::exists(config.torch_script)) {
     result.reason = "script " + config.torch_script + " not found";
     return result;
   }
-  const std::string command =
+  const ScriptRun run = RunScript(
       ShellQuote(config.python) + " " + ShellQuote(config.torch_script) + " --batch " +
       std::to_string(batch) + " --threads " + std::to_string(threads) + " --steps " +
       std::to_string(config.torch_steps) + " --warmup " + std::to_string(config.torch_warmup) +
-      " --reps " + std::to_string(config.torch_reps) + " --json 2>&1";
-  std::fflush(stdout);
-  FILE* pipe = popen(command.c_str(), "r");
-  if (pipe == nullptr) {
-    result.reason = "popen failed";
-    return result;
-  }
-  std::string output;
-  char buffer[4096];
-  while (std::fgets(buffer, sizeof(buffer), pipe) != nullptr) output += buffer;
-  const int status = pclose(pipe);
-  const int code = WIFEXITED(status) ? WEXITSTATUS(status) : -1;
+      " --reps " + std::to_string(config.torch_reps) + " --json");
+  const int code = run.exit_code;
   if (code == 3) {
     result.reason = "torch not installed (script exit 3)";
     return result;
   }
-  // The JSON line is the one starting with '{' (warnings may precede it).
-  std::string json;
-  size_t begin = 0;
-  while (begin < output.size()) {
-    size_t end = output.find('\n', begin);
-    if (end == std::string::npos) end = output.size();
-    if (output[begin] == '{') json = output.substr(begin, end - begin);
-    begin = end + 1;
-  }
+  const std::string& json = run.json;
   const std::optional<std::string> rate = JsonField(json, "images_per_second_median");
   if (code != 0 || !rate) {
-    std::string tail = output.size() > 400 ? output.substr(output.size() - 400) : output;
-    std::replace(tail.begin(), tail.end(), '\n', ' ');
-    result.reason = "script exited with " + std::to_string(code) + ": " + tail;
+    result.reason = "script exited with " + std::to_string(code) + ": " + run.Tail();
     return result;
   }
   result.available = true;

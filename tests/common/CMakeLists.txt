@@ -1,4 +1,4 @@
 # Unit tests of the code server and clients share (common/).
 metaadapt_test(hash_test SOURCES hash_test.cc LIBS metaadapt::common)
-metaadapt_test(observation_test SOURCES observation_test.cc LIBS metaadapt::common)
+metaadapt_test(observation_test SOURCES observation_test.cc LIBS metaadapt::common PkgConfig::SPNG)
 metaadapt_test(log_test SOURCES log_test.cc LIBS metaadapt::common)

@@ -5,13 +5,16 @@
 #include <bit>
 #include <cmath>
 #include <cstdint>
+#include <cstdlib>
 #include <limits>
+#include <memory>
 #include <string>
 #include <vector>
 
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
 #include <opencv2/imgcodecs.hpp>
+#include <spng.h>
 
 #include "absl/strings/str_cat.h"
 #include "tests/testing/image_bytes.h"
@@ -260,6 +263,102 @@ TEST(ObservationTest, BilevelPngIsAcceptedAsEightBitGray) {
   ASSERT_TRUE(shape.ok()) << shape.status();
   EXPECT_EQ(*shape, (ImageShape{10, 6, 1}));
   EXPECT_TRUE(ValidateImage(Image(v1::IMAGE_ENCODING_PNG, bilevel)).ok());
+}
+
+// A PNG encoded by libspng: colour types OpenCV cannot write (palette, gray
+// with alpha) and tRNS chunks. pixels: the rows as the colour type stores
+// them at 8 bits.
+std::string SpngEncode(uint32_t width, uint32_t height, uint8_t colour_type,
+                       const std::vector<uint8_t>& pixels, const spng_plte* plte = nullptr,
+                       spng_trns* trns = nullptr) {
+  std::unique_ptr<spng_ctx, void (*)(spng_ctx*)> ctx(spng_ctx_new(SPNG_CTX_ENCODER), spng_ctx_free);
+  spng_set_option(ctx.get(), SPNG_ENCODE_TO_BUFFER, 1);
+  spng_ihdr ihdr{width, height, 8, colour_type, 0, 0, 0};
+  EXPECT_EQ(spng_set_ihdr(ctx.get(), &ihdr), 0);
+  if (plte != nullptr) {
+    EXPECT_EQ(spng_set_plte(ctx.get(), const_cast<spng_plte*>(plte)), 0);
+  }
+  if (trns != nullptr) {
+    EXPECT_EQ(spng_set_trns(ctx.get(), trns), 0);
+  }
+  EXPECT_EQ(spng_encode_image(ctx.get(), pixels.data(), pixels.size(), SPNG_FMT_PNG,
+                              SPNG_ENCODE_FINALIZE),
+            0);
+  size_t size = 0;
+  int error = 0;
+  void* buffer = spng_get_png_buffer(ctx.get(), &size, &error);
+  EXPECT_EQ(error, 0);
+  std::string png(static_cast<const char*>(buffer), size);
+  std::free(buffer);
+  return png;
+}
+
+TEST(ObservationTest, PngValidationReportsOpenCvsChannelsForEveryColourType) {
+  // The first frame fixes an episode's shape; libspng (validation) must
+  // count channels as OpenCV's IMREAD_UNCHANGED decode (everything else)
+  // does, or episodes recorded across the change of decoder would differ.
+  const int w = 7, h = 5;
+  spng_plte plte{};
+  plte.n_entries = 4;
+  for (uint32_t i = 0; i < 4; ++i) plte.entries[i] = {uint8_t(60 * i), uint8_t(10 + i), uint8_t(200 - i), 255};
+  spng_trns palette_alpha{};
+  palette_alpha.n_type3_entries = 2;
+  palette_alpha.type3_alpha[0] = 0;
+  palette_alpha.type3_alpha[1] = 128;
+  spng_trns rgb_key{};
+  rgb_key.red = 1;
+  rgb_key.green = 2;
+  rgb_key.blue = 3;
+  spng_trns gray_key{};
+  gray_key.gray = 9;
+  std::vector<uint8_t> indices(w * h), gray(w * h), gray_alpha(w * h * 2), rgb(w * h * 3);
+  for (int i = 0; i < w * h; ++i) {
+    indices[i] = static_cast<uint8_t>(i % 4);
+    gray[i] = static_cast<uint8_t>(i * 7);
+    gray_alpha[2 * i] = gray[i];
+    gray_alpha[2 * i + 1] = static_cast<uint8_t>(255 - i);
+    for (int c = 0; c < 3; ++c) rgb[3 * i + c] = static_cast<uint8_t>(i * 5 + c);
+  }
+  std::vector<uchar> bilevel;
+  ASSERT_TRUE(cv::imencode(".png", cv::Mat(h, w, CV_8UC1, cv::Scalar(255)), bilevel,
+                           {cv::IMWRITE_PNG_BILEVEL, 1}));
+  const std::vector<std::pair<std::string, std::string>> pngs = {
+      {"gray", OpenCvEncode(cv::Mat(h, w, CV_8UC1, cv::Scalar(3)), ".png")},
+      {"bgr", OpenCvEncode(cv::Mat(h, w, CV_8UC3, cv::Scalar(1, 2, 3)), ".png")},
+      {"bgra", OpenCvEncode(cv::Mat(h, w, CV_8UC4, cv::Scalar(1, 2, 3, 4)), ".png")},
+      {"bilevel", std::string(bilevel.begin(), bilevel.end())},
+      {"palette", SpngEncode(w, h, SPNG_COLOR_TYPE_INDEXED, indices, &plte)},
+      {"palette+trns", SpngEncode(w, h, SPNG_COLOR_TYPE_INDEXED, indices, &plte, &palette_alpha)},
+      {"gray+alpha", SpngEncode(w, h, SPNG_COLOR_TYPE_GRAYSCALE_ALPHA, gray_alpha)},
+      {"gray+trns", SpngEncode(w, h, SPNG_COLOR_TYPE_GRAYSCALE, gray, nullptr, &gray_key)},
+      {"rgb+trns", SpngEncode(w, h, SPNG_COLOR_TYPE_TRUECOLOR, rgb, nullptr, &rgb_key)},
+  };
+  for (const auto& [name, png] : pngs) {
+    SCOPED_TRACE(name);
+    const cv::Mat reference = cv::imdecode(
+        cv::Mat(1, static_cast<int>(png.size()), CV_8U, const_cast<char*>(png.data())),
+        cv::IMREAD_UNCHANGED);
+    ASSERT_FALSE(reference.empty());
+    absl::StatusOr<ImageShape> shape = ValidateImage(Image(v1::IMAGE_ENCODING_PNG, png));
+    ASSERT_TRUE(shape.ok()) << shape.status();
+    EXPECT_EQ(*shape, (ImageShape{reference.cols, reference.rows, reference.channels()}));
+    // And the frame decodes to RGB like any other.
+    absl::StatusOr<cv::Mat> decoded = DecodeImageRgb(Image(v1::IMAGE_ENCODING_PNG, png));
+    ASSERT_TRUE(decoded.ok()) << decoded.status();
+    EXPECT_EQ(decoded->type(), CV_8UC3);
+  }
+}
+
+TEST(ObservationTest, APngWithACorruptChecksumIsRefused) {
+  // One byte of the image data changed: the IDAT chunk's CRC no longer
+  // matches, which both decoders treat as a corrupt file.
+  std::string png = TestPng(16, 16);
+  const size_t idat = png.find("IDAT");
+  ASSERT_NE(idat, std::string::npos);
+  png[idat + 6] = static_cast<char>(png[idat + 6] ^ 0x01);
+  EXPECT_THAT(ValidateImage(Image(v1::IMAGE_ENCODING_PNG, png)),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("does not decode as PNG")));
+  EXPECT_FALSE(DecodeImageRgb(Image(v1::IMAGE_ENCODING_PNG, png)).ok());
 }
 
 TEST(ObservationTest, TwelveBitJpegIsRefusedFromItsHeader) {

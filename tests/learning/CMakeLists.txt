@@ -6,5 +6,7 @@ metaadapt_test(adapt_test SOURCES adapt_test.cc LIBS metaadapt::learning)
 
 add_executable(adapt_bench ${CMAKE_SOURCE_DIR}/tests/bench/adapt_bench.cc)
 target_link_libraries(adapt_bench PRIVATE metaadapt::learning metaadapt::warnings)
+# Where it finds its PyTorch baseline script (tests/bench/adapt_torch_bench.py).
+target_compile_definitions(adapt_bench PRIVATE METAADAPT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 add_test(NAME adapt_bench_smoke COMMAND adapt_bench --smoke)
 set_tests_properties(adapt_bench_smoke PROPERTIES TIMEOUT 60)
