@@ -372,7 +372,7 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
   // per outer iteration); shared ones the two-pass matcher (2K + 2).
   const bool single_pass = options.single_pass && !layout.shared();
   SinglePassWeights fused(context.pool, &workspace);
-  VectorF P_now;  // single pass: P at a progress report
+  VectorF P_now;  // single pass: P at a progress report (one buffer, reused)
   // bfloat16: the rows of D_train rounded once, and a minibatch's gathered.
   const bool bf16 = options.state_precision == StatePrecision::kBfloat16;
   const Bf16States S16 = bf16 ? Bf16States::From(S_train) : Bf16States();
@@ -443,7 +443,7 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
       Progress progress;
       progress.iteration = it;
       progress.iterations = options.iterations;
-      if (single_pass) P_now = fused.P();
+      if (single_pass) fused.P(&P_now);
       progress.J = single_pass ? fused.J() : matcher.J();
       progress.kl = single_pass ? fused.kl() : matcher.kl();
       progress.weighted_train_loss =

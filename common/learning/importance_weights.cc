@@ -425,11 +425,10 @@ void SinglePassWeights::Finish() {
   Pv_ = u_.cast<double>().dot(GtP_.cast<double>()) + double{kl_weight_} * (kl_ + 1.0);
 }
 
-VectorF SinglePassWeights::P() const {
-  VectorF P(rows_);
+void SinglePassWeights::P(VectorF* P) const {
+  P->resize(rows_);
   const double inv_Z = 1.0 / Z_;
-  for (int64_t n = 0; n < rows_; ++n) P[n] = static_cast<float>(std::exp(double{L_[n]} - m_) * inv_Z);
-  return P;
+  for (int64_t n = 0; n < rows_; ++n) (*P)[n] = static_cast<float>(std::exp(double{L_[n]} - m_) * inv_Z);
 }
 
 WeightsSummary SummarizeWeights(const ConstVectorRef& P, const int32_t* task_ids,

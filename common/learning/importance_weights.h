@@ -218,8 +218,9 @@ class SinglePassWeights {
   double objective() const { return J_ + double{kl_weight_} * kl_; }
   double effective_sample_size() const { return ess_; }  // 1 / sum P_n^2
   const VectorF& GtP() const { return GtP_; }            // G^T P (D)
-  // P_n at the current logits (n entries), formed on each call.
-  VectorF P() const;
+  // P_n at the current logits, written into *P (resized to n; a buffer
+  // of that size is reused).
+  void P(VectorF* P) const;
 
  private:
   // Per block: the online softmax's running max and sums, relative to it.

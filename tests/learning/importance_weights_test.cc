@@ -290,6 +290,12 @@ TEST(GradientMatcherTest, IsBitwiseDeterministicAndThreadCountIndependent) {
 // reference (double, explicit G) step by step, every ISA, 1 and 2 threads,
 // KL on and off, rows on their own logits or on a minibatch's (indexed).
 
+VectorF FusedP(const SinglePassWeights& fused) {
+  VectorF P;
+  fused.P(&P);
+  return P;
+}
+
 struct SinglePassCase {
   int64_t N;
   int d, A;
@@ -382,7 +388,7 @@ TEST_P(SinglePassWeightsTest, EqualsTheReferenceStepByStep) {
         EXPECT_NEAR(fused.effective_sample_size(), 1.0 / want.P.squaredNorm(),
                     tolerance / want.P.squaredNorm());
         EXPECT_LT(RelativeError(fused.GtP().cast<double>(), want.GtP), tolerance);
-        EXPECT_LT(RelativeError(fused.P().cast<double>(), want.P), tolerance);
+        EXPECT_LT(RelativeError(FusedP(fused).cast<double>(), want.P), tolerance);
         EXPECT_LT(RelativeError(p.cast<double>(), logits[k]), tolerance);
       }
       // The steps did move p (they cannot with one row, or with one action,
@@ -462,7 +468,7 @@ TEST(SinglePassWeightsTest, LogitsThatOverflowWithoutTheRunningMaxAreExact) {
   fused.Begin(problem.policy, problem.S, problem.a, nullptr, problem.g_test_f, 0.0f, &p, &R, nullptr);
   ASSERT_TRUE(std::isfinite(fused.J()));
   EXPECT_LT(RelativeError(fused.GtP().cast<double>(), problem.G.transpose() * P), 1e-4);
-  EXPECT_LT(RelativeError(fused.P().cast<double>(), P), 1e-4);
+  EXPECT_LT(RelativeError(FusedP(fused).cast<double>(), P), 1e-4);
   EXPECT_NEAR(fused.kl(), reference::KlToUniform(P), 1e-3 * reference::KlToUniform(P));
 }
 
