@@ -25,6 +25,7 @@ using ::metaadapt::testing::StatusIs;
 using ::testing::ElementsAre;
 using ::testing::HasSubstr;
 using testing::RandomActions;
+using testing::ForEachIsaAndThreadCount;
 using testing::RandomStates;
 
 double RelativeError(const Eigen::MatrixXd& x, const Eigen::MatrixXd& y) {
@@ -206,28 +207,21 @@ TEST_P(GradientMatcherTest, EqualsTheReference) {
   const double kl = reference::KlToUniform(P);
   const VectorD GtP = problem.G.transpose() * P;
 
-  ThreadPool pool(1);
-  for (internal::Isa isa : internal::SupportedIsas()) {
-    ASSERT_TRUE(internal::SetIsa(isa));
-    for (ThreadPool* threads : {static_cast<ThreadPool*>(nullptr), &pool}) {
-      SCOPED_TRACE(::testing::Message()
-                   << internal::IsaName(isa) << (threads ? " 2 threads" : " 1 thread"));
-      Workspace workspace;
-      GradientMatcher matcher(threads, &workspace);
-      matcher.Evaluate(problem.S, problem.R, problem.g_test_f, index,
-                       shared ? layout.offsets().data() : nullptr, p_f, kl_weight, true);
-      EXPECT_NEAR(matcher.J(), J, 1e-4 * J);
-      EXPECT_NEAR(matcher.kl(), kl, 1e-4 * (1e-3 + kl));
-      EXPECT_NEAR(matcher.objective(), J + kl_weight * kl, 1e-4 * (J + kl_weight * kl));
-      EXPECT_NEAR(matcher.effective_sample_size(), 1.0 / P.squaredNorm(), 1e-4 / P.squaredNorm());
-      EXPECT_LT(RelativeError(matcher.GtP().cast<double>(), GtP), 1e-4);
-      EXPECT_LT(RelativeError(matcher.P().cast<double>(), P), 1e-5);
-      EXPECT_LT(RelativeError(matcher.grad_P().cast<double>(), grad_P), 1e-4);
-      ASSERT_EQ(matcher.grad_p().size(), layout.num_logits());
-      EXPECT_LT(RelativeError(matcher.grad_p().cast<double>(), grad_p), 2e-3);
-    }
-  }
-  internal::SetIsa(internal::SupportedIsas().back());  // back to the best
+  ForEachIsaAndThreadCount([&](ThreadPool* threads) {
+    Workspace workspace;
+    GradientMatcher matcher(threads, &workspace);
+    matcher.Evaluate(problem.S, problem.R, problem.g_test_f, index,
+                     shared ? layout.offsets().data() : nullptr, p_f, kl_weight, true);
+    EXPECT_NEAR(matcher.J(), J, 1e-4 * J);
+    EXPECT_NEAR(matcher.kl(), kl, 1e-4 * (1e-3 + kl));
+    EXPECT_NEAR(matcher.objective(), J + kl_weight * kl, 1e-4 * (J + kl_weight * kl));
+    EXPECT_NEAR(matcher.effective_sample_size(), 1.0 / P.squaredNorm(), 1e-4 / P.squaredNorm());
+    EXPECT_LT(RelativeError(matcher.GtP().cast<double>(), GtP), 1e-4);
+    EXPECT_LT(RelativeError(matcher.P().cast<double>(), P), 1e-5);
+    EXPECT_LT(RelativeError(matcher.grad_P().cast<double>(), grad_P), 1e-4);
+    ASSERT_EQ(matcher.grad_p().size(), layout.num_logits());
+    EXPECT_LT(RelativeError(matcher.grad_p().cast<double>(), grad_p), 2e-3);
+  });
 }
 
 INSTANTIATE_TEST_SUITE_P(Sizes, GradientMatcherTest,
@@ -345,60 +339,53 @@ TEST_P(SinglePassWeightsTest, EqualsTheReferenceStepByStep) {
     logits.push_back(p_ref);
   }
 
-  ThreadPool pool(1);
-  for (internal::Isa isa : internal::SupportedIsas()) {
-    ASSERT_TRUE(internal::SetIsa(isa));
-    for (ThreadPool* threads : {static_cast<ThreadPool*>(nullptr), &pool}) {
-      SCOPED_TRACE(::testing::Message()
-                   << internal::IsaName(isa) << (threads ? " 2 threads" : " 1 thread"));
-      Workspace workspace;
-      SinglePassWeights fused(threads, &workspace);
-      VectorF p = p0.cast<float>();
-      MatrixRM R;
-      VectorF loss;
-      const Evaluation evaluation =
-          bf16 ? fused.Begin(problem.policy, S16, problem.a, row_index, problem.g_test_f, kl_weight,
-                             &p, &R, &loss)
-               : fused.Begin(problem.policy, problem.S, problem.a, row_index, problem.g_test_f,
-                             kl_weight, &p, &R, &loss);
-      // Its residuals are ComputeResiduals', bit for bit on float32 states
-      // (the same kernels); on bfloat16 ones, whose values are the same,
-      // up to the order the compiler sums a row's tail in.
-      MatrixRM R_alone;
-      VectorF loss_alone;
-      const Evaluation alone =
-          ComputeResiduals(problem.policy, problem.S, problem.a, &R_alone, &loss_alone, threads);
-      if (bf16) {
-        EXPECT_LT(RelativeError(R.cast<double>(), R_alone.cast<double>()), 1e-5);
-        EXPECT_LT(RelativeError(loss.cast<double>(), loss_alone.cast<double>()), 1e-5);
-        EXPECT_NEAR(evaluation.mean_loss, alone.mean_loss, 1e-5 * alone.mean_loss);
-      } else {
-        EXPECT_EQ(R, R_alone);
-        EXPECT_EQ(loss, loss_alone);
-        EXPECT_EQ(evaluation.mean_loss, alone.mean_loss);
-        EXPECT_EQ(evaluation.accuracy, alone.accuracy);
-      }
-      for (int k = 0; k <= K; ++k) {
-        SCOPED_TRACE(::testing::Message() << "after " << k << " steps");
-        if (k > 0) fused.Step(static_cast<float>(gamma));
-        const At& want = expected[k];
-        const double tolerance = 1e-4 * (1 + k);
-        EXPECT_NEAR(fused.J(), want.J, tolerance * want.J);
-        EXPECT_NEAR(fused.kl(), want.kl, tolerance * (1e-3 + want.kl));
-        EXPECT_NEAR(fused.effective_sample_size(), 1.0 / want.P.squaredNorm(),
-                    tolerance / want.P.squaredNorm());
-        EXPECT_LT(RelativeError(fused.GtP().cast<double>(), want.GtP), tolerance);
-        EXPECT_LT(RelativeError(FusedP(fused).cast<double>(), want.P), tolerance);
-        EXPECT_LT(RelativeError(p.cast<double>(), logits[k]), tolerance);
-      }
-      // The steps did move p (they cannot with one row, or with one action,
-      // where every r_n is 0).
-      if (N > 1 && A > 1) {
-        EXPECT_GT((logits[K] - p0).cwiseAbs().maxCoeff(), 1e-3);
-      }
+  ForEachIsaAndThreadCount([&](ThreadPool* threads) {
+    Workspace workspace;
+    SinglePassWeights fused(threads, &workspace);
+    VectorF p = p0.cast<float>();
+    MatrixRM R;
+    VectorF loss;
+    const Evaluation evaluation =
+        bf16 ? fused.Begin(problem.policy, S16, problem.a, row_index, problem.g_test_f, kl_weight,
+                           &p, &R, &loss)
+             : fused.Begin(problem.policy, problem.S, problem.a, row_index, problem.g_test_f,
+                           kl_weight, &p, &R, &loss);
+    // Its residuals are ComputeResiduals', bit for bit on float32 states
+    // (the same kernels); on bfloat16 ones, whose values are the same,
+    // up to the order the compiler sums a row's tail in.
+    MatrixRM R_alone;
+    VectorF loss_alone;
+    const Evaluation alone =
+        ComputeResiduals(problem.policy, problem.S, problem.a, &R_alone, &loss_alone, threads);
+    if (bf16) {
+      EXPECT_LT(RelativeError(R.cast<double>(), R_alone.cast<double>()), 1e-5);
+      EXPECT_LT(RelativeError(loss.cast<double>(), loss_alone.cast<double>()), 1e-5);
+      EXPECT_NEAR(evaluation.mean_loss, alone.mean_loss, 1e-5 * alone.mean_loss);
+    } else {
+      EXPECT_EQ(R, R_alone);
+      EXPECT_EQ(loss, loss_alone);
+      EXPECT_EQ(evaluation.mean_loss, alone.mean_loss);
+      EXPECT_EQ(evaluation.accuracy, alone.accuracy);
     }
-  }
-  internal::SetIsa(internal::SupportedIsas().back());
+    for (int k = 0; k <= K; ++k) {
+      SCOPED_TRACE(::testing::Message() << "after " << k << " steps");
+      if (k > 0) fused.Step(static_cast<float>(gamma));
+      const At& want = expected[k];
+      const double tolerance = 1e-4 * (1 + k);
+      EXPECT_NEAR(fused.J(), want.J, tolerance * want.J);
+      EXPECT_NEAR(fused.kl(), want.kl, tolerance * (1e-3 + want.kl));
+      EXPECT_NEAR(fused.effective_sample_size(), 1.0 / want.P.squaredNorm(),
+                  tolerance / want.P.squaredNorm());
+      EXPECT_LT(RelativeError(fused.GtP().cast<double>(), want.GtP), tolerance);
+      EXPECT_LT(RelativeError(FusedP(fused).cast<double>(), want.P), tolerance);
+      EXPECT_LT(RelativeError(p.cast<double>(), logits[k]), tolerance);
+    }
+    // The steps did move p (they cannot with one row, or with one action,
+    // where every r_n is 0).
+    if (N > 1 && A > 1) {
+      EXPECT_GT((logits[K] - p0).cwiseAbs().maxCoeff(), 1e-3);
+    }
+  });
 }
 
 INSTANTIATE_TEST_SUITE_P(Sizes, SinglePassWeightsTest,

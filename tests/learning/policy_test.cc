@@ -22,6 +22,7 @@ namespace {
 using ::metaadapt::testing::StatusIs;
 using ::testing::HasSubstr;
 using testing::RandomActions;
+using testing::ForEachIsaAndThreadCount;
 using testing::RandomStates;
 
 // max |x - y| / (1 + max |y|)
@@ -119,31 +120,24 @@ TEST_P(FastPassTest, ResidualsAndWeightedGradientEqualTheReference) {
   const VectorD mean_ref = G_ref.colwise().mean().transpose();
   const double loss_ref = reference::MeanLoss(theta, A, d, S, a);
 
-  ThreadPool pool(1);  // with the caller: 2 threads
-  for (internal::Isa isa : internal::SupportedIsas()) {
-    ASSERT_TRUE(internal::SetIsa(isa));
-    for (ThreadPool* p : {static_cast<ThreadPool*>(nullptr), &pool}) {
-      SCOPED_TRACE(::testing::Message()
-                   << internal::IsaName(isa) << (p ? " 2 threads" : " 1 thread"));
-      MatrixRM R, probs;
-      VectorF loss, grad, mean;
-      Workspace workspace;
-      const Evaluation evaluation = ComputeResiduals(policy, S, a, &R, &loss, p);
-      policy.Probabilities(S, &probs, p);
-      EXPECT_LT(RelativeError(probs.cast<double>(), pi_ref), 1e-5);
-      MatrixRMd Y = MatrixRMd::Zero(N, A);
-      for (int64_t n = 0; n < N; ++n) Y(n, a[n]) = 1.0;
-      EXPECT_LT(RelativeError(R.cast<double>(), pi_ref - Y), 1e-5);
-      EXPECT_NEAR(evaluation.mean_loss, loss_ref, 1e-4 * (1 + loss_ref));
-      EXPECT_NEAR(loss.cast<double>().mean(), loss_ref, 1e-4 * (1 + loss_ref));
-      for (int64_t n = 0; n < N; ++n) EXPECT_NEAR(R.row(n).sum(), 0.0f, 1e-6f) << "row " << n;
-      WeightedGradient(S, R, w.data(), 0.0f, &grad, &workspace, p);
-      EXPECT_LT(RelativeError(grad.cast<double>(), grad_ref), 1e-4);
-      WeightedGradient(S, R, nullptr, 1.0f / N, &mean, &workspace, p);
-      EXPECT_LT(RelativeError(mean.cast<double>(), mean_ref), 1e-4);
-    }
-  }
-  internal::SetIsa(internal::SupportedIsas().back());  // back to the best
+  ForEachIsaAndThreadCount([&](ThreadPool* p) {
+    MatrixRM R, probs;
+    VectorF loss, grad, mean;
+    Workspace workspace;
+    const Evaluation evaluation = ComputeResiduals(policy, S, a, &R, &loss, p);
+    policy.Probabilities(S, &probs, p);
+    EXPECT_LT(RelativeError(probs.cast<double>(), pi_ref), 1e-5);
+    MatrixRMd Y = MatrixRMd::Zero(N, A);
+    for (int64_t n = 0; n < N; ++n) Y(n, a[n]) = 1.0;
+    EXPECT_LT(RelativeError(R.cast<double>(), pi_ref - Y), 1e-5);
+    EXPECT_NEAR(evaluation.mean_loss, loss_ref, 1e-4 * (1 + loss_ref));
+    EXPECT_NEAR(loss.cast<double>().mean(), loss_ref, 1e-4 * (1 + loss_ref));
+    for (int64_t n = 0; n < N; ++n) EXPECT_NEAR(R.row(n).sum(), 0.0f, 1e-6f) << "row " << n;
+    WeightedGradient(S, R, w.data(), 0.0f, &grad, &workspace, p);
+    EXPECT_LT(RelativeError(grad.cast<double>(), grad_ref), 1e-4);
+    WeightedGradient(S, R, nullptr, 1.0f / N, &mean, &workspace, p);
+    EXPECT_LT(RelativeError(mean.cast<double>(), mean_ref), 1e-4);
+  });
 }
 
 INSTANTIATE_TEST_SUITE_P(Sizes, FastPassTest,

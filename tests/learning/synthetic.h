@@ -6,10 +6,31 @@
 #include <cstdint>
 #include <random>
 
+#include <gtest/gtest.h>
+
 #include "common/learning/eigen.h"
+#include "common/learning/kernels.h"
 #include "common/learning/policy.h"
+#include "common/thread_pool.h"
 
 namespace metaadapt::learning::testing {
+
+// Runs body(pool) for every instruction set this CPU has, on 1 thread (pool
+// null) and on 2 (a pool of one worker and the caller), each under a
+// SCOPED_TRACE naming the case; the best instruction set is restored after.
+template <typename Body>
+void ForEachIsaAndThreadCount(Body body) {
+  ThreadPool pool(1);
+  for (internal::Isa isa : internal::SupportedIsas()) {
+    ASSERT_TRUE(internal::SetIsa(isa));
+    for (ThreadPool* threads : {static_cast<ThreadPool*>(nullptr), &pool}) {
+      SCOPED_TRACE(::testing::Message()
+                   << internal::IsaName(isa) << (threads ? " 2 threads" : " 1 thread"));
+      body(threads);
+    }
+  }
+  internal::SetIsa(internal::SupportedIsas().back());
+}
 
 // S: n x d with entries N(0, 1).
 inline MatrixRM RandomStates(int64_t n, int d, std::mt19937_64& rng) {
