@@ -53,7 +53,8 @@ target_link_libraries(metaadapt_sim_cli
 
 add_executable(metaadapt-sim main.cc)
 target_link_libraries(metaadapt-sim PRIVATE
-  metaadapt::sim_cli absl::flags absl::flags_parse absl::flags_usage absl::flags_config metaadapt::warnings)
+  metaadapt::sim_cli absl::flags absl::flags_parse absl::flags_usage absl::flags_config
+  metaadapt::warnings)
 
 install(TARGETS metaadapt-sim RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
 install(FILES tasks.textproto DESTINATION ${METAADAPT_SIM_TASKS_INSTALL_DIR})

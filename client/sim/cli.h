@@ -33,8 +33,12 @@ struct CliOptions {
   // rollout: the task to run.
   std::string task;
   int episodes = 1;
-  // Episode e runs seed + e.
+  // Episode e runs seed + e. For record-expert and trial, only when
+  // seed_given (--seed on the command line): otherwise they take the task's
+  // own seed lists (demonstration_seeds, trial_seeds: the seeds the
+  // experiment protocol fixes), then seed + index past their end.
   uint64_t seed = 0;
+  bool seed_given = false;
   // rollout: a name from DriverNames().
   std::string driver = "expert";
   // rollout: whether the expert may take over.

@@ -2,6 +2,7 @@
 // CliOptions and the subcommand (the first positional argument) runs from
 // cli.h.
 #include <cstdio>
+#include <optional>
 #include <functional>
 #include <iostream>
 #include <map>
@@ -19,7 +20,9 @@
 ABSL_FLAG(std::string, tasks, "", "Task file (text-format TaskSet); default: the shipped tasks");
 ABSL_FLAG(std::string, task, "", "rollout, record, trial: task name (see `list`)");
 ABSL_FLAG(int, episodes, 1, "rollout, record (per task), trial: number of episodes");
-ABSL_FLAG(uint64_t, seed, 0, "Episode e uses seed + e (render: the seed of the sample frames)");
+ABSL_FLAG(std::optional<uint64_t>, seed, std::nullopt,
+          "Episode e uses seed + e (render: the seed of the sample frames). record-expert and trial "
+          "without --seed take the task's demonstration / trial seeds");
 ABSL_FLAG(std::string, driver, "expert",
           "rollout: expert, scripted-bad, noisy-expert, random, always-left, always-right, "
           "always-gas, noop");
@@ -76,7 +79,9 @@ int main(int argc, char** argv) {
   options.tasks_path = absl::GetFlag(FLAGS_tasks);
   options.task = absl::GetFlag(FLAGS_task);
   options.episodes = absl::GetFlag(FLAGS_episodes);
-  options.seed = absl::GetFlag(FLAGS_seed);
+  const std::optional<uint64_t> seed = absl::GetFlag(FLAGS_seed);
+  options.seed = seed.value_or(0);
+  options.seed_given = seed.has_value();
   options.driver = absl::GetFlag(FLAGS_driver);
   options.supervise = absl::GetFlag(FLAGS_supervise);
   options.out = absl::GetFlag(FLAGS_out);

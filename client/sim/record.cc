@@ -185,9 +185,10 @@ absl::Status RunRecord(const CliOptions& options, std::ostream& out, std::ostrea
   plan.sink.source = expert_drives ? v1::SOURCE_EXPERT : v1::SOURCE_AGENT;
   plan.sink.trial = options.trial;
   plan.sink.episode_prefix = options.episode_prefix;
-  // Expert runs use the task's demonstration seeds first, trials its trial
-  // seeds; then seed + e.
-  plan.seed = [&](const TaskSpec& task, int e) {
+  // --seed: episode e runs seed + e. Otherwise expert runs use the task's
+  // demonstration seeds first, trials its trial seeds; then seed + e.
+  plan.seed = [&](const TaskSpec& task, int e) -> uint64_t {
+    if (options.seed_given) return options.seed + static_cast<uint64_t>(e);
     const std::vector<uint64_t>& seeds = expert_drives ? task.demonstration_seeds : task.trial_seeds;
     return e < static_cast<int>(seeds.size()) ? seeds[e] : options.seed + e;
   };
@@ -284,7 +285,10 @@ absl::StatusOr<TrialResult> RunTrialEpisodes(const CliOptions& options, std::ost
   plan.sink.policy_version = policy.version();
   plan.sink.episode_prefix = absl::StrCat(options.episode_prefix, "trial", options.trial, "-",
                                           PolicyName(policy.task()), "-v", policy.version(), "-");
-  plan.seed = [&](const TaskSpec& t, int e) {
+  // --seed: episode e runs seed + e. Otherwise trial T's episode e takes
+  // the task's trial seed T * episodes + e (then seed + that index).
+  plan.seed = [&](const TaskSpec& t, int e) -> uint64_t {
+    if (options.seed_given) return options.seed + static_cast<uint64_t>(e);
     const int64_t i = static_cast<int64_t>(options.trial) * options.episodes + e;
     return i < static_cast<int64_t>(t.trial_seeds.size()) ? t.trial_seeds[i]
                                                           : options.seed + static_cast<uint64_t>(i);

@@ -139,7 +139,8 @@ struct TrialHooks {
 //      SOURCE_AGENT with the policy's version and trial index --trial, ids
 //      "<prefix>trial<T>-<policy task or global>-v<version>-<task>-s<seed>".
 // Episode e of trial T drives the task's trial seed number T * episodes + e
-// (past the list: --seed + that number). Prints what drove, then as record.
+// (past the list: seed + that number); with --seed given, seed + e. Prints
+// what drove, then as record.
 absl::StatusOr<TrialResult> RunTrialEpisodes(const CliOptions& options, std::ostream& out,
                                              std::ostream& progress, const TrialHooks& hooks = {});
 absl::Status RunTrial(const CliOptions& options, std::ostream& out, std::ostream& progress);

@@ -3,12 +3,15 @@
 // flags, every pixel of every observation, and every override event.
 #include "client/sim/record.h"
 
+#include <algorithm>
 #include <filesystem>
+#include <sstream>
 
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
 #include <grpcpp/grpcpp.h>
 
+#include "client/sim/cli.h"
 #include "client/sim/drivers.h"
 #include "client/sim/tasks.h"
 #include "common/observation.h"
@@ -95,6 +98,44 @@ TEST_F(SimRecordTest, SupervisedTrialReadsBackWithLabelsPixelsAndOverrides) {
     EXPECT_EQ(episode.overrides(i).step_index(), local.overrides()[i].step_index);
     EXPECT_EQ(episode.overrides(i).reason(), local.overrides()[i].reason);
   }
+}
+
+// The episodes' seeds as the server stored them (the "seed" label), in
+// episode-id order, for the ids starting with `prefix`.
+std::vector<std::string> StoredSeeds(v1::DemonstrationService::Stub& stub, const std::string& prefix) {
+  grpc::ClientContext context;
+  v1::ListEpisodesRequest request;
+  v1::ListEpisodesResponse response;
+  EXPECT_TRUE(stub.ListEpisodes(&context, request, &response).ok());
+  std::vector<std::pair<std::string, std::string>> found;
+  for (const v1::Episode& e : response.episodes()) {
+    if (e.episode_id().rfind(prefix, 0) == 0) found.emplace_back(e.episode_id(), e.labels().at("seed"));
+  }
+  std::sort(found.begin(), found.end());
+  std::vector<std::string> seeds;
+  for (const auto& [id, seed] : found) seeds.push_back(seed);
+  return seeds;
+}
+
+TEST_F(SimRecordTest, RecordExpertRunsTheGivenSeedOrElseTheTasksOwn) {
+  // --seed was ignored: every run took the task's demonstration seeds, so a
+  // "second lap" with another --seed was the same lap.
+  CliOptions options;
+  options.server = server_->address();
+  options.task = "classic";  // demonstration seeds 1, 2, 3, 4
+  options.episodes = 2;
+  options.max_steps = 15;
+  options.progress_seconds = 0;
+  std::ostringstream out, progress;
+  options.seed = 500;
+  options.seed_given = true;
+  options.episode_prefix = "given-";
+  ASSERT_OK(RunRecord(options, out, progress));
+  EXPECT_THAT(StoredSeeds(*stub_, "given-"), ::testing::ElementsAre("500", "501"));
+  options.seed_given = false;
+  options.episode_prefix = "own-";
+  ASSERT_OK(RunRecord(options, out, progress));
+  EXPECT_THAT(StoredSeeds(*stub_, "own-"), ::testing::ElementsAre("1", "2"));
 }
 
 }  // namespace
