@@ -34,14 +34,21 @@ absl::StatusOr<std::unique_ptr<Agent>> Agent::Create(const v1::WorldModel& world
   ASSIGN_OR_RETURN(learning::SoftmaxPolicy c,
                    learning::SoftmaxPolicy::FromParameters(policy.action_count(), policy.state_dim(),
                                                            std::move(theta)));
-  return std::unique_ptr<Agent>(
-      new Agent(std::move(model), std::move(c), world_model.version(), policy.version()));
+  const v1::StateStandardization& stored = policy.state_standardization();
+  ASSIGN_OR_RETURN(learning::StateStandardization z,
+                   learning::StandardizationFromValues(stored.mean().data(), stored.mean_size(),
+                                                       stored.scale().data(), stored.scale_size(),
+                                                       policy.state_dim()));
+  return std::unique_ptr<Agent>(new Agent(std::move(model), std::move(c), std::move(z),
+                                          world_model.version(), policy.version()));
 }
 
-Agent::Agent(world_model::WorldModel model, learning::SoftmaxPolicy policy, int64_t wm_version,
+Agent::Agent(world_model::WorldModel model, learning::SoftmaxPolicy policy,
+             learning::StateStandardization standardization, int64_t wm_version,
              int64_t policy_version)
     : model_(std::move(model)),
       policy_(std::move(policy)),
+      standardization_(std::move(standardization)),
       world_model_version_(wm_version),
       policy_version_(policy_version) {
   chw_.resize(static_cast<size_t>(model_.input().size()));
@@ -52,6 +59,7 @@ Agent::Agent(world_model::WorldModel model, learning::SoftmaxPolicy policy, int6
     input_.resize(1, rnn->input_size());
   }
   state_.resize(model_.state_dim());
+  policy_input_.resize(model_.state_dim());
   probs_.resize(1, policy_.num_actions());
   Reset();
 }
@@ -80,8 +88,11 @@ absl::StatusOr<int> Agent::Act(const cv::Mat& rgb) {
   const int z = vae.latent();
   state_.head(z) = vae.mu().row(0).transpose();
   if (model_.rnn() != nullptr) state_.tail(h_.cols()) = h_.row(0).transpose();
-  policy_.Probabilities(learning::ConstMatrixRMMap(state_.data(), 1, state_.size()), &probs_);
-  const int action = policy_.Act(state_);
+  policy_input_ = state_;
+  learning::StandardizeState(standardization_, policy_input_.data());
+  policy_.Probabilities(learning::ConstMatrixRMMap(policy_input_.data(), 1, policy_input_.size()),
+                        &probs_);
+  const int action = policy_.Act(policy_input_);
   pending_action_ = action;
   return action;
 }

@@ -28,6 +28,7 @@
 
 #include "absl/status/statusor.h"
 #include "common/learning/policy.h"
+#include "common/learning/standardize.h"
 #include "common/thread_pool.h"
 #include "common/world_model/world_model.h"
 #include "metaadapt/v1/model.grpc.pb.h"
@@ -51,7 +52,8 @@ class Agent {
   // Without it, the next Act advances M with the agent's own action.
   void Observe(int executed_action);
 
-  // s_t of the last Act (state_dim values) and the policy's probabilities.
+  // s_t of the last Act (state_dim values, as the server computes it, before
+  // any standardisation the policy applies) and the policy's probabilities.
   const learning::VectorF& state() const { return state_; }
   const learning::MatrixRM& probabilities() const { return probs_; }
   int state_dim() const { return model_.state_dim(); }
@@ -59,12 +61,17 @@ class Agent {
   int64_t policy_version() const { return policy_version_; }
 
  private:
-  Agent(world_model::WorldModel model, learning::SoftmaxPolicy policy, int64_t wm_version,
+  Agent(world_model::WorldModel model, learning::SoftmaxPolicy policy,
+        learning::StateStandardization standardization, int64_t wm_version,
         int64_t policy_version);
   void Advance(int action);
 
   world_model::WorldModel model_;
   learning::SoftmaxPolicy policy_;
+  // The policy's state statistics (empty: it takes raw states); applied to
+  // a copy of s_t, since M's next input and state() are the raw state.
+  learning::StateStandardization standardization_;
+  learning::VectorF policy_input_;  // s_t, standardised
   int64_t world_model_version_;
   int64_t policy_version_;
   std::vector<uint8_t> chw_;     // the preprocessed frame

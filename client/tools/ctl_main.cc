@@ -12,7 +12,7 @@
 //        --mdn_epochs=N --max_frames=N]   TrainWorldModel, progress per epoch
 //   metaadapt-ctl world-model --server=... [--version=0] [--sheet=out.png]
 //        the world model's header (JSON) and its reconstruction sheet
-//   metaadapt-ctl train-policy --server=... [--tasks=a,b] [--policy_steps=N]
+//   metaadapt-ctl train-policy --server=... [--tasks=a,b] [--policy_steps=N] [--standardize_states]
 //        TrainPolicy (theta*) on the states AUTO picks
 //   metaadapt-ctl adapt --server=... --test_task=T [--method=weighted --tasks=a,b
 //        --iterations=N --beta --gamma --scale_free_gamma --kl_weight]
@@ -66,6 +66,8 @@ ABSL_FLAG(bool, scale_free_gamma, false, "adapt: step p by gamma * N");
 ABSL_FLAG(double, kl_weight, 0, "adapt: KL(P || uniform) penalty");
 ABSL_FLAG(bool, reset_weights, false, "adapt: start from p = 0, not the task's stored weights");
 ABSL_FLAG(int64_t, policy_steps, 0, "train-policy: SGD steps (0: the server's default, 3000)");
+ABSL_FLAG(bool, standardize_states, false,
+          "train-policy: standardise the states with D_train's mean and standard deviation");
 
 namespace metaadapt {
 namespace {
@@ -371,19 +373,22 @@ absl::Status TrainPolicy(const std::string& target) {
   for (const std::string& t : TaskList()) request.add_train_tasks(t);
   request.mutable_parameters()->set_steps(absl::GetFlag(FLAGS_policy_steps));
   request.mutable_parameters()->set_alpha(static_cast<float>(absl::GetFlag(FLAGS_alpha)));
+  request.mutable_parameters()->set_standardize_states(absl::GetFlag(FLAGS_standardize_states));
   auto reader = training->TrainPolicy(&context, request);
   v1::JobProgress progress, last;
   while (reader->Read(&progress)) last = progress;
   RETURN_IF_ERROR(FromGrpcStatus(reader->Finish()));
   auto models = v1::ModelService::NewStub(channel);
   ASSIGN_OR_RETURN(v1::Policy policy, client::FetchPolicy(*models, "", last.policy_version()));
-  std::printf("theta*: global policy version %lld on %lld samples, states of %s (%d values), train loss %.3f\n",
+  std::printf("theta*: global policy version %lld on %lld samples, states of %s (%d values%s), train loss %.3f\n",
               static_cast<long long>(policy.version()),
               static_cast<long long>(policy.provenance().train_samples()),
               policy.provenance().world_model_version() == 0
                   ? "recorded feature vectors"
                   : absl::StrCat("world model version ", policy.provenance().world_model_version()).c_str(),
-              policy.state_dim(), policy.provenance().final_train_loss());
+              policy.state_dim(),
+              policy.state_standardization().mean_size() > 0 ? ", standardised" : "",
+              policy.provenance().final_train_loss());
   return absl::OkStatus();
 }
 

@@ -7,6 +7,7 @@ add_library(metaadapt_learning STATIC
   kernels.cc
   policy.cc
   reference.cc
+  standardize.cc
 )
 add_library(metaadapt::learning ALIAS metaadapt_learning)
 target_include_directories(metaadapt_learning PUBLIC ${PROJECT_SOURCE_DIR})

@@ -26,6 +26,10 @@ void FromRow(storage::Statement& q, bool with_parameters, v1::Policy* policy) {
   const int64_t ns = q.ColumnInt(6);
   policy->mutable_create_time()->set_seconds(ns / 1000000000);
   policy->mutable_create_time()->set_nanos(static_cast<int32_t>(ns % 1000000000));
+  if (!q.ColumnIsNull(7)) {
+    const absl::string_view z = q.ColumnBlob(7);
+    policy->mutable_state_standardization()->ParseFromArray(z.data(), static_cast<int>(z.size()));
+  }
 }
 
 }  // namespace
@@ -54,7 +58,7 @@ absl::StatusOr<int64_t> PolicyStore::Publish(
         shared->mutable_create_time()->set_nanos(static_cast<int32_t>(now % 1000000000));
         ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(
             "INSERT INTO policies(task, version, action_count, state_dim, parameters, provenance, "
-            "create_time_ns) VALUES(?, ?, ?, ?, ?, ?, ?)"));
+            "create_time_ns, state_standardization) VALUES(?, ?, ?, ?, ?, ?, ?, ?)"));
         q->BindText(1, shared->task());
         q->BindInt(2, shared->version());
         q->BindInt(3, shared->action_count());
@@ -63,6 +67,11 @@ absl::StatusOr<int64_t> PolicyStore::Publish(
                                          shared->parameters_size() * sizeof(float)));
         q->BindBlob(6, shared->provenance().SerializeAsString());
         q->BindInt(7, now);
+        if (shared->state_standardization().mean_size() > 0) {
+          q->BindBlob(8, shared->state_standardization().SerializeAsString());
+        } else {
+          q->BindNull(8);
+        }
         RETURN_IF_ERROR(q->Run());
         if (extra) RETURN_IF_ERROR(extra(db, shared->version()));
         return absl::OkStatus();
@@ -86,7 +95,8 @@ absl::StatusOr<v1::Policy> PolicyStore::Get(const std::string& task, int64_t ver
   bool found = false;
   RETURN_IF_ERROR(store_->Read([&](storage::Database& db) -> absl::Status {
     ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(
-        "SELECT task, version, action_count, state_dim, parameters, provenance, create_time_ns "
+        "SELECT task, version, action_count, state_dim, parameters, provenance, create_time_ns, "
+        "state_standardization "
         "FROM policies WHERE task = ?1 AND (?2 = 0 OR version = ?2) ORDER BY version DESC LIMIT 1"));
     q->BindText(1, task);
     q->BindInt(2, version);
@@ -107,7 +117,8 @@ absl::StatusOr<std::vector<v1::Policy>> PolicyStore::List(const std::string& tas
   std::vector<v1::Policy> policies;
   RETURN_IF_ERROR(store_->Read([&](storage::Database& db) -> absl::Status {
     ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(
-        "SELECT task, version, action_count, state_dim, parameters, provenance, create_time_ns "
+        "SELECT task, version, action_count, state_dim, parameters, provenance, create_time_ns, "
+        "state_standardization "
         "FROM policies WHERE ?2 OR task = ?1 ORDER BY task, version DESC"));
     q->BindText(1, task);
     q->BindInt(2, all_tasks ? 1 : 0);

@@ -6,6 +6,7 @@
 #include "absl/container/flat_hash_map.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_join.h"
+#include "common/learning/standardize.h"
 #include "common/log.h"
 #include "common/status.h"
 #include "server/jobs/state_cache.h"
@@ -57,14 +58,28 @@ absl::StatusOr<int> CommonActionCount(const std::vector<storage::TaskRecord>& ta
   return count;
 }
 
-v1::Policy MakePolicy(const std::string& task, const learning::SoftmaxPolicy& policy) {
+// z: the statistics its parameters take states standardised with (empty:
+// raw states).
+v1::Policy MakePolicy(const std::string& task, const learning::SoftmaxPolicy& policy,
+                      const learning::StateStandardization& z) {
   v1::Policy out;
   out.set_task(task);
   out.set_action_count(policy.num_actions());
   out.set_state_dim(policy.state_dim());
   out.mutable_parameters()->Add(policy.parameters().data(),
                                 policy.parameters().data() + policy.parameters().size());
+  if (!z.empty()) {
+    v1::StateStandardization* stored = out.mutable_state_standardization();
+    stored->mutable_mean()->Add(z.mean.data(), z.mean.data() + z.mean.size());
+    stored->mutable_scale()->Add(z.scale.data(), z.scale.data() + z.scale.size());
+  }
   return out;
+}
+
+absl::StatusOr<learning::StateStandardization> StandardizationOf(const v1::Policy& p) {
+  const v1::StateStandardization& z = p.state_standardization();
+  return learning::StandardizationFromValues(z.mean().data(), z.mean_size(), z.scale().data(),
+                                             z.scale_size(), p.state_dim());
 }
 
 absl::StatusOr<learning::SoftmaxPolicy> FromProto(const v1::Policy& p) {
@@ -291,11 +306,26 @@ absl::StatusOr<JobManager::Run> PrepareTrainPolicy(const TrainingDeps& deps,
     absl::StatusOr<v1::Policy> p = deps.policies->Get("", request.initial_version(), true);
     if (!p.ok()) return Annotate(p.status(), "initial_version");
     initial = *std::move(p);
+    // Continuing a policy keeps the states it takes.
+    if (request.parameters().standardize_states() &&
+        initial->state_standardization().mean_size() == 0) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "parameters.standardize_states: initial_version ", request.initial_version(),
+          " takes raw states; continue it without standardize_states, or train afresh"));
+    }
   }
   return JobManager::Run([deps, request, options, tasks, actions, initial,
                           states](JobContext& context) -> absl::StatusOr<int64_t> {
     ASSIGN_OR_RETURN(Dataset train, states.source->Load(tasks));
     if (train.size() == 0) return absl::FailedPreconditionError("D_train is empty");
+    // The states the policy takes: the initial policy's statistics, or
+    // D_train's own when asked (learning/standardize.h).
+    learning::StateStandardization z;
+    if (initial.has_value()) {
+      ASSIGN_OR_RETURN(z, StandardizationOf(*initial));
+    } else if (request.parameters().standardize_states()) {
+      z = learning::ComputeStandardization(train.S);
+    }
     std::optional<learning::SoftmaxPolicy> start;
     if (initial.has_value()) {
       ASSIGN_OR_RETURN(start, FromProto(*initial));
@@ -305,6 +335,7 @@ absl::StatusOr<JobManager::Run> PrepareTrainPolicy(const TrainingDeps& deps,
             train.state_dim));
       }
     }
+    learning::Standardize(z, &train.S);
     learning::RunContext run;
     run.pool = context.compute();
     run.cancel = context.cancel();
@@ -312,7 +343,7 @@ absl::StatusOr<JobManager::Run> PrepareTrainPolicy(const TrainingDeps& deps,
     ASSIGN_OR_RETURN(learning::TrainPolicyResult result,
                      learning::TrainPolicy(train.View(), actions, start ? &*start : nullptr, options, run));
     if (context.cancel()->load()) return absl::CancelledError("cancel requested");
-    v1::Policy policy = MakePolicy("", result.policy);
+    v1::Policy policy = MakePolicy("", result.policy, z);
     v1::PolicyProvenance* p = policy.mutable_provenance();
     p->set_job_id(context.job_id());
     p->set_kind(v1::JOB_KIND_TRAIN_POLICY);
@@ -389,6 +420,10 @@ absl::StatusOr<JobManager::Run> PrepareAdapt(const TrainingDeps& deps, const v1:
             " values, ", d == &test ? "D_test has " : "D_train has ", d->state_dim));
       }
     }
+    // The adapted policy takes the states its base takes.
+    ASSIGN_OR_RETURN(const learning::StateStandardization z, StandardizationOf(base_policy));
+    learning::Standardize(z, &test.S);
+    learning::Standardize(z, &train.S);
     // The task's importance weights persist across iterations and trials.
     learning::ImportanceWeights weights;
     weights.sharing = options.sharing;
@@ -414,7 +449,7 @@ absl::StatusOr<JobManager::Run> PrepareAdapt(const TrainingDeps& deps, const v1:
                                      weighted ? &weights : nullptr, run));
     if (context.cancel()->load()) return absl::CancelledError("cancel requested");
 
-    v1::Policy policy = MakePolicy(test_record.task.name(), result.policy);
+    v1::Policy policy = MakePolicy(test_record.task.name(), result.policy, z);
     v1::PolicyProvenance* p = policy.mutable_provenance();
     p->set_job_id(context.job_id());
     p->set_kind(v1::JOB_KIND_ADAPT);

@@ -124,7 +124,13 @@ CREATE TABLE step_states(
 CREATE INDEX step_states_by_episode ON step_states(episode_id);
 )sql";
 
-constexpr std::array<const char*, 3> kMigrations = {kSchemaV1, kSchemaV2, kSchemaV3};
+// Version 4: the statistics a policy's states are standardised with
+// (serialized metaadapt.v1.StateStandardization; NULL: raw states).
+constexpr char kSchemaV4[] = R"sql(
+ALTER TABLE policies ADD COLUMN state_standardization BLOB;
+)sql";
+
+constexpr std::array<const char*, 4> kMigrations = {kSchemaV1, kSchemaV2, kSchemaV3, kSchemaV4};
 
 }  // namespace
 

@@ -5,6 +5,7 @@
 // target, a restart mid-job, and the bad requests of the issue.
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
+#include <google/protobuf/util/message_differencer.h>
 
 #include <filesystem>
 #include <random>
@@ -90,12 +91,14 @@ class TrainingTest : public ::testing::Test {
     Record("test-a", 0, 1, 150, 4);  // the test task follows rule a
   }
 
-  JobStream Train(int64_t steps = 400) {
+  JobStream Train(int64_t steps = 400, bool standardize = false, int64_t initial_version = 0) {
     grpc::ClientContext context;
     context.set_deadline(In(120));
     v1::TrainPolicyRequest request;
     request.mutable_parameters()->set_steps(steps);
     request.mutable_parameters()->set_alpha(0.5f);
+    request.mutable_parameters()->set_standardize_states(standardize);
+    request.set_initial_version(initial_version);
     auto reader = training_->TrainPolicy(&context, request);
     return Drain(reader);
   }
@@ -229,6 +232,55 @@ TEST_F(TrainingTest, TrainAdaptFetchWatchAndAuditTheWeights) {
   EXPECT_EQ(phi16.version(), 4);
   EXPECT_EQ(phi16.provenance().adapt_parameters().state_precision(), v1::STATE_PRECISION_BFLOAT16);
   EXPECT_NEAR(rounded.last().test_accuracy(), accuracy["weighted"], 0.05);
+}
+
+// Standardised states (issue 11): D_train's statistics are published with
+// theta*, survive a restart, carry over to adaptations and to continued
+// training, and a raw-state policy cannot be continued as a standardised one.
+TEST_F(TrainingTest, StandardizedStatesTravelWithThePolicyAndItsAdaptations) {
+  SetUpTaskShift();
+  JobStream raw = Train(400, false);
+  ASSERT_TRUE(raw.status.ok()) << raw.status.error_message();
+  EXPECT_EQ(GetPolicy("").state_standardization().mean_size(), 0);  // the paper's: raw states
+  JobStream z = Train(400, true);
+  ASSERT_TRUE(z.status.ok()) << z.status.error_message();
+  const v1::Policy theta = GetPolicy("");
+  ASSERT_EQ(theta.version(), 2);
+  ASSERT_EQ(theta.state_standardization().mean_size(), kDim);
+  ASSERT_EQ(theta.state_standardization().scale_size(), kDim);
+  for (int j = 0; j < kDim; ++j) {
+    // The recorded features are N(0, 1): 1,200 rows of them.
+    EXPECT_NEAR(theta.state_standardization().mean(j), 0.0f, 0.15f) << j;
+    EXPECT_NEAR(theta.state_standardization().scale(j), 1.0f, 0.15f) << j;
+  }
+  EXPECT_TRUE(theta.provenance().train_parameters().standardize_states());
+
+  // Stored, not recomputed: the same after a restart.
+  ASSERT_OK(server_->Stop().status());
+  ASSERT_OK(server_->Start());
+  Connect();
+  const v1::Policy reloaded = GetPolicy("");
+  EXPECT_TRUE(google::protobuf::util::MessageDifferencer::Equals(reloaded.state_standardization(),
+                                                                 theta.state_standardization()));
+
+  JobStream adapted = Adapt(AdaptRequest(v1::ADAPT_METHOD_WEIGHTED, 100));
+  ASSERT_TRUE(adapted.status.ok()) << adapted.status.error_message();
+  const v1::Policy phi = GetPolicy("test-a");
+  EXPECT_TRUE(google::protobuf::util::MessageDifferencer::Equals(phi.state_standardization(),
+                                                                 theta.state_standardization()));
+  EXPECT_GT(adapted.last().test_accuracy(), 0.8);
+
+  // Continuing theta* (DAgger aggregation) keeps its statistics.
+  JobStream continued = Train(50, false, 2);
+  ASSERT_TRUE(continued.status.ok()) << continued.status.error_message();
+  EXPECT_TRUE(google::protobuf::util::MessageDifferencer::Equals(GetPolicy("").state_standardization(),
+                                                                 theta.state_standardization()));
+  // A raw-state policy cannot be continued as a standardised one.
+  JobStream refused = Train(50, true, 1);
+  EXPECT_THAT(refused.status,
+              StatusIs(absl::StatusCode::kInvalidArgument,
+                       AllOf(HasSubstr("parameters.standardize_states"),
+                             HasSubstr("initial_version 1 takes raw states"))));
 }
 
 // Label noise (PAPER.md section 6, claim 1): half of the training steps

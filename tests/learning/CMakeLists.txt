@@ -10,3 +10,4 @@ target_link_libraries(adapt_bench PRIVATE metaadapt::learning metaadapt::warning
 target_compile_definitions(adapt_bench PRIVATE METAADAPT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 add_test(NAME adapt_bench_smoke COMMAND adapt_bench --smoke)
 set_tests_properties(adapt_bench_smoke PROPERTIES TIMEOUT 60)
+metaadapt_test(standardize_test SOURCES standardize_test.cc LIBS metaadapt::learning)

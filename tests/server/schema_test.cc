@@ -234,6 +234,10 @@ const std::vector<Seed>& Seeds() {
          auto query = [&](const char* sql) { return db.QueryInt(sql).value_or(-1000); };
          EXPECT_EQ(query("SELECT state FROM jobs WHERE id = 'job-1'"), 3);
          EXPECT_EQ(query("SELECT length(parameters) FROM policies WHERE task = '' AND version = 1"), 4);
+         // Policies from before version 4 take raw states.
+         EXPECT_EQ(query("SELECT state_standardization IS NULL FROM policies WHERE task = '' "
+                         "AND version = 1"),
+                   1);
          EXPECT_EQ(query("SELECT policy_version FROM importance_weights WHERE task = 'seed-test'"), 1);
        }},
       // Version 3: adds a world model and a cached state of the version-1
@@ -253,6 +257,19 @@ const std::vector<Seed>& Seeds() {
          auto query = [&](const char* sql) { return db.QueryInt(sql).value_or(-1000); };
          EXPECT_EQ(query("SELECT state_dim FROM world_models WHERE version = 1"), 2);
          EXPECT_EQ(query("SELECT length(state) FROM step_states WHERE episode_id = 8"), 8);
+       }},
+      // Version 4: a policy on standardised states keeps its statistics.
+      {[](Database& db) {
+         return db.Exec(
+             "INSERT INTO policies(task, version, action_count, state_dim, parameters, provenance, "
+             "create_time_ns, state_standardization) "
+             "VALUES('seed-test', 1, 5, 1, x'0000803f', x'', 19, x'0a040000803f12040000803f');");
+       },
+       [](Database& db) {
+         auto query = [&](const char* sql) { return db.QueryInt(sql).value_or(-1000); };
+         EXPECT_EQ(query("SELECT length(state_standardization) FROM policies "
+                         "WHERE task = 'seed-test' AND version = 1"),
+                   12);
        }},
   };
   return *seeds;

@@ -12,6 +12,8 @@
 // test task and read back (source, policy version, labels, overrides), and
 // the server's ReadStates equal to the states the client computed. Also the
 // refusal of a policy trained on feature vectors.
+#include <algorithm>
+#include <cmath>
 #include <filesystem>
 #include <random>
 #include <set>
@@ -184,6 +186,52 @@ TEST_F(PolicyDriverTest, ActsAsAnIndependentAgentOnTheSameFramesAndAppliedAction
       EXPECT_EQ(summary.expert_steps, 0);
     }
   }
+}
+
+TEST_F(PolicyDriverTest, TheAgentAppliesThePolicysStateStandardization) {
+  // A policy trained on standardised states (issue 11): the Agent must
+  // feed it (s - mean) ./ scale, while its state() stays the raw s_t that
+  // the server's states are compared with.
+  v1::Policy standardized = policy_;
+  std::mt19937 rng(3);
+  std::uniform_real_distribution<float> u(0.2f, 3.0f);
+  for (int j = 0; j < standardized.state_dim(); ++j) {
+    standardized.mutable_state_standardization()->add_mean(u(rng) - 1.5f);
+    standardized.mutable_state_standardization()->add_scale(u(rng));
+  }
+  ASSERT_OK_AND_ASSIGN(auto raw_agent, client::Agent::Create(world_model_, policy_));
+  ASSERT_OK_AND_ASSIGN(auto agent, client::Agent::Create(world_model_, standardized));
+  const int A = policy_.action_count(), d = policy_.state_dim();
+  for (int k = 0; k < 5; ++k) {
+    const cv::Mat frame(64, 64, CV_8UC3, cv::Scalar(40 * k, 200 - 30 * k, 90));
+    ASSERT_OK_AND_ASSIGN(int action, agent->Act(frame));
+    ASSERT_OK(raw_agent->Act(frame).status());
+    for (int j = 0; j < d; ++j) ASSERT_EQ(agent->state()[j], raw_agent->state()[j]) << j;
+    // softmax(W s_z + b) by hand.
+    std::vector<double> logits(A);
+    for (int a = 0; a < A; ++a) {
+      logits[a] = standardized.parameters(A * d + a);
+      for (int j = 0; j < d; ++j) {
+        const double s_z = (agent->state()[j] - standardized.state_standardization().mean(j)) /
+                           standardized.state_standardization().scale(j);
+        logits[a] += standardized.parameters(a * d + j) * s_z;
+      }
+    }
+    const double top = *std::max_element(logits.begin(), logits.end());
+    double sum = 0;
+    for (double& l : logits) sum += (l = std::exp(l - top));
+    for (int a = 0; a < A; ++a) {
+      EXPECT_NEAR(agent->probabilities()(0, a), logits[a] / sum, 1e-5) << "frame " << k;
+    }
+    EXPECT_EQ(action, std::max_element(logits.begin(), logits.end()) - logits.begin());
+    agent->Observe(action);
+    raw_agent->Observe(action);
+  }
+  // Statistics of the wrong size are refused with the field named.
+  v1::Policy bad = standardized;
+  bad.mutable_state_standardization()->mutable_scale()->RemoveLast();
+  EXPECT_THAT(client::Agent::Create(world_model_, bad).status(),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("state_standardization")));
 }
 
 TEST_F(PolicyDriverTest, RefusesAWrongSizedFrameWithAClearStatus) {
