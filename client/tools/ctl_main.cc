@@ -431,7 +431,11 @@ absl::Status Adapt(const std::string& target) {
               static_cast<long long>(policy.provenance().test_samples()),
               static_cast<long long>(policy.provenance().train_samples()), last.test_accuracy(),
               last.effective_sample_size(), last.elapsed_seconds());
-  if (request.method() == v1::ADAPT_METHOD_WEIGHTED) return PrintWeights(*models, test);
+  if (request.method() == v1::ADAPT_METHOD_WEIGHTED) {
+    std::printf("  cos(G^T P, g_test) %.3f, ||g_test|| %.3g\n", last.gradient_cosine(),
+                last.test_gradient_norm());
+    return PrintWeights(*models, test);
+  }
   return absl::OkStatus();
 }
 

@@ -313,6 +313,14 @@ absl::StatusOr<AdaptResult> AdaptBySgd(const SoftmaxPolicy& base, const Demonstr
 }
 
 // WEIGHTED: PAPER.md section 4, adaptation steps 1 to 3.
+// cos(G^T P, g_test) and ||g_test|| (issue 11): whether the weighted
+// training gradient can point where the test gradient does at all.
+void SetGradientAgreement(const VectorF& GtP, const VectorF& g_test, Progress* progress) {
+  const double a = GtP.cast<double>().norm(), b = g_test.cast<double>().norm();
+  progress->test_gradient_norm = b;
+  progress->gradient_cosine = a > 0 && b > 0 ? GtP.cast<double>().dot(g_test.cast<double>()) / (a * b) : 0.0;
+}
+
 absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demonstrations& train,
                                           const Demonstrations& test, const AdaptOptions& options,
                                           ImportanceWeights* weights, const RunContext& context,
@@ -453,6 +461,7 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
       progress.test_accuracy = test_eval.accuracy;
       progress.effective_sample_size =
           single_pass ? fused.effective_sample_size() : matcher.effective_sample_size();
+      SetGradientAgreement(single_pass ? fused.GtP() : matcher.GtP(), g_test, &progress);
       progress.elapsed_seconds = SecondsSince(start);
       if (!Report(context, progress)) return CancelledError(it);
     }
@@ -481,6 +490,7 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
   final_progress.test_loss = test_eval.mean_loss;
   final_progress.test_accuracy = test_eval.accuracy;
   final_progress.effective_sample_size = matcher.effective_sample_size();
+  SetGradientAgreement(matcher.GtP(), g_test, &final_progress);
   final_progress.elapsed_seconds = SecondsSince(start);
   if (!Report(context, final_progress)) return CancelledError(options.iterations);
   result.P = matcher.P();

@@ -75,6 +75,9 @@ struct Progress {
   double test_loss = 0.0;              // mean L_n over D_test (TrainPolicy: 0)
   double test_accuracy = 0.0;          // agreement with the expert on D_test (TrainPolicy: 0)
   double effective_sample_size = 0.0;  // 1 / sum_n P_n^2 (uniform: the rows' count)
+  // WEIGHTED: cos(G^T P, g_test) (0 if either is 0) and ||g_test||; else 0.
+  double gradient_cosine = 0.0;
+  double test_gradient_norm = 0.0;
   double elapsed_seconds = 0.0;
 };
 

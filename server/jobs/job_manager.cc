@@ -179,6 +179,8 @@ void JobManager::Execute(std::shared_ptr<Entry> entry, Run run) {
       progress->set_test_loss(p.test_loss);
       progress->set_test_accuracy(p.test_accuracy);
       progress->set_effective_sample_size(p.effective_sample_size);
+      progress->set_gradient_cosine(p.gradient_cosine);
+      progress->set_test_gradient_norm(p.test_gradient_norm);
       progress->set_elapsed_seconds(p.elapsed_seconds);
       if (wm != nullptr) *progress->mutable_world_model() = *wm;
       progress->set_seconds_left(p.iteration > 0 ? p.elapsed_seconds * (p.iterations - p.iteration) /

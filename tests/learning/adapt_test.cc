@@ -285,6 +285,34 @@ TEST(AdaptTest, Bfloat16StatesStayCloseToFloat32AndNeedPerSampleWeights) {
                        HasSubstr("state_precision: BFLOAT16 needs per-sample weights")));
 }
 
+TEST(AdaptTest, ReportsHowWellTheWeightedGradientPointsAtTheTestGradient) {
+  // cos(G^T P, g_test) and ||g_test|| at the returned policy, against the
+  // reference's explicit G (issue 11: a cosine near 0 says no reweighting
+  // of D_train reaches the test gradient).
+  const int A = 4, d = 6;
+  const Data train = RandomData(300, d, A, 21), test = RandomData(60, d, A, 22);
+  const SoftmaxPolicy base = SoftmaxPolicy::Random(A, d, 0.3f, 23);
+  AdaptOptions options;
+  options.iterations = 5;
+  options.scale_free_gamma = true;
+  RunContext context;
+  ImportanceWeights weights;
+  ASSERT_OK_AND_ASSIGN(AdaptResult result, Adapt(base, train.View(), test.View(), options, &weights, context));
+  const VectorD theta = result.policy.parameters().cast<double>();
+  const VectorD GtP = reference::PerSampleGradients(theta, A, d, train.S, train.a).transpose() *
+                      result.P.cast<double>();
+  const VectorD g_test =
+      reference::PerSampleGradients(theta, A, d, test.S, test.a).colwise().mean().transpose();
+  const double cosine = GtP.dot(g_test) / (GtP.norm() * g_test.norm());
+  EXPECT_NEAR(result.final_progress.gradient_cosine, cosine, 1e-4);
+  EXPECT_NEAR(result.final_progress.test_gradient_norm, g_test.norm(), 1e-5 * g_test.norm());
+  EXPECT_GT(std::abs(cosine), 1e-3);  // a figure worth checking, not 0 by construction
+  // The other methods have no weighted gradient to compare.
+  options.method = Method::kFinetune;
+  ASSERT_OK_AND_ASSIGN(AdaptResult finetune, Adapt(base, train.View(), test.View(), options, nullptr, context));
+  EXPECT_EQ(finetune.final_progress.gradient_cosine, 0.0);
+}
+
 TEST(AdaptTest, MinibatchRunsAreDeterministicGivenTheSeed) {
   const Data train = RandomData(500, 6, 3, 9), test = RandomData(80, 6, 3, 10);
   const SoftmaxPolicy base(3, 6);
