@@ -68,6 +68,9 @@ ABSL_FLAG(bool, reset_weights, false, "adapt: start from p = 0, not the task's s
 ABSL_FLAG(int64_t, policy_steps, 0, "train-policy: SGD steps (0: the server's default, 3000)");
 ABSL_FLAG(bool, standardize_states, false,
           "train-policy: standardise the states with D_train's mean and standard deviation");
+ABSL_FLAG(std::string, optimizer, "sgd", "train-policy: sgd (the paper's) or adam");
+ABSL_FLAG(double, gradient_tolerance, 0,
+          "train-policy: stop once the gradient norm is below this (0: run every step)");
 
 namespace metaadapt {
 namespace {
@@ -374,6 +377,14 @@ absl::Status TrainPolicy(const std::string& target) {
   request.mutable_parameters()->set_steps(absl::GetFlag(FLAGS_policy_steps));
   request.mutable_parameters()->set_alpha(static_cast<float>(absl::GetFlag(FLAGS_alpha)));
   request.mutable_parameters()->set_standardize_states(absl::GetFlag(FLAGS_standardize_states));
+  const std::string optimizer = absl::GetFlag(FLAGS_optimizer);
+  if (optimizer != "sgd" && optimizer != "adam") {
+    return absl::InvalidArgumentError(absl::StrCat("--optimizer: '", optimizer, "' is not sgd or adam"));
+  }
+  request.mutable_parameters()->set_optimizer(optimizer == "adam" ? v1::POLICY_OPTIMIZER_ADAM
+                                                                  : v1::POLICY_OPTIMIZER_SGD);
+  request.mutable_parameters()->set_gradient_tolerance(
+      static_cast<float>(absl::GetFlag(FLAGS_gradient_tolerance)));
   auto reader = training->TrainPolicy(&context, request);
   v1::JobProgress progress, last;
   while (reader->Read(&progress)) last = progress;
@@ -389,6 +400,9 @@ absl::Status TrainPolicy(const std::string& target) {
               policy.state_dim(),
               policy.state_standardization().mean_size() > 0 ? ", standardised" : "",
               policy.provenance().final_train_loss());
+  std::printf("  %lld steps taken, final gradient norm %.3g\n",
+              static_cast<long long>(policy.provenance().train_steps_taken()),
+              policy.provenance().final_gradient_norm());
   return absl::OkStatus();
 }
 

@@ -4,10 +4,12 @@
 #include <chrono>
 #include <cmath>
 #include <numeric>
+#include <optional>
 #include <random>
 #include <vector>
 
 #include "absl/strings/str_cat.h"
+#include "common/learning/optim.h"
 
 namespace metaadapt::learning {
 namespace {
@@ -72,14 +74,23 @@ absl::Status Negative(absl::string_view field, double value) {
   return absl::InvalidArgumentError(absl::StrCat(field, ": must be >= 0, got ", value));
 }
 
-// Plain SGD on the rows of (S, a): phi <- phi - lr * mean_n g_n, `steps`
-// times, on all rows or on minibatches. report(step, batch evaluation) is
-// called before the step when it is a reporting step; it returns false to
-// cancel.
+// What else a descent run can do, beyond the paper's plain SGD (TrainPolicy
+// only; DAGGER and FINETUNE take the defaults).
+struct DescentOptions {
+  PolicyOptimizer optimizer = PolicyOptimizer::kSgd;
+  float gradient_tolerance = 0.0f;  // stop once ||grad|| < this (0: never)
+  int64_t* steps_taken = nullptr;
+  double* final_gradient_norm = nullptr;
+};
+
+// Plain SGD (or Adam) on the rows of (S, a): phi <- phi - lr * mean_n g_n,
+// `steps` times (fewer if descent.gradient_tolerance stops it), on all rows
+// or on minibatches. report(step, batch evaluation) is called before the
+// step when it is a reporting step; it returns false to cancel.
 template <typename ReportFn>
 absl::Status RunSgd(SoftmaxPolicy* phi, const ConstMatrixRef& S, const int32_t* a, int64_t steps,
                     float lr, int64_t batch_size, uint64_t seed, int64_t progress_every,
-                    const RunContext& context, ReportFn report) {
+                    const RunContext& context, ReportFn report, const DescentOptions& descent = {}) {
   const int64_t N = S.rows();
   const bool full = batch_size == 0 || batch_size >= N;
   const int64_t B = full ? N : batch_size;
@@ -89,7 +100,15 @@ absl::Status RunSgd(SoftmaxPolicy* phi, const ConstMatrixRef& S, const int32_t* 
   MatrixRM R(B, phi->num_actions());
   VectorF grad;
   Workspace workspace;
-  for (int64_t step = 0; step < steps; ++step) {
+  std::optional<Adam> adam;
+  if (descent.optimizer == PolicyOptimizer::kAdam) {
+    AdamOptions adam_options;
+    adam_options.learning_rate = lr;
+    adam.emplace(phi->num_parameters(), adam_options);
+  }
+  int64_t step = 0;
+  double grad_norm = 0.0;
+  for (; step < steps; ++step) {
     if (Cancelled(context)) return CancelledError(step);
     if (!full) Gather(S, a, sampler.Next(), B, &Sb, &ab);
     const ConstMatrixRef S_in = full ? S : ConstMatrixRef(Sb);
@@ -98,8 +117,16 @@ absl::Status RunSgd(SoftmaxPolicy* phi, const ConstMatrixRef& S, const int32_t* 
     if (step % progress_every == 0 && !report(step, evaluation)) return CancelledError(step);
     WeightedGradient(S_in, R, nullptr, 1.0f / static_cast<float>(B), &grad, &workspace,
                      context.pool);
-    phi->mutable_parameters() -= lr * grad;  // phi <- phi - lr grad L(phi)
+    grad_norm = grad.cast<double>().norm();
+    if (descent.gradient_tolerance > 0.0f && grad_norm < descent.gradient_tolerance) break;
+    if (adam.has_value()) {
+      adam->Step(phi->mutable_parameters(), grad);
+    } else {
+      phi->mutable_parameters() -= lr * grad;  // phi <- phi - lr grad L(phi)
+    }
   }
+  if (descent.steps_taken != nullptr) *descent.steps_taken = step;
+  if (descent.final_gradient_norm != nullptr) *descent.final_gradient_norm = grad_norm;
   return absl::OkStatus();
 }
 
@@ -156,6 +183,13 @@ absl::Status TrainPolicyOptions::Validate() const {
     return absl::InvalidArgumentError(
         absl::StrCat("progress_every: must be >= 1, got ", progress_every));
   }
+  if (optimizer != PolicyOptimizer::kSgd && optimizer != PolicyOptimizer::kAdam) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("optimizer: unknown value ", static_cast<int>(optimizer)));
+  }
+  if (!(gradient_tolerance >= 0.0f) || !std::isfinite(gradient_tolerance)) {
+    return Negative("gradient_tolerance", gradient_tolerance);
+  }
   return absl::OkStatus();
 }
 
@@ -199,7 +233,9 @@ absl::StatusOr<TrainPolicyResult> TrainPolicy(const Demonstrations& train, int n
                                  progress.effective_sample_size = N;
                                  progress.elapsed_seconds = SecondsSince(start);
                                  return Report(context, progress);
-                               });
+                               },
+                               DescentOptions{options.optimizer, options.gradient_tolerance,
+                                              &result.steps_taken, &result.final_gradient_norm});
   if (!status.ok()) return status;
   MatrixRM R;
   result.train = ComputeResiduals(result.policy, S, train.a(), &R, nullptr, context.pool);

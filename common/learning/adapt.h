@@ -91,10 +91,20 @@ struct RunContext {
   const std::atomic<bool>* cancel = nullptr;
 };
 
+// How TrainPolicy moves theta.
+enum class PolicyOptimizer {
+  kSgd,   // theta <- theta - alpha grad L: the paper's
+  kAdam,  // Adam (optim.h) with learning rate alpha, betas 0.9 and 0.999
+};
+
 // theta* by SGD on D_train: PAPER.md section 4, training step 3.
 struct TrainPolicyOptions {
   int64_t steps = 3000;    // tau: SGD steps theta <- theta - alpha grad L(theta)
-  float alpha = 0.01f;     // SGD step size
+  float alpha = 0.01f;     // SGD step size (Adam's learning rate)
+  PolicyOptimizer optimizer = PolicyOptimizer::kSgd;
+  // Stop before `steps` once ||grad L|| of a step's rows is below this: a
+  // stopping rule for training to convergence (issue 11). 0: run all steps.
+  float gradient_tolerance = 0.0f;
   int64_t batch_size = 0;  // rows per step, sampled without replacement; 0 = all of D_train
   // Initial W(a, j) ~ N(0, init_stddev^2) (b = 0) when no initial policy
   // is given; 0 = zeros.
@@ -109,6 +119,8 @@ struct TrainPolicyResult {
   SoftmaxPolicy policy;
   Evaluation train;  // on all of D_train at the returned policy
   Progress final_progress;
+  int64_t steps_taken = 0;            // <= steps; fewer if gradient_tolerance stopped it
+  double final_gradient_norm = 0.0;  // ||grad L|| at the last step's rows
 };
 
 // D_train must be non-empty (FAILED_PRECONDITION). `initial`: continue

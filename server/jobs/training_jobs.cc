@@ -210,6 +210,15 @@ absl::StatusOr<learning::TrainPolicyOptions> ToOptions(const v1::TrainPolicyPara
   if (p.alpha() != 0) o.alpha = p.alpha();
   o.batch_size = p.batch_size();
   o.init_stddev = p.init_stddev();
+  switch (p.optimizer()) {
+    case v1::POLICY_OPTIMIZER_UNSPECIFIED:
+    case v1::POLICY_OPTIMIZER_SGD: o.optimizer = learning::PolicyOptimizer::kSgd; break;
+    case v1::POLICY_OPTIMIZER_ADAM: o.optimizer = learning::PolicyOptimizer::kAdam; break;
+    default:
+      return absl::InvalidArgumentError(absl::StrCat("parameters.optimizer: unknown value ",
+                                                     static_cast<int>(p.optimizer())));
+  }
+  o.gradient_tolerance = p.gradient_tolerance();
   if (p.seed() != 0) o.seed = p.seed();
   RETURN_IF_ERROR(Annotate(o.Validate(), "parameters"));
   return o;
@@ -353,6 +362,8 @@ absl::StatusOr<JobManager::Run> PrepareTrainPolicy(const TrainingDeps& deps,
     *p->mutable_train_parameters() = request.parameters();
     p->set_final_train_loss(result.train.mean_loss);
     p->set_world_model_version(states.world_model_version);
+    p->set_train_steps_taken(result.steps_taken);
+    p->set_final_gradient_norm(result.final_gradient_norm);
     return deps.policies->Publish(std::move(policy), nullptr);
   });
 }

@@ -5,6 +5,8 @@
 // target, a restart mid-job, and the bad requests of the issue.
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
+
+#include <functional>
 #include <google/protobuf/util/message_differencer.h>
 
 #include <filesystem>
@@ -254,6 +256,8 @@ TEST_F(TrainingTest, StandardizedStatesTravelWithThePolicyAndItsAdaptations) {
     EXPECT_NEAR(theta.state_standardization().scale(j), 1.0f, 0.15f) << j;
   }
   EXPECT_TRUE(theta.provenance().train_parameters().standardize_states());
+  EXPECT_EQ(theta.provenance().train_steps_taken(), 400);  // no tolerance: every step
+  EXPECT_GT(theta.provenance().final_gradient_norm(), 0.0);
 
   // Stored, not recomputed: the same after a restart.
   ASSERT_OK(server_->Stop().status());
@@ -469,6 +473,16 @@ TEST_F(TrainingTest, BadRequestsGetClearStatuses) {
   bad_gamma.mutable_parameters()->set_gamma(-1);
   EXPECT_THAT(Adapt(bad_gamma).status,
               StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("parameters: gamma")));
+  for (auto [field, set] : std::vector<std::pair<std::string, std::function<void(v1::TrainPolicyParameters*)>>>{
+           {"parameters.optimizer: unknown value 7",
+            [](v1::TrainPolicyParameters* p) { p->set_optimizer(static_cast<v1::PolicyOptimizer>(7)); }},
+           {"parameters: gradient_tolerance", [](v1::TrainPolicyParameters* p) { p->set_gradient_tolerance(-2); }}}) {
+    grpc::ClientContext context;
+    v1::TrainPolicyRequest request;
+    set(request.mutable_parameters());
+    auto reader = training_->TrainPolicy(&context, request);
+    EXPECT_THAT(Drain(reader).status, StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr(field)));
+  }
   v1::AdaptRequest bf16_shared = AdaptRequest(v1::ADAPT_METHOD_WEIGHTED, 10);
   bf16_shared.mutable_parameters()->set_state_precision(v1::STATE_PRECISION_BFLOAT16);
   bf16_shared.mutable_parameters()->set_sharing(v1::WEIGHT_SHARING_PER_TASK);

@@ -1,6 +1,6 @@
-// States standardised with D_train's statistics: the statistics, the fold
-// into raw-space parameters and back, and what it does for training on
-// badly conditioned states.
+// Training theta* on badly conditioned states (issue 11): states
+// standardised with D_train's statistics, and training to convergence with
+// Adam and a stopping rule on the gradient norm.
 #include "common/learning/standardize.h"
 
 #include <random>
@@ -92,6 +92,43 @@ TEST(StandardizeTest, TrainingOnStandardisedStatesLearnsWhatRawStatesStallOn) {
   ASSERT_OK_AND_ASSIGN(TrainPolicyResult zs, TrainPolicy(Demonstrations::Of(Sz, a), 2, nullptr, options, context));
   EXPECT_GT(zs.train.accuracy, 0.95);
   EXPECT_LT(raw.train.accuracy, zs.train.accuracy - 0.1);
+}
+
+TEST(TrainPolicyConvergenceTest, AdamAndAGradientToleranceTrainToConvergence) {
+  // Raw, badly conditioned states as above: Adam's per-parameter steps
+  // reach what SGD stalls short of, and the tolerance ends the run once
+  // the gradient is small, reporting the steps it took.
+  std::mt19937_64 rng(12);
+  const int64_t N = 2000;
+  MatrixRM S = RandomStates(N, 4, rng);
+  VectorI a(N);
+  for (int64_t n = 0; n < N; ++n) {
+    a[n] = (S(n, 0) + S(n, 1) > 0) ? 1 : 0;
+    S(n, 0) *= 1e-2f;
+    S(n, 1) *= 1e2f;
+  }
+  TrainPolicyOptions options;
+  options.steps = 2000;
+  options.alpha = 1e-4f;
+  RunContext context;
+  ASSERT_OK_AND_ASSIGN(TrainPolicyResult sgd, TrainPolicy(Demonstrations::Of(S, a), 2, nullptr, options, context));
+  EXPECT_EQ(sgd.steps_taken, 2000);
+  options.optimizer = PolicyOptimizer::kAdam;
+  options.alpha = 0.05f;
+  ASSERT_OK_AND_ASSIGN(TrainPolicyResult adam, TrainPolicy(Demonstrations::Of(S, a), 2, nullptr, options, context));
+  EXPECT_GT(adam.train.accuracy, sgd.train.accuracy + 0.05);
+  EXPECT_LT(adam.train.mean_loss, sgd.train.mean_loss);
+  // The stopping rule: the same run, ended once ||grad L|| < 0.05.
+  options.gradient_tolerance = 0.05f;
+  ASSERT_OK_AND_ASSIGN(TrainPolicyResult stopped, TrainPolicy(Demonstrations::Of(S, a), 2, nullptr, options, context));
+  EXPECT_LT(stopped.steps_taken, 2000);
+  EXPECT_GT(stopped.steps_taken, 0);
+  EXPECT_LT(stopped.final_gradient_norm, 0.05);
+  EXPECT_GE(adam.final_gradient_norm, 0.0);
+  // Bad settings name the field.
+  options.gradient_tolerance = -1.0f;
+  EXPECT_THAT(TrainPolicy(Demonstrations::Of(S, a), 2, nullptr, options, context).status(),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("gradient_tolerance")));
 }
 
 }  // namespace
