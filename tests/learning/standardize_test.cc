@@ -67,19 +67,27 @@ TEST(StandardizeTest, StoredValuesAreCheckedAgainstThePolicy) {
               StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("dimension 1")));
 }
 
+// n rows of 4 N(0, 1) dimensions labelled by the sign of the first two's
+// sum, with those two then scaled by 1e-2 and 1e2: the informative
+// dimensions at very different spreads, as the world model's mu and h are.
+std::pair<MatrixRM, VectorI> IllConditioned(int64_t n, uint64_t seed) {
+  std::mt19937_64 rng(seed);
+  MatrixRM S = RandomStates(n, 4, rng);
+  VectorI a(n);
+  for (int64_t i = 0; i < n; ++i) {
+    a[i] = (S(i, 0) + S(i, 1) > 0) ? 1 : 0;
+    S(i, 0) *= 1e-2f;
+    S(i, 1) *= 1e2f;
+  }
+  return {S, a};
+}
+
 TEST(StandardizeTest, TrainingOnStandardisedStatesLearnsWhatRawStatesStallOn) {
   // The label depends on two dimensions whose spreads differ by 1e4, as
   // the world model's mu and h do: with the same steps and step size,
   // SGD on raw states barely moves along the small one.
-  std::mt19937_64 rng(11);
   const int64_t N = 2000;
-  MatrixRM S = RandomStates(N, 4, rng);
-  VectorI a(N);
-  for (int64_t n = 0; n < N; ++n) {
-    a[n] = (S(n, 0) + S(n, 1) > 0) ? 1 : 0;
-    S(n, 0) *= 1e-2f;  // the informative dimensions at very different scales
-    S(n, 1) *= 1e2f;
-  }
+  const auto [S, a] = IllConditioned(N, 11);
   TrainPolicyOptions options;
   options.steps = 300;
   options.alpha = 1e-4f;  // what the large dimension allows on raw states
@@ -98,15 +106,7 @@ TEST(TrainPolicyConvergenceTest, AdamAndAGradientToleranceTrainToConvergence) {
   // Raw, badly conditioned states as above: Adam's per-parameter steps
   // reach what SGD stalls short of, and the tolerance ends the run once
   // the gradient is small, reporting the steps it took.
-  std::mt19937_64 rng(12);
-  const int64_t N = 2000;
-  MatrixRM S = RandomStates(N, 4, rng);
-  VectorI a(N);
-  for (int64_t n = 0; n < N; ++n) {
-    a[n] = (S(n, 0) + S(n, 1) > 0) ? 1 : 0;
-    S(n, 0) *= 1e-2f;
-    S(n, 1) *= 1e2f;
-  }
+  const auto [S, a] = IllConditioned(2000, 12);
   TrainPolicyOptions options;
   options.steps = 2000;
   options.alpha = 1e-4f;
