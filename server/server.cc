@@ -127,6 +127,15 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
   grpc::EnableDefaultHealthCheckService(true);
   grpc::reflection::InitProtoReflectionServerBuilderPlugin();
 
+  // Every method runs on the callback API; one missing from
+  // DemonstrationCallbackBase would silently answer UNIMPLEMENTED.
+  for (grpc::Service* service : std::initializer_list<grpc::Service*>{
+           server->demonstrations_.get(), server->training_.get(), server->models_.get()}) {
+    if (service->has_synchronous_methods()) {
+      return absl::InternalError(
+          "a service method is not wired to the callback API (see DemonstrationCallbackBase)");
+    }
+  }
   grpc::ServerBuilder builder;
   builder.AddListeningPort(options.listen, grpc::InsecureServerCredentials(), &server->port_);
   // gRPC sets SO_REUSEPORT by default, which lets a second server bind the

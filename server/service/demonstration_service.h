@@ -51,7 +51,8 @@ struct DemonstrationServiceOptions {
 // half-close (OnReadDone(false)), so the stream would end OK and silently
 // drop everything after it. Record parses its requests itself and ends the
 // stream with INVALID_ARGUMENT instead. A method added to the service must
-// be added here too (the compiler says so: its handler would be missing).
+// be added here too; one left out would stay a synchronous stub answering
+// UNIMPLEMENTED, so Server::Start refuses to start with one.
 using DemonstrationCallbackBase = v1::DemonstrationService::WithCallbackMethod_CreateTask<
     v1::DemonstrationService::WithCallbackMethod_GetTask<
         v1::DemonstrationService::WithCallbackMethod_ListTasks<

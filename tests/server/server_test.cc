@@ -42,5 +42,15 @@ TEST(ListenAddressTest, LoopbackIsAll127SlashEightIpv6OneAndLocalhost) {
   }
 }
 
+TEST(ServiceWiringTest, EveryDemonstrationMethodRunsOnTheCallbackApi) {
+  // The hand-written chain (Record raw, the rest callback) covers every
+  // method of the service: none is left a synchronous UNIMPLEMENTED stub,
+  // which Server::Start would refuse. A chain missing one is caught.
+  service::DemonstrationCallbackBase complete;
+  EXPECT_FALSE(complete.has_synchronous_methods());
+  v1::DemonstrationService::WithCallbackMethod_CreateTask<v1::DemonstrationService::Service> partial;
+  EXPECT_TRUE(partial.has_synchronous_methods());
+}
+
 }  // namespace
 }  // namespace metaadapt
