@@ -445,6 +445,12 @@ absl::Status Adapt(const std::string& target) {
               static_cast<long long>(policy.provenance().test_samples()),
               static_cast<long long>(policy.provenance().train_samples()), last.test_accuracy(),
               last.effective_sample_size(), last.elapsed_seconds());
+  if (last.train_manifold_distance() > 0) {
+    std::printf("  D_test's states lie %.2f z-units from the nearest D_train state (median); D_train's "
+                "lie %.2f from other episodes' states: %.1fx\n",
+                last.test_manifold_distance(), last.train_manifold_distance(),
+                last.test_manifold_distance() / last.train_manifold_distance());
+  }
   if (request.method() == v1::ADAPT_METHOD_WEIGHTED) {
     std::printf("  cos(G^T P, g_test) %.3f, ||g_test|| %.3g\n", last.gradient_cosine(),
                 last.test_gradient_norm());

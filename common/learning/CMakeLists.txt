@@ -5,6 +5,7 @@ add_library(metaadapt_learning STATIC
   adapt.cc
   importance_weights.cc
   kernels.cc
+  manifold.cc
   policy.cc
   reference.cc
   standardize.cc

@@ -9,6 +9,7 @@
 #include <vector>
 
 #include "absl/strings/str_cat.h"
+#include "common/learning/manifold.h"
 #include "common/learning/optim.h"
 
 namespace metaadapt::learning {
@@ -559,13 +560,33 @@ absl::StatusOr<AdaptResult> Adapt(const SoftmaxPolicy& base, const Demonstration
     }
     if (absl::Status status = CheckNonEmpty(train, "D_train"); !status.ok()) return status;
   }
-  if (options.method != Method::kWeighted) {
-    return AdaptBySgd(base, train, test, options, context, start);
-  }
-  if (weights == nullptr) {
+  if (options.method == Method::kWeighted && weights == nullptr) {
     return absl::InvalidArgumentError("weights: WEIGHTED needs the task's importance weights");
   }
-  return AdaptWeighted(base, train, test, options, weights, context, start);
+  // How far D_test's states lie from D_train's (manifold.h): constant for
+  // the run, added to every report, whatever the method.
+  ManifoldDistance manifold;
+  if (train.size > 0 && train.state_dim == test.state_dim) {
+    manifold = DistanceToTraining(train.S(), test.S(), train.episode_ids);
+  }
+  auto with_manifold = [manifold](Progress* p) {
+    p->test_manifold_distance = manifold.test_median;
+    p->train_manifold_distance = manifold.train_median;
+  };
+  RunContext reporting = context;
+  if (context.progress) {
+    reporting.progress = [&context, &with_manifold](const Progress& p) {
+      Progress reported = p;
+      with_manifold(&reported);
+      return context.progress(reported);
+    };
+  }
+  absl::StatusOr<AdaptResult> result =
+      options.method == Method::kWeighted
+          ? AdaptWeighted(base, train, test, options, weights, reporting, start)
+          : AdaptBySgd(base, train, test, options, reporting, start);
+  if (result.ok()) with_manifold(&result->final_progress);
+  return result;
 }
 
 }  // namespace metaadapt::learning

@@ -78,6 +78,12 @@ struct Progress {
   // WEIGHTED: cos(G^T P, g_test) (0 if either is 0) and ||g_test||; else 0.
   double gradient_cosine = 0.0;
   double test_gradient_norm = 0.0;
+  // Adapt: the median distance of D_test's states to the nearest D_train
+  // state, and of D_train's to the nearest of another episode, in D_train's z-units
+  // (manifold.h; 0 without D_train). A test median many times the training
+  // one says no reweighting of D_train can reach the test task's states.
+  double test_manifold_distance = 0.0;
+  double train_manifold_distance = 0.0;
   double elapsed_seconds = 0.0;
 };
 

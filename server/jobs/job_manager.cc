@@ -181,6 +181,8 @@ void JobManager::Execute(std::shared_ptr<Entry> entry, Run run) {
       progress->set_effective_sample_size(p.effective_sample_size);
       progress->set_gradient_cosine(p.gradient_cosine);
       progress->set_test_gradient_norm(p.test_gradient_norm);
+      progress->set_test_manifold_distance(p.test_manifold_distance);
+      progress->set_train_manifold_distance(p.train_manifold_distance);
       progress->set_elapsed_seconds(p.elapsed_seconds);
       if (wm != nullptr) *progress->mutable_world_model() = *wm;
       progress->set_seconds_left(p.iteration > 0 ? p.elapsed_seconds * (p.iterations - p.iteration) /

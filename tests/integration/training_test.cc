@@ -168,6 +168,10 @@ TEST_F(TrainingTest, TrainAdaptFetchWatchAndAuditTheWeights) {
   EXPECT_EQ(adapted.last().state(), v1::JOB_STATE_SUCCEEDED);
   EXPECT_EQ(adapted.last().policy_version(), 1);
   EXPECT_GT(adapted.last().effective_sample_size(), 0.0);
+  // The test task's states come from the training distribution: as near
+  // to D_train as D_train is to itself.
+  ASSERT_GT(adapted.last().train_manifold_distance(), 0.0);
+  EXPECT_NEAR(adapted.last().test_manifold_distance() / adapted.last().train_manifold_distance(), 1.0, 0.4);
   watch_thread.join();
   watch_context.TryCancel();
   EXPECT_EQ(pushed.task(), "test-a");

@@ -11,3 +11,4 @@ target_compile_definitions(adapt_bench PRIVATE METAADAPT_SOURCE_DIR="${PROJECT_S
 add_test(NAME adapt_bench_smoke COMMAND adapt_bench --smoke)
 set_tests_properties(adapt_bench_smoke PROPERTIES TIMEOUT 60)
 metaadapt_test(standardize_test SOURCES standardize_test.cc LIBS metaadapt::learning)
+metaadapt_test(manifold_test SOURCES manifold_test.cc LIBS metaadapt::learning)

@@ -15,6 +15,7 @@
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
 
+#include "common/learning/manifold.h"
 #include "common/learning/reference.h"
 #include "tests/learning/synthetic.h"
 #include "tests/testing/status_matchers.h"
@@ -311,6 +312,35 @@ TEST(AdaptTest, ReportsHowWellTheWeightedGradientPointsAtTheTestGradient) {
   options.method = Method::kFinetune;
   ASSERT_OK_AND_ASSIGN(AdaptResult finetune, Adapt(base, train.View(), test.View(), options, nullptr, context));
   EXPECT_EQ(finetune.final_progress.gradient_cosine, 0.0);
+}
+
+TEST(AdaptTest, EveryReportSaysHowFarTheTestStatesLieFromTheTrainingStates) {
+  const Data train = RandomData(400, 5, 3, 31), test = RandomData(50, 5, 3, 32);
+  const SoftmaxPolicy base = SoftmaxPolicy::Random(3, 5, 0.3f, 33);
+  const ManifoldDistance expected = DistanceToTraining(train.S, test.S, train.episode.data());
+  ASSERT_GT(expected.train_median, 0.0);
+  for (Method method : {Method::kWeighted, Method::kDagger, Method::kFinetune}) {
+    SCOPED_TRACE(MethodName(method));
+    AdaptOptions options;
+    options.method = method;
+    options.iterations = 4;
+    options.progress_every = 2;
+    std::vector<Progress> reports;
+    RunContext context;
+    context.progress = [&reports](const Progress& p) {
+      reports.push_back(p);
+      return true;
+    };
+    ImportanceWeights weights;
+    ASSERT_OK_AND_ASSIGN(AdaptResult result,
+                         Adapt(base, train.View(), test.View(), options, &weights, context));
+    ASSERT_FALSE(reports.empty());
+    for (const Progress& p : reports) {
+      EXPECT_EQ(p.test_manifold_distance, expected.test_median);
+      EXPECT_EQ(p.train_manifold_distance, expected.train_median);
+    }
+    EXPECT_EQ(result.final_progress.test_manifold_distance, expected.test_median);
+  }
 }
 
 TEST(AdaptTest, MinibatchRunsAreDeterministicGivenTheSeed) {
