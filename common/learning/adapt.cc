@@ -60,10 +60,12 @@ class BatchSampler {
 };
 
 // Sb.row(i) = S.row(rows[i]), ab[i] = a[rows[i]] for i < batch.
+// Sb may be null: the actions only (the rows' states are gathered in
+// another precision).
 void Gather(const ConstMatrixRef& S, const int32_t* a, const int64_t* rows, int64_t batch,
             MatrixRM* Sb, VectorI* ab) {
   for (int64_t i = 0; i < batch; ++i) {
-    Sb->row(i) = S.row(rows[i]);
+    if (Sb != nullptr) Sb->row(i) = S.row(rows[i]);
     (*ab)[i] = a[rows[i]];
   }
 }
@@ -405,7 +407,10 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
   std::mt19937_64 seeds(options.seed);
   BatchSampler train_sampler(full_train ? 0 : N, B, seeds());
   BatchSampler test_sampler(full_test ? 0 : test.size, B_test, seeds());
-  MatrixRM S_batch(full_train ? 0 : B, d), S_test_batch(full_test ? 0 : B_test, d);
+  // bfloat16: the rows of D_train rounded once, and a minibatch's gathered
+  // in that precision only.
+  const bool bf16 = options.state_precision == StatePrecision::kBfloat16;
+  MatrixRM S_batch(full_train || bf16 ? 0 : B, d), S_test_batch(full_test ? 0 : B_test, d);
   VectorI a_batch(full_train ? 0 : B), a_test_batch(full_test ? 0 : B_test);
   VectorI index_batch(full_train ? 0 : B);
   VectorF offset_batch(full_train || !layout.shared() ? 0 : B);
@@ -418,8 +423,6 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
   const bool single_pass = options.single_pass && !layout.shared();
   SinglePassWeights fused(context.pool, &workspace);
   VectorF P_now;  // single pass: P at a progress report (one buffer, reused)
-  // bfloat16: the rows of D_train rounded once, and a minibatch's gathered.
-  const bool bf16 = options.state_precision == StatePrecision::kBfloat16;
   const Bf16States S16 = bf16 ? Bf16States::From(S_train) : Bf16States();
   Bf16States S16_batch;
 
@@ -456,7 +459,7 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
     // shared by the K p-steps.
     if (!full_train) {
       const int64_t* rows = train_sampler.Next();
-      Gather(S_train, train.actions, rows, B, &S_batch, &a_batch);
+      Gather(S_train, train.actions, rows, B, bf16 ? nullptr : &S_batch, &a_batch);
       if (bf16) S16_batch.Gather(S16, rows, B);
       for (int64_t i = 0; i < B; ++i) {
         index_batch[i] = layout.index(rows[i]);

@@ -214,6 +214,17 @@ TEST(AdaptTest, FullBatchRunsAreBitwiseDeterministicAcrossThreadCounts) {
   EXPECT_EQ(first, run(nullptr));
 }
 
+// Adapt from fresh weights; the result and the weights it leaves (an
+// EXPECT failure, and an empty result, if it fails).
+std::pair<AdaptResult, VectorF> AdaptFresh(const SoftmaxPolicy& base, const Data& train,
+                                           const Data& test, const AdaptOptions& options,
+                                           const RunContext& context) {
+  ImportanceWeights weights;
+  absl::StatusOr<AdaptResult> result = Adapt(base, train.View(), test.View(), options, &weights, context);
+  EXPECT_TRUE(result.ok()) << result.status();
+  return {result.ok() ? *std::move(result) : AdaptResult(), weights.p};
+}
+
 // The single-pass p-steps are the two-pass ones in another order: equal up
 // to float rounding, with every option that changes the math, full batch
 // and minibatches.
@@ -235,11 +246,7 @@ TEST(AdaptTest, SinglePassEqualsTwoPassWithMinibatchesAndThePenalty) {
     context.pool = &pool;
     auto run = [&](bool single_pass) {
       options.single_pass = single_pass;
-      ImportanceWeights weights;
-      absl::StatusOr<AdaptResult> result =
-          Adapt(base, train.View(), test.View(), options, &weights, context);
-      EXPECT_TRUE(result.ok()) << result.status();
-      return std::make_pair(*std::move(result), weights.p);
+      return AdaptFresh(base, train, test, options, context);
     };
     const auto [one, one_p] = run(true);
     const auto [two, two_p] = run(false);
@@ -262,11 +269,7 @@ TEST(AdaptTest, Bfloat16StatesStayCloseToFloat32AndNeedPerSampleWeights) {
   RunContext context;
   auto run = [&](StatePrecision precision) {
     options.state_precision = precision;
-    ImportanceWeights weights;
-    absl::StatusOr<AdaptResult> result =
-        Adapt(base, train.View(), test.View(), options, &weights, context);
-    EXPECT_TRUE(result.ok()) << result.status();
-    return *std::move(result);
+    return AdaptFresh(base, train, test, options, context).first;
   };
   const AdaptResult f32 = run(StatePrecision::kFloat32);
   const AdaptResult bf16 = run(StatePrecision::kBfloat16);
@@ -277,6 +280,13 @@ TEST(AdaptTest, Bfloat16StatesStayCloseToFloat32AndNeedPerSampleWeights) {
   EXPECT_GT(dphi.cwiseAbs().maxCoeff(), 0.0f);
   EXPECT_LT(dphi.cwiseAbs().maxCoeff(), 0.02f * moved.cwiseAbs().maxCoeff());
   EXPECT_LT((bf16.P - f32.P).cwiseAbs().maxCoeff(), 0.02f * f32.P.maxCoeff());
+  // Minibatches gather their rows from the bfloat16 copy.
+  options.train_batch_size = 700;
+  const AdaptResult f32_batch = run(StatePrecision::kFloat32);
+  const AdaptResult bf16_batch = run(StatePrecision::kBfloat16);
+  EXPECT_LT((bf16_batch.policy.parameters() - f32_batch.policy.parameters()).cwiseAbs().maxCoeff(),
+            0.02f * (f32_batch.policy.parameters() - base.parameters()).cwiseAbs().maxCoeff());
+  options.train_batch_size = 0;
 
   options.sharing = WeightSharing::kPerTask;
   options.state_precision = StatePrecision::kBfloat16;
