@@ -51,10 +51,30 @@ target_link_libraries(metaadapt_sim_cli
   PUBLIC metaadapt::sim metaadapt::client_lib absl::strings absl::str_format absl::time
   PRIVATE metaadapt::warnings)
 
+# The experiment runner (issue 11): the paper's protocol against a running
+# server, the simulator behind the Simulator interface.
+add_library(metaadapt_experiment STATIC
+  experiment.proto
+  experiment.cc
+  simulator.cc
+)
+add_library(metaadapt::experiment ALIAS metaadapt_experiment)
+protobuf_generate(TARGET metaadapt_experiment LANGUAGE cpp
+  IMPORT_DIRS ${CMAKE_CURRENT_SOURCE_DIR} ${PROJECT_SOURCE_DIR}/proto
+  PROTOC_OUT_DIR ${CMAKE_CURRENT_BINARY_DIR})
+target_include_directories(metaadapt_experiment PUBLIC ${PROJECT_SOURCE_DIR} ${CMAKE_CURRENT_BINARY_DIR})
+target_link_libraries(metaadapt_experiment
+  PUBLIC metaadapt::sim_cli metaadapt::proto protobuf::libprotobuf absl::strings absl::str_format absl::time
+  PRIVATE metaadapt::warnings)
+target_compile_definitions(metaadapt_experiment PRIVATE
+  METAADAPT_EXPERIMENT_PLOTS_SOURCE_PATH="${CMAKE_CURRENT_SOURCE_DIR}/experiment_plots.py"
+  METAADAPT_EXPERIMENT_PLOTS_INSTALL_PATH="${METAADAPT_SIM_TASKS_INSTALL_DIR}/experiment_plots.py")
+
 add_executable(metaadapt-sim main.cc)
 target_link_libraries(metaadapt-sim PRIVATE
-  metaadapt::sim_cli absl::flags absl::flags_parse absl::flags_usage absl::flags_config
+  metaadapt::experiment metaadapt::sim_cli absl::flags absl::flags_parse absl::flags_usage absl::flags_config
   metaadapt::warnings)
 
 install(TARGETS metaadapt-sim RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
-install(FILES tasks.textproto DESTINATION ${METAADAPT_SIM_TASKS_INSTALL_DIR})
+install(FILES tasks.textproto experiment_plots.py DESTINATION ${METAADAPT_SIM_TASKS_INSTALL_DIR})
+install(DIRECTORY experiments DESTINATION ${METAADAPT_SIM_TASKS_INSTALL_DIR})

@@ -2,6 +2,9 @@
 // CliOptions and the subcommand (the first positional argument) runs from
 // cli.h.
 #include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <memory>
 #include <optional>
 #include <functional>
 #include <iostream>
@@ -15,6 +18,7 @@
 #include "common/flags.h"
 #include "absl/flags/parse.h"
 #include "client/sim/cli.h"
+#include "client/sim/experiment.h"
 #include "client/sim/record.h"
 
 ABSL_FLAG(std::string, tasks, "", "Task file (text-format TaskSet); default: the shipped tasks");
@@ -41,6 +45,9 @@ ABSL_FLAG(std::string, policy_task, kAutoPolicyTask,
 ABSL_FLAG(int64_t, policy_version, 0, "trial: policy version (0: the latest)");
 ABSL_FLAG(int, max_steps, 0, "Episode length limit in steps (0: the environment's, 1000)");
 ABSL_FLAG(std::string, episode_prefix, "", "record-expert: prefix for episode ids (e.g. a run name)");
+ABSL_FLAG(std::string, config, "", "experiment: the ExperimentConfig file (text format)");
+ABSL_FLAG(std::string, results, "", "experiment: output folder (default results/<config name>)");
+ABSL_FLAG(std::string, python, "/usr/bin/python3", "experiment: the interpreter that draws the plots (matplotlib)");
 ABSL_FLAG(double, progress_seconds, 2.0, "Print progress every N seconds in long runs (0: never)");
 
 namespace {
@@ -60,6 +67,9 @@ constexpr char kUsage[] =
     "                            one), version V (0: the latest), through the world model it\n"
     "                            was trained on; recorded as agent trial T with expert labels\n"
     "                            and overrides\n"
+    "  experiment --server=HOST:PORT --config=FILE [--results=DIR --python=/usr/bin/python3]\n"
+    "                            the paper's evaluation protocol end to end (experiment.h);\n"
+    "                            configs: client/sim/experiments/{tiny,quick,paper}.textproto\n"
     "  common: --max_steps=N (episode length limit), --tasks=FILE, --progress_seconds=S\n";
 
 }  // namespace
@@ -107,6 +117,30 @@ int main(int argc, char** argv) {
          return metaadapt::sim::RunRecord(options, std::cout, std::cerr);
        }},
       {"trial", [&] { return metaadapt::sim::RunTrial(options, std::cout, std::cerr); }},
+      {"experiment", [&]() -> absl::Status {
+         const std::string path = absl::GetFlag(FLAGS_config);
+         if (path.empty()) return absl::InvalidArgumentError("--config is required");
+         absl::StatusOr<metaadapt::sim::ExperimentConfig> config =
+             metaadapt::sim::LoadExperimentConfig(path);
+         if (!config.ok()) return config.status();
+         metaadapt::sim::SimulatorOptions sim;
+         sim.name = config->simulator();
+         sim.tasks_file = config->tasks_file().empty() ? options.tasks_path : config->tasks_file();
+         sim.server = options.server;
+         sim.max_steps = config->max_steps();
+         absl::StatusOr<std::unique_ptr<metaadapt::sim::Simulator>> simulator =
+             metaadapt::sim::MakeSimulator(sim);
+         if (!simulator.ok()) return simulator.status();
+         metaadapt::sim::ExperimentOptions run;
+         run.server = options.server;
+         run.out_dir = absl::GetFlag(FLAGS_results);
+         if (run.out_dir.empty()) run.out_dir = "results/" + config->name();
+         run.python = absl::GetFlag(FLAGS_python);
+         run.config_path = path;
+         std::filesystem::create_directories(run.out_dir);
+         std::ofstream detail(run.out_dir + "/run.log");
+         return metaadapt::sim::RunExperiment(*config, **simulator, run, std::cout, detail);
+       }},
   };
   const auto it = commands.find(positional[1]);
   if (it == commands.end()) {

@@ -15,7 +15,7 @@
 //   metaadapt-ctl train-policy --server=... [--tasks=a,b] [--policy_steps=N] [--standardize_states]
 //        TrainPolicy (theta*) on the states AUTO picks
 //   metaadapt-ctl adapt --server=... --test_task=T [--method=weighted --tasks=a,b
-//        --iterations=N --beta --gamma --scale_free_gamma --kl_weight]
+//        --iterations=N --beta --gamma --scale_free_gamma --kl_weight --objective=direction]
 //        Adapt theta* to T (on the states theta* was trained on)
 #include <algorithm>
 #include <cstdio>
@@ -64,6 +64,8 @@ ABSL_FLAG(double, beta, 0, "adapt: policy step size (0: the server's default, 0.
 ABSL_FLAG(double, gamma, 0, "adapt: p step size (0: the server's default, 0.05)");
 ABSL_FLAG(bool, scale_free_gamma, false, "adapt: step p by gamma * N");
 ABSL_FLAG(double, kl_weight, 0, "adapt: KL(P || uniform) penalty");
+ABSL_FLAG(std::string, objective, "magnitude",
+          "adapt: what the importance weights match: magnitude (the paper's J) or direction (cosine)");
 ABSL_FLAG(bool, reset_weights, false, "adapt: start from p = 0, not the task's stored weights");
 ABSL_FLAG(int64_t, policy_steps, 0, "train-policy: SGD steps (0: the server's default, 3000)");
 ABSL_FLAG(bool, standardize_states, false,
@@ -433,6 +435,12 @@ absl::Status Adapt(const std::string& target) {
   p->set_scale_free_gamma(absl::GetFlag(FLAGS_scale_free_gamma));
   p->set_kl_weight(static_cast<float>(absl::GetFlag(FLAGS_kl_weight)));
   p->set_reset_weights(absl::GetFlag(FLAGS_reset_weights));
+  const std::string objective = absl::GetFlag(FLAGS_objective);
+  if (objective != "magnitude" && objective != "direction") {
+    return absl::InvalidArgumentError(
+        absl::StrCat("--objective: '", objective, "' is not magnitude or direction"));
+  }
+  p->set_objective(objective == "direction" ? v1::MATCH_OBJECTIVE_DIRECTION : v1::MATCH_OBJECTIVE_MAGNITUDE);
   grpc::ClientContext context;
   auto reader = training->Adapt(&context, request);
   v1::JobProgress progress, last;

@@ -418,10 +418,12 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
   VectorF loss_train(B), g_test, phi_step;
   Workspace workspace;
   GradientMatcher matcher(context.pool, &workspace);
+  matcher.set_objective(options.objective);
   // Per-sample weights take the single-pass p-steps (K + 1 passes over S
   // per outer iteration); shared ones the two-pass matcher (2K + 2).
   const bool single_pass = options.single_pass && !layout.shared();
   SinglePassWeights fused(context.pool, &workspace);
+  fused.set_objective(options.objective);
   VectorF P_now;  // single pass: P at a progress report (one buffer, reused)
   const Bf16States S16 = bf16 ? Bf16States::From(S_train) : Bf16States();
   Bf16States S16_batch;
@@ -505,8 +507,12 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
       progress.elapsed_seconds = SecondsSince(start);
       if (!Report(context, progress)) return CancelledError(it);
     }
-    // phi <- phi - beta (sum_n P_n g_n(phi) + lambda g_test)   (Algorithm 1, line 24)
+    // phi <- phi - beta (c sum_n P_n g_n(phi) + lambda g_test)   (Algorithm 1, line 24;
+    // c = 1 as in the paper, c* with MatchObjective::kDirection)
     phi_step = single_pass ? fused.GtP() : matcher.GtP();
+    if (options.objective != MatchObjective::kMagnitude) {
+      phi_step *= static_cast<float>(MatchScale(options.objective, phi_step, g_test));
+    }
     if (options.lambda != 0.0f) phi_step += options.lambda * g_test;
     phi.mutable_parameters() -= options.beta * phi_step;
   }

@@ -169,6 +169,10 @@ struct AdaptOptions {
   float lambda = 0.0f;
   // WEIGHTED: minimise J + kl_weight KL(P || uniform) over p (importance_weights.h).
   float kl_weight = 0.0f;
+  // WEIGHTED: what J matches, g_test's magnitude (the paper's) or only its
+  // direction; with kDirection the phi step is c* sum_n P_n g_n
+  // (importance_weights.h, MatchObjective).
+  MatchObjective objective = MatchObjective::kMagnitude;
   // WEIGHTED: one logit per sample (the paper's), per episode or per task
   // (the training rows' episode_ids / task_ids).
   WeightSharing sharing = WeightSharing::kPerSample;

@@ -12,6 +12,36 @@ namespace metaadapt::learning {
 using internal::ForEachBlock;
 using internal::NumBlocks;
 
+absl::string_view MatchObjectiveName(MatchObjective objective) {
+  return objective == MatchObjective::kDirection ? "direction" : "magnitude";
+}
+
+double MatchResidual(MatchObjective objective, const VectorF& m, const ConstVectorRef& g, VectorF* u) {
+  if (objective == MatchObjective::kMagnitude) {
+    *u = m - g;
+    return 0.5 * u->cast<double>().squaredNorm();
+  }
+  // J = |g|^2 (1 - cos): dJ/dm = (|g| / |m|) ((m.g / |m|^2) m - g), in double.
+  const double mm = m.cast<double>().squaredNorm();
+  const double gg = g.cast<double>().squaredNorm();
+  if (mm == 0.0 || gg == 0.0) {
+    *u = -g;
+    return gg;
+  }
+  const double mg = m.cast<double>().dot(g.cast<double>());
+  const double norm_m = std::sqrt(mm), norm_g = std::sqrt(gg);
+  const double k = norm_g / norm_m;
+  *u = (static_cast<float>(k * mg / mm) * m - static_cast<float>(k) * g).eval();
+  return gg - norm_g * mg / norm_m;
+}
+
+double MatchScale(MatchObjective objective, const VectorF& m, const ConstVectorRef& g) {
+  if (objective == MatchObjective::kMagnitude) return 1.0;
+  const double mm = m.cast<double>().squaredNorm();
+  if (mm == 0.0) return 0.0;
+  return std::max(0.0, m.cast<double>().dot(g.cast<double>()) / mm);
+}
+
 absl::string_view WeightSharingName(WeightSharing sharing) {
   switch (sharing) {
     case WeightSharing::kPerSample: return "per_sample";
@@ -111,8 +141,7 @@ void GradientMatcher::Evaluate(const ConstMatrixRef& S, const ConstMatrixRef& R,
   // G^T P = [R^T diag(e) S ; R^T e] / Z: pass 1 over S.
   WeightedGradient(S, R, P_, 0.0f, &GtP_, workspace_, pool_);
   GtP_ *= static_cast<float>(1.0 / Z);
-  u_ = GtP_ - g_test;  // u = G^T P - g_test
-  J_ = 0.5 * u_.cast<double>().squaredNorm();
+  J_ = MatchResidual(objective_kind_, GtP_, g_test, &u_);  // u = G^T P - g_test (kMagnitude)
 
   // P_n = e_n / Z; sum P_n^2 and KL = sum P_n log(N P_n), log P_n = l_n - l_max - log Z.
   const double log_N = std::log(static_cast<double>(N));
@@ -412,8 +441,7 @@ void SinglePassWeights::Finish() {
   for (int a = 0; a < M; ++a) {
     for (int j = 0; j < d; ++j) last[j] -= g[int64_t{a} * d + j];
   }
-  u_ = GtP_ - g_test_;
-  J_ = 0.5 * u_.cast<double>().squaredNorm();
+  J_ = MatchResidual(objective_kind_, GtP_, g_test_, &u_);
   // KL = sum P_n log(N P_n) = W1 / Z - log Z + log N; ESS = Z^2 / W2.
   kl_ = W1 / Z - std::log(Z) + std::log(static_cast<double>(rows_));
   ess_ = W2 > 0.0 ? Z * Z / W2 : 0.0;

@@ -58,6 +58,29 @@ enum class WeightSharing {
 };
 absl::string_view WeightSharingName(WeightSharing sharing);
 
+// What P is fitted to match.
+//  - kMagnitude: J = 1/2 || G^T P - g_test ||^2, the paper's (Eq. 5).
+//  - kDirection (beyond the paper; issue 11): J = ||g_test||^2 (1 - cos(G^T P,
+//    g_test)), the minimum over a free scale c >= 0 of 1/2 || c G^T P -
+//    g_test ||^2 made smooth where c would hit 0. A convex combination of
+//    training gradients is bounded by the largest ||g_n|| while g_test is
+//    typically far larger (PAPER.md section 7), so matching the magnitude
+//    collapses P onto a few samples; matching the direction does not ask
+//    for it. With m = G^T P, dJ/dm = (||g_test|| / ||m||) (proj_m g_test -
+//    g_test), which takes the place of u = m - g_test in Eqs. 6 to 8 (and
+//    makes <P, v> = u . m = 0). The policy step then uses c* G^T P, c* =
+//    max(0, <m, g_test> / ||m||^2), the least-squares multiple of the
+//    weighted training gradient closest to g_test (MatchScale).
+enum class MatchObjective { kMagnitude, kDirection };
+absl::string_view MatchObjectiveName(MatchObjective objective);
+
+// u = dJ/dm at m = G^T P (m - g_test for kMagnitude, above for kDirection);
+// returns J. m, g: D entries; u is resized. m = 0 with kDirection: u = -g
+// (the direction to grow m in), J = ||g||^2.
+double MatchResidual(MatchObjective objective, const VectorF& m, const ConstVectorRef& g, VectorF* u);
+// The phi step's multiple of G^T P: 1 for kMagnitude, c* for kDirection.
+double MatchScale(MatchObjective objective, const VectorF& m, const ConstVectorRef& g);
+
 // How the rows of D_train map to logits.
 class WeightLayout {
  public:
@@ -117,6 +140,8 @@ class GradientMatcher {
  public:
   // pool may be null (calling thread only); workspace must outlive this.
   GradientMatcher(ThreadPool* pool, Workspace* workspace) : pool_(pool), workspace_(workspace) {}
+  // What J is (default: the paper's); applies from the next Evaluate.
+  void set_objective(MatchObjective objective) { objective_kind_ = objective; }
 
   // At P = softmax_n(l_n), l_n = p[index[n]] + offset[n] over the n rows:
   //   S: n x d, row n is s_n;  R: n x A, row n is r_n (rows sum to 0, as
@@ -146,6 +171,7 @@ class GradientMatcher {
   int64_t rows_ = 0;
   float* P_ = nullptr;  // in workspace_: P_n
   float* v_ = nullptr;  // in workspace_: v_n = (grad_P objective)_n
+  MatchObjective objective_kind_ = MatchObjective::kMagnitude;
   double J_ = 0.0;
   double kl_ = 0.0;
   double objective_ = 0.0;
@@ -196,6 +222,8 @@ class SinglePassWeights {
  public:
   // pool may be null (calling thread only); workspace must outlive this.
   SinglePassWeights(ThreadPool* pool, Workspace* workspace) : pool_(pool), workspace_(workspace) {}
+  // What J is (default: the paper's); set before Begin.
+  void set_objective(MatchObjective objective) { objective_kind_ = objective; }
 
   // S: n x d; actions: n; g_test: D = A (d + 1); index: n distinct logit
   // indices into *p (null: row n uses (*p)[n]). Writes R (n x A) and loss
@@ -274,6 +302,7 @@ class SinglePassWeights {
   // At the current P = exp(l - m_) / Z_:
   float m_ = 0.0f;
   double Z_ = 1.0;
+  MatchObjective objective_kind_ = MatchObjective::kMagnitude;
   double J_ = 0.0, kl_ = 0.0, ess_ = 0.0;
   VectorF GtP_;     // G^T P
   VectorF u_;       // u = G^T P - g_test

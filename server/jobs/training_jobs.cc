@@ -252,6 +252,14 @@ absl::StatusOr<learning::AdaptOptions> ToOptions(const v1::AdaptParameters& p, v
   o.lambda = p.lambda();
   o.kl_weight = p.kl_weight();
   o.sharing = ToSharing(p.sharing());
+  switch (p.objective()) {
+    case v1::MATCH_OBJECTIVE_UNSPECIFIED:
+    case v1::MATCH_OBJECTIVE_MAGNITUDE: o.objective = learning::MatchObjective::kMagnitude; break;
+    case v1::MATCH_OBJECTIVE_DIRECTION: o.objective = learning::MatchObjective::kDirection; break;
+    default:
+      return absl::InvalidArgumentError(
+          absl::StrCat("parameters.objective: unknown value ", static_cast<int>(p.objective())));
+  }
   switch (p.state_precision()) {
     case v1::STATE_PRECISION_UNSPECIFIED:
     case v1::STATE_PRECISION_FLOAT32: o.state_precision = learning::StatePrecision::kFloat32; break;

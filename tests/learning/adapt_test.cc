@@ -260,6 +260,46 @@ TEST(AdaptTest, SinglePassEqualsTwoPassWithMinibatchesAndThePenalty) {
   }
 }
 
+// The direction objective runs the same in both orders, and its phi step
+// is c* G^T P: with no p-steps (P uniform) one outer iteration moves phi by
+// exactly beta c* G^T P, checked against the reference's explicit G.
+TEST(AdaptTest, DirectionObjectiveSinglePassEqualsTwoPassAndStepsByTheLeastSquaresScale) {
+  const Data train = RandomData(2500, 12, 5, 36);
+  Data test = RandomData(300, 12, 5, 37);
+  test.S *= 3.0f;  // a test gradient larger than the training ones, as on image states
+  const SoftmaxPolicy base = SoftmaxPolicy::Random(5, 12, 0.2f, 38);
+  AdaptOptions options;
+  options.objective = MatchObjective::kDirection;
+  options.iterations = 6;
+  options.inner_steps = 4;
+  options.scale_free_gamma = true;
+  RunContext context;
+  auto run = [&](bool single_pass) {
+    options.single_pass = single_pass;
+    return AdaptFresh(base, train, test, options, context);
+  };
+  const auto [one, one_p] = run(true);
+  const auto [two, two_p] = run(false);
+  EXPECT_LT((one.policy.parameters() - two.policy.parameters()).cwiseAbs().maxCoeff(),
+            1e-5f * two.policy.parameters().cwiseAbs().maxCoeff());
+  EXPECT_LT((one_p - two_p).cwiseAbs().maxCoeff(), 1e-4f * (1 + two_p.cwiseAbs().maxCoeff()));
+  EXPECT_GT(two_p.cwiseAbs().maxCoeff(), 1e-3f);
+
+  options.iterations = 1;
+  options.inner_steps = 0;
+  const AdaptResult step = AdaptFresh(base, train, test, options, context).first;
+  const int A = 5, d = 12;
+  const VectorD theta = base.parameters().cast<double>();
+  const VectorD m = reference::PerSampleGradients(theta, A, d, train.S, train.a).colwise().mean().transpose();
+  const VectorD g = reference::PerSampleGradients(theta, A, d, test.S, test.a).colwise().mean().transpose();
+  const double c = std::max(0.0, m.dot(g) / m.squaredNorm());
+  ASSERT_GT(c, 0.0);
+  EXPECT_GT(std::abs(c - 1.0), 0.05) << "c* " << c;  // another step than the paper's 1 x G^T P
+  const VectorD expected = theta - double{options.beta} * c * m;
+  EXPECT_LT((step.policy.parameters().cast<double>() - expected).cwiseAbs().maxCoeff(),
+            1e-5 * expected.cwiseAbs().maxCoeff());
+}
+
 TEST(AdaptTest, Bfloat16StatesStayCloseToFloat32AndNeedPerSampleWeights) {
   const Data train = RandomData(2500, 40, 5, 16), test = RandomData(300, 40, 5, 17);
   const SoftmaxPolicy base = SoftmaxPolicy::Random(5, 40, 0.2f, 18);

@@ -264,6 +264,89 @@ TEST(GradientMatcherTest, FastGradientMatchesFastFiniteDifferences) {
   }
 }
 
+// ---------------------------------------------------------------------------
+// MatchObjective::kDirection (issue 11): J = |g|^2 (1 - cos(m, g)).
+
+TEST(MatchResidualTest, DirectionIsTheCosineCriterionWithItsGradient) {
+  std::mt19937_64 rng(5);
+  std::normal_distribution<float> normal(0.0f, 1.0f);
+  VectorF m(30), g(30);
+  for (int i = 0; i < 30; ++i) {
+    m[i] = normal(rng);
+    g[i] = 3.0f * normal(rng) + 0.5f * m[i];
+  }
+  VectorF u;
+  const double J = MatchResidual(MatchObjective::kDirection, m, g, &u);
+  // Plainly: |g|^2 (1 - cos), in double.
+  const VectorD md = m.cast<double>(), gd = g.cast<double>();
+  const double cosine = md.dot(gd) / (md.norm() * gd.norm());
+  EXPECT_NEAR(J, gd.squaredNorm() * (1 - cosine), 1e-9 * gd.squaredNorm());
+  // u = dJ/dm, by central differences in double.
+  auto J_at = [&](const VectorD& x) {
+    return gd.squaredNorm() * (1 - x.dot(gd) / (x.norm() * gd.norm()));
+  };
+  for (int i = 0; i < 30; ++i) {
+    VectorD plus = md, minus = md;
+    plus[i] += 1e-6;
+    minus[i] -= 1e-6;
+    EXPECT_NEAR(u[i], (J_at(plus) - J_at(minus)) / 2e-6, 1e-4 * u.cwiseAbs().maxCoeff()) << i;
+  }
+  // It matches the direction only: any positive multiple of m has the same J.
+  VectorF u2;
+  EXPECT_NEAR(MatchResidual(MatchObjective::kDirection, (7.0f * m).eval(), g, &u2), J, 1e-6 * J);
+  // c* minimises 1/2 |c m - g|^2 over c >= 0: checked on a fine grid.
+  const double c = MatchScale(MatchObjective::kDirection, m, g);
+  ASSERT_GT(c, 0.0);
+  auto half_sq = [&](double x) { return 0.5 * (x * md - gd).squaredNorm(); };
+  for (double x = 0.0; x < 4 * c; x += c / 200) EXPECT_LE(half_sq(c), half_sq(x) + 1e-9);
+  // Pointing away from g: c* = 0 (no step), but J still has a gradient.
+  EXPECT_EQ(MatchScale(MatchObjective::kDirection, (-m).eval(), g), 0.0);
+  MatchResidual(MatchObjective::kDirection, (-m).eval(), g, &u2);
+  EXPECT_GT(u2.norm(), 0.0f);
+  // The paper's: u = m - g, J = 1/2 |u|^2, scale 1.
+  EXPECT_NEAR(MatchResidual(MatchObjective::kMagnitude, m, g, &u2), 0.5 * (md - gd).squaredNorm(),
+              1e-5 * (md - gd).squaredNorm());
+  EXPECT_EQ(MatchScale(MatchObjective::kMagnitude, m, g), 1.0);
+}
+
+TEST(GradientMatcherTest, DirectionObjectiveGradientMatchesFiniteDifferences) {
+  const int64_t N = 40;
+  const Problem problem = MakeProblem(N, 6, 3, 78);
+  for (bool shared : {false, true}) {
+    SCOPED_TRACE(shared ? "per episode" : "per sample");
+    const std::vector<int32_t> groups = UnevenGroups(N, 6);
+    ASSERT_OK_AND_ASSIGN(WeightLayout layout,
+                         WeightLayout::Make(shared ? WeightSharing::kPerEpisode : WeightSharing::kPerSample,
+                                            groups.data(), N));
+    VectorF p = RandomLogits(layout.num_logits(), 1.0, 9).cast<float>();
+    const int32_t* index = shared ? layout.group_of().data() : nullptr;
+    const float* offset = shared ? layout.offsets().data() : nullptr;
+    Workspace workspace;
+    GradientMatcher matcher(nullptr, &workspace);
+    matcher.set_objective(MatchObjective::kDirection);
+    auto objective = [&](const VectorF& logits) {
+      matcher.Evaluate(problem.S, problem.R, problem.g_test_f, index, offset, logits, 0.1f, false);
+      return matcher.objective();
+    };
+    matcher.Evaluate(problem.S, problem.R, problem.g_test_f, index, offset, p, 0.1f, true);
+    // J against the reference's explicit G.
+    const VectorD offsets = shared ? VectorD(layout.offsets().cast<double>()) : VectorD();
+    const VectorD P = reference::RowWeights(p.cast<double>(), N, index, shared ? offsets.data() : nullptr);
+    const VectorD m = problem.G.transpose() * P;
+    const double cosine = m.dot(problem.g_test) / (m.norm() * problem.g_test.norm());
+    EXPECT_NEAR(matcher.J(), problem.g_test.squaredNorm() * (1 - cosine), 1e-4 * problem.g_test.squaredNorm());
+    const VectorF grad = matcher.grad_p();
+    const float h = 1e-2f;
+    for (int64_t k = 0; k < p.size(); ++k) {
+      VectorF plus = p, minus = p;
+      plus[k] += h;
+      minus[k] -= h;
+      const double fd = (objective(plus) - objective(minus)) / (2 * h);
+      EXPECT_NEAR(grad[k], fd, 2e-3 * (std::abs(fd) + grad.cwiseAbs().maxCoeff())) << "logit " << k;
+    }
+  }
+}
+
 TEST(GradientMatcherTest, IsBitwiseDeterministicAndThreadCountIndependent) {
   const Problem problem = MakeProblem(5000, 40, 5, 9);
   const VectorF p = RandomLogits(5000, 1.0, 10).cast<float>();

@@ -20,3 +20,12 @@ add_dependencies(sim_trial_test metaadapt-server)
 # executable, not a ctest test (it prints figures, it does not assert).
 add_executable(sim_bench ${CMAKE_SOURCE_DIR}/tests/bench/sim_bench.cc)
 target_link_libraries(sim_bench PRIVATE metaadapt::sim metaadapt::warnings)
+
+# The experiment runner: config validation, and the tiny scale end to end
+# (the metaadapt-sim binary against the real server).
+metaadapt_test(experiment_test SOURCES experiment_test.cc LIBS metaadapt::experiment)
+add_dependencies(experiment_test metaadapt-server metaadapt-sim)
+target_compile_definitions(experiment_test PRIVATE
+  METAADAPT_SIM_BINARY="$<TARGET_FILE:metaadapt-sim>"
+  METAADAPT_EXPERIMENTS_DIR="${PROJECT_SOURCE_DIR}/client/sim/experiments"
+  METAADAPT_TINY_CONFIG="${PROJECT_SOURCE_DIR}/client/sim/experiments/tiny.textproto")

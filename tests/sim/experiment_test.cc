@@ -1,0 +1,238 @@
+// The experiment runner (client/sim/experiment.h).
+//
+// Config validation against the real car-racing simulator's tasks: every
+// field it refuses is named. Then the `tiny` scale end to end: the real
+// metaadapt-sim binary's `experiment` subcommand against a real server on
+// loopback with a temporary SQLite file; every artifact is checked to be
+// produced and well-formed (this does not judge the science).
+#include "client/sim/experiment.h"
+
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <map>
+#include <set>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include <gmock/gmock.h>
+#include <google/protobuf/util/message_differencer.h>
+#include <gtest/gtest.h>
+
+#include "absl/strings/str_cat.h"
+#include "absl/strings/str_join.h"
+#include "absl/strings/str_split.h"
+#include "tests/testing/server_process.h"
+#include "tests/testing/status_matchers.h"
+
+namespace metaadapt::sim {
+namespace {
+
+using ::metaadapt::testing::StatusIs;
+using ::testing::HasSubstr;
+using ::testing::Not;
+
+std::string ReadFile(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  std::stringstream s;
+  s << in.rdbuf();
+  return s.str();
+}
+
+std::unique_ptr<Simulator> CarRacing() {
+  absl::StatusOr<std::unique_ptr<Simulator>> sim = MakeSimulator({});
+  EXPECT_TRUE(sim.ok()) << sim.status();
+  return sim.ok() ? *std::move(sim) : nullptr;
+}
+
+ExperimentConfig Tiny() {
+  absl::StatusOr<ExperimentConfig> config = LoadExperimentConfig(METAADAPT_TINY_CONFIG);
+  EXPECT_TRUE(config.ok()) << config.status();
+  return config.ok() ? *config : ExperimentConfig();
+}
+
+TEST(ExperimentConfigTest, TheShippedConfigsAreValid) {
+  const std::unique_ptr<Simulator> sim = CarRacing();
+  ASSERT_NE(sim, nullptr);
+  for (const char* name : {"tiny", "quick", "paper"}) {
+    SCOPED_TRACE(name);
+    ASSERT_OK_AND_ASSIGN(ExperimentConfig config,
+                         LoadExperimentConfig(absl::StrCat(METAADAPT_EXPERIMENTS_DIR, "/", name, ".textproto")));
+    EXPECT_OK(ValidateExperimentConfig(config, *sim));
+    EXPECT_EQ(config.name(), name);
+  }
+}
+
+TEST(ExperimentConfigTest, RefusesBadFieldsNamingThem) {
+  const std::unique_ptr<Simulator> sim = CarRacing();
+  ASSERT_NE(sim, nullptr);
+  struct Case {
+    std::function<void(ExperimentConfig&)> edit;
+    std::string message;
+  };
+  const std::vector<Case> cases = {
+      {[](ExperimentConfig& c) { c.set_name("a b"); }, "name:"},
+      {[](ExperimentConfig& c) { c.set_simulator("pong"); }, "simulator:"},
+      {[](ExperimentConfig& c) { c.set_train_tasks(0, "night"); }, "train_tasks[0]: 'night' is a SPLIT_TEST task"},
+      {[](ExperimentConfig& c) { c.add_test_tasks("atlantis"); }, "test_tasks[1]: no task 'atlantis'"},
+      {[](ExperimentConfig& c) { c.add_seeds(1); }, "seeds[2]: repeated"},
+      {[](ExperimentConfig& c) { c.set_expert_episodes_per_task(0); }, "expert_episodes_per_task:"},
+      {[](ExperimentConfig& c) { c.set_trials(0); }, "trials:"},
+      {[](ExperimentConfig& c) { c.set_adapt_iterations(0); }, "adapt_iterations:"},
+      {[](ExperimentConfig& c) { c.add_evaluate_after(3); }, "evaluate_after[2]: must be in [1, trials = 2]"},
+      {[](ExperimentConfig& c) { c.set_evaluate_after(1, 1); }, "evaluate_after[1]: must be increasing"},
+      {[](ExperimentConfig& c) { c.clear_arms(); }, "arms: empty"},
+      {[](ExperimentConfig& c) { c.mutable_arms(1)->set_name("dagger"); }, "arms[1].name: 'dagger' repeated"},
+      {[](ExperimentConfig& c) { c.mutable_arms(0)->set_name("Upper"); }, "arms[0].name:"},
+      {[](ExperimentConfig& c) { c.mutable_arms(2)->clear_method(); }, "arms[2].method: unset"},
+      {[](ExperimentConfig& c) { c.mutable_arms(2)->mutable_parameters()->set_iterations(5); },
+       "arms[2].parameters.iterations: must be 0"},
+  };
+  for (const Case& c : cases) {
+    ExperimentConfig config = Tiny();
+    ASSERT_OK(ValidateExperimentConfig(config, *sim));
+    c.edit(config);
+    EXPECT_THAT(ValidateExperimentConfig(config, *sim),
+                StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr(c.message)));
+  }
+  EXPECT_THAT(ParseExperimentConfig("name: \"x\"\ntrials: \"two\"\n").status(),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("line 2")));
+  EXPECT_THAT(LoadExperimentConfig("/nonexistent/config.textproto").status(),
+              StatusIs(absl::StatusCode::kNotFound, HasSubstr("/nonexistent/config.textproto")));
+}
+
+// A CSV file as rows of fields (header first); quoted fields are not used
+// by the columns checked here.
+std::vector<std::vector<std::string>> ReadCsv(const std::string& path) {
+  std::vector<std::vector<std::string>> rows;
+  std::istringstream in(ReadFile(path));
+  std::string line;
+  while (std::getline(in, line)) rows.push_back(absl::StrSplit(line, ','));
+  return rows;
+}
+
+std::map<std::string, int> Columns(const std::vector<std::string>& header) {
+  std::map<std::string, int> c;
+  for (size_t i = 0; i < header.size(); ++i) c[header[i]] = static_cast<int>(i);
+  return c;
+}
+
+TEST(ExperimentTest, TinyRunProducesEveryArtifactWellFormed) {
+  const std::string dir = testing::MakeTempDir("metaadapt-experiment");
+  testing::ServerProcess server(METAADAPT_SERVER_BINARY, dir + "/db.sqlite",
+                                std::vector<std::string>{"--job_threads=1"});
+  ASSERT_OK(server.Start());
+  const std::string out = dir + "/results";
+  const std::string command = absl::StrCat(METAADAPT_SIM_BINARY, " experiment --server=", server.address(),
+                                           " --config=", METAADAPT_TINY_CONFIG, " --results=", out, " 2>&1");
+  FILE* pipe = ::popen(command.c_str(), "r");
+  ASSERT_NE(pipe, nullptr);
+  std::string printed;
+  char buffer[4096];
+  while (size_t n = std::fread(buffer, 1, sizeof(buffer), pipe)) printed.append(buffer, n);
+  const int rc = ::pclose(pipe);
+  ASSERT_EQ(rc, 0) << printed << "\nserver log:\n" << server.ReadLog();
+  EXPECT_THAT(printed, HasSubstr("done in"));
+
+  const ExperimentConfig config = Tiny();
+  const std::vector<std::string> arms = {"dagger", "finetune", "weighted-paper"};
+
+  // results.csv: every evaluation cell, per seed, arm and trial count, an
+  // accuracy in [0, 1]; every value finite.
+  const auto results = ReadCsv(out + "/results.csv");
+  ASSERT_GT(results.size(), 1u);
+  EXPECT_EQ(absl::StrJoin(results[0], ","), "table,seed,task,arm,trials,metric,value");
+  std::set<std::string> cells;
+  for (size_t i = 1; i < results.size(); ++i) {
+    ASSERT_EQ(results[i].size(), 7u) << absl::StrJoin(results[i], ",");
+    const double v = std::stod(results[i][6]);
+    EXPECT_TRUE(std::isfinite(v)) << absl::StrJoin(results[i], ",");
+    if (results[i][0] == "evaluation" && results[i][5] == "accuracy") {
+      EXPECT_GE(v, 0.0);
+      EXPECT_LE(v, 1.0);
+      cells.insert(absl::StrCat(results[i][1], "/", results[i][2], "/", results[i][3], "/", results[i][4]));
+    }
+  }
+  for (uint64_t seed : config.seeds()) {
+    for (const std::string& arm : arms) {
+      for (int trials : {0, 1, 2}) {
+        EXPECT_EQ(cells.count(absl::StrCat(seed, "/night/", arm, "/", trials)), 1u)
+            << "seed " << seed << " " << arm << " after " << trials;
+      }
+    }
+  }
+
+  // episodes.csv: each phase's episodes, as many as the config asks for.
+  const auto episodes = ReadCsv(out + "/episodes.csv");
+  ASSERT_FALSE(episodes.empty());
+  const auto ec = Columns(episodes[0]);
+  std::map<std::string, int> per_phase;
+  for (size_t i = 1; i < episodes.size(); ++i) {
+    ++per_phase[episodes[i][ec.at("phase")]];
+    EXPECT_GT(std::stoi(episodes[i][ec.at("steps")]), 0);
+    EXPECT_LE(std::stoi(episodes[i][ec.at("steps")]), config.max_steps());
+  }
+  const int seeds = config.seeds_size();
+  EXPECT_EQ(per_phase["expert"], seeds * 2 * config.expert_episodes_per_task());
+  EXPECT_EQ(per_phase["dagger"], seeds * 2 * config.dagger_rounds());
+  EXPECT_EQ(per_phase["trial"], seeds * 3 * config.trials());
+  // theta* and each arm after 1 and 2 trials, on every evaluation seed.
+  EXPECT_EQ(per_phase["evaluation"], seeds * (1 + 3 * 2) * config.evaluation_episodes());
+
+  // weights.csv: the weighted arm's P after each trial, first seed only; P
+  // sums to 1 over the training samples, each of which has a position.
+  const auto weights = ReadCsv(out + "/weights.csv");
+  const auto positions = ReadCsv(out + "/positions.csv");
+  ASSERT_GT(weights.size(), 1u);
+  ASSERT_GT(positions.size(), 1u);
+  std::set<std::string> where;
+  for (size_t i = 1; i < positions.size(); ++i) where.insert(positions[i][2] + "/" + positions[i][3]);
+  const auto wc = Columns(weights[0]);
+  std::map<std::string, double> mass;
+  std::map<std::string, int> rows;
+  for (size_t i = 1; i < weights.size(); ++i) {
+    EXPECT_EQ(weights[i][wc.at("seed")], "1");
+    EXPECT_EQ(weights[i][wc.at("arm")], "weighted-paper");
+    mass[weights[i][wc.at("trial")]] += std::stod(weights[i][wc.at("P")]);
+    ++rows[weights[i][wc.at("trial")]];
+    EXPECT_EQ(where.count(weights[i][wc.at("episode_id")] + "/" + weights[i][wc.at("step")]), 1u)
+        << "no position for " << weights[i][wc.at("episode_id")] << " step " << weights[i][wc.at("step")];
+  }
+  ASSERT_EQ(mass.size(), 2u);
+  for (const auto& [trial, m] : mass) EXPECT_NEAR(m, 1.0, 1e-3) << "trial " << trial;
+  EXPECT_EQ(rows["1"], rows["2"]);  // D_train is the same for both trials
+
+  // The Adapt loss curves and the overrides' steps.
+  EXPECT_GT(ReadCsv(out + "/adapt_progress.csv").size(), 1u);
+  EXPECT_FALSE(ReadCsv(out + "/overrides.csv").empty());
+
+  // results.md: Table I with every arm and no empty cell; the verdicts.
+  const std::string md = ReadFile(out + "/results.md");
+  EXPECT_THAT(md, HasSubstr("## Table I: accuracy after n trials"));
+  for (const std::string& arm : arms) EXPECT_THAT(md, HasSubstr("| " + arm + " |"));
+  const std::string table = md.substr(md.find("## Table I"), md.find("## Overrides") - md.find("## Table I"));
+  EXPECT_THAT(table, Not(HasSubstr("n/a")));
+  EXPECT_THAT(table, HasSubstr("21.5 ± 5.1"));  // the paper's numbers beside ours
+  EXPECT_THAT(md, HasSubstr("The paper's ordering (weighted-paper > fine-tune > DAgger) holds in"));
+  EXPECT_THAT(md, HasSubstr("| total |"));
+
+  // The config as run parses back to what was given.
+  ASSERT_OK_AND_ASSIGN(ExperimentConfig as_run, ParseExperimentConfig(ReadFile(out + "/config.textproto")));
+  EXPECT_TRUE(google::protobuf::util::MessageDifferencer::Equals(as_run, config));
+
+  // The plots: PNGs, referenced from results.md.
+  for (const std::string png : {"accuracy_vs_trials.png", "cumulative_overrides.png", "loss_curves.png",
+                                "p_on_track_night_weighted-paper.png", "p_across_trials_night_weighted-paper.png",
+                                "p_mass_per_task.png"}) {
+    const std::string bytes = ReadFile(out + "/" + png);
+    ASSERT_GT(bytes.size(), 1000u) << png << "\n" << ReadFile(out + "/plots.log");
+    EXPECT_EQ(bytes.substr(1, 3), "PNG") << png;
+    EXPECT_THAT(md, HasSubstr("](" + png + ")"));
+  }
+  std::filesystem::remove_all(dir);
+}
+
+}  // namespace
+}  // namespace metaadapt::sim
