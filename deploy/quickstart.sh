@@ -3,15 +3,14 @@
 # missing, builds Release, and runs the main job against an embedded SQLite
 # database under ./var/.
 #
-# The main job, until the experiment runner lands: start metaadapt-server,
-# record synthetic episodes (64x64 PNG frames, expert labels, overrides)
-# through the real API with the client library's Recorder, record expert
-# laps of each car-racing train task with metaadapt-sim, train the world
-# model (V, M) on them and save its reconstruction sheet, train theta* on
-# the world model's states, run a supervised trial on a test task with that
-# policy driving through the client Agent, train theta* and adapt it to a
-# test task with each method on synthetic feature vectors, print the
-# server's stats, and stop the server cleanly with SIGTERM.
+# The main job: start metaadapt-server, then the experiment runner's quick
+# scale (client/sim/experiments/quick.textproto): the paper's protocol end
+# to end through the real API (expert laps on the six train tasks, the
+# world model, theta* with a DAgger round, five supervised trials on the
+# unseen 'night' task per method, each followed by that method's Adapt,
+# and evaluations on held-out seeds), writing results/quick-<run id>/
+# (results.md, results.csv, plots); then print the server's stats and stop
+# it cleanly with SIGTERM.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 deploy/install_deps.sh
@@ -37,31 +36,15 @@ address=127.0.0.1:$(cat "$port_file")
 echo "quickstart: metaadapt-server on $address, database $db"
 
 "$bin/client/tools/metaadapt-ctl" wait --server="$address" --timeout_s=30
-"$bin/client/tools/metaadapt-ctl" demo --server="$address" --episodes=3 --steps=200
-echo "quickstart: one expert lap on each car-racing train task, recorded through the same API"
-"$bin/client/sim/metaadapt-sim" record-expert --server="$address" --split=train --episodes=1 \
-  --episode_prefix="quickstart-$(date +%s)-" --progress_seconds=0
-sim_train=classic,classic-bright,dusk,meadow,asphalt,spring
-echo "quickstart: the world model (V, then M) on those expert frames; the sheet shows frames over their decodings"
-# 6 epochs of batch 32 at Adam 1e-3 (World Models' 1e-4 needs many more
-# steps than one lap per task gives) take about 80 s on 2 cores.
-"$bin/client/tools/metaadapt-ctl" train-world-model --server="$address" --tasks="$sim_train" \
-  --vae_epochs="${METAADAPT_QUICKSTART_VAE_EPOCHS:-6}" --vae_batch_size=32 --vae_learning_rate=0.001 \
-  --mdn_epochs="${METAADAPT_QUICKSTART_MDN_EPOCHS:-10}"
-"$bin/client/tools/metaadapt-ctl" world-model --server="$address" --sheet=var/reconstruction_sheet.png \
-  | grep -E '"version"|"stateDim"|"finalReconstructionLoss"|"finalMdnNll"|"frames"|parameters:|sheet'
-echo "quickstart: theta* on the world model's states of the car-racing demonstrations"
-"$bin/client/tools/metaadapt-ctl" train-policy --server="$address" --tasks="$sim_train" --policy_steps=5000 \
-  --alpha=0.05
-echo "quickstart: a supervised trial on the unseen 'night' task, theta* driving through the client Agent"
-"$bin/client/sim/metaadapt-sim" trial --server="$address" --task=night --policy_task= --episodes=1 \
-  --progress_seconds=0
-echo "quickstart: theta* and its adaptation to a test task (synthetic feature-vector demonstrations)"
-"$bin/client/tools/metaadapt-ctl" adapt-demo --server="$address"
+run_id=$(date -u +%Y%m%dT%H%M%S)
+results=${METAADAPT_RESULTS:-results/quick-$run_id}
+echo "quickstart: the experiment runner, quick scale, run $run_id -> $results"
+"$bin/client/sim/metaadapt-sim" experiment --server="$address" \
+  --config=client/sim/experiments/quick.textproto --run_id="$run_id" --results="$results"
 echo "quickstart: server stats"
 "$bin/client/tools/metaadapt-ctl" stats --server="$address"
 
 kill -TERM $server_pid
 wait $server_pid
 trap - EXIT
-echo "quickstart: done (database kept at $db)"
+echo "quickstart: done: $results/results.md (database kept at $db)"

@@ -11,6 +11,8 @@
 #include <fstream>
 #include <functional>
 #include <map>
+#include <numeric>
+#include <random>
 #include <set>
 #include <sstream>
 #include <vector>
@@ -113,7 +115,7 @@ class Outputs {
     if (ec) return absl::UnavailableError(absl::StrCat("out_dir: cannot create '", dir, "': ", ec.message()));
     RETURN_IF_ERROR(OpenCsv("episodes.csv", &episodes_,
                             "seed,phase,task,arm,trial,episode_id,env_seed,steps,accuracy,agent_steps,"
-                            "agent_accuracy,overrides,progress,reward"));
+                            "agent_accuracy,overrides,progress,reward,labels"));
     RETURN_IF_ERROR(OpenCsv("overrides.csv", &overrides_, "seed,task,arm,trial,episode_id,step,time_step"));
     RETURN_IF_ERROR(OpenCsv("adapt_progress.csv", &adapt_,
                             "seed,task,arm,trial,iteration,j,weighted_train_loss,test_loss,"
@@ -187,6 +189,30 @@ absl::StatusOr<v1::JobProgress> Drain(grpc::ClientReader<v1::JobProgress>& reade
   return last;
 }
 
+}  // namespace
+
+double Auroc(const std::vector<double>& high, const std::vector<double>& low) {
+  std::vector<std::pair<double, int>> all;
+  all.reserve(high.size() + low.size());
+  for (double x : high) all.emplace_back(x, 1);
+  for (double y : low) all.emplace_back(y, 0);
+  std::sort(all.begin(), all.end());
+  double rank_sum = 0.0;  // ranks of `high`, 1-based, ties at their mean rank
+  for (size_t i = 0; i < all.size();) {
+    size_t j = i;
+    while (j < all.size() && all[j].first == all[i].first) ++j;
+    const double mean_rank = 0.5 * static_cast<double>(i + 1 + j);
+    for (size_t k = i; k < j; ++k) {
+      if (all[k].second == 1) rank_sum += mean_rank;
+    }
+    i = j;
+  }
+  const double n = static_cast<double>(high.size()), m = static_cast<double>(low.size());
+  return (rank_sum - n * (n + 1) / 2) / (n * m);
+}
+
+namespace {
+
 struct Aggregate {
   int64_t steps = 0, agreements = 0, agent_steps = 0, agent_agreements = 0, overrides = 0;
   double progress = 0.0, reward = 0.0;
@@ -208,7 +234,12 @@ class Runner {
  public:
   Runner(const ExperimentConfig& config, Simulator& sim, const ExperimentOptions& options,
          std::ostream& progress, std::ostream& log)
-      : config_(config), sim_(sim), options_(options), progress_(progress), log_(log) {}
+      : config_(config),
+        sim_(sim),
+        options_(options),
+        progress_(progress),
+        log_(log),
+        run_(options.run_id.empty() ? config.name() : absl::StrCat(config.name(), "-", options.run_id)) {}
 
   absl::Status Run() {
     start_ = absl::Now();
@@ -229,9 +260,9 @@ class Runner {
         test_tasks_.push_back(t.name);
       }
     }
-    Say(absl::StrFormat("experiment %s on %s: %d train tasks, %d test tasks, %d arms, %d seed(s), %d trials, "
+    Say(absl::StrFormat("experiment %s (server tasks %s.s<seed>.*) on %s: %d train tasks, %d test tasks, %d arms, %d seed(s), %d trials, "
                         "tau^ = %d; outputs in %s",
-                        config_.name(), sim_.name(), train_tasks_.size(), test_tasks_.size(),
+                        config_.name(), run_, sim_.name(), train_tasks_.size(), test_tasks_.size(),
                         config_.arms_size(), config_.seeds_size(), config_.trials(),
                         config_.adapt_iterations(), options_.out_dir));
     for (int i = 0; i < config_.seeds_size(); ++i) {
@@ -259,13 +290,13 @@ class Runner {
     log_ << line << "\n";
   }
   std::string TrainName(uint64_t seed, const std::string& task) const {
-    return absl::StrCat(config_.name(), ".s", seed, ".", task);
+    return absl::StrCat(run_, ".s", seed, ".", task);
   }
   std::string ArmName(uint64_t seed, const std::string& task, const ExperimentArm& arm) const {
-    return absl::StrCat(config_.name(), ".s", seed, ".", task, ".", arm.name());
+    return absl::StrCat(run_, ".s", seed, ".", task, ".", arm.name());
   }
   std::string StripPrefix(uint64_t seed, const std::string& server_task) const {
-    const std::string prefix = absl::StrCat(config_.name(), ".s", seed, ".");
+    const std::string prefix = absl::StrCat(run_, ".s", seed, ".");
     return absl::StartsWith(server_task, prefix) ? server_task.substr(prefix.size()) : server_task;
   }
   void Time(const std::string& phase, absl::Time since) { phase_seconds_[phase] += Seconds(since); }
@@ -280,7 +311,7 @@ class Runner {
                                                                        o.agent_steps
                                                                  : 0.0)
                      << ',' << o.overrides << ',' << absl::StrFormat("%.6f", o.progress) << ','
-                     << absl::StrFormat("%.4f", o.reward) << '\n';
+                     << absl::StrFormat("%.4f", o.reward) << ',' << (o.corrupted ? "corrupted" : "clean") << '\n';
     }
     out_.episodes_.flush();
   }
@@ -346,20 +377,41 @@ class Runner {
     // 1. Expert demonstrations.
     absl::Time t0 = absl::Now();
     int64_t expert_steps = 0;
+    // Corrupted demonstrations: round(fraction x count) of them, drawn per seed.
+    const int per_task = config_.expert_episodes_per_task();
+    const int demos = static_cast<int>(train_tasks_.size()) * per_task;
+    std::vector<bool> corrupt(static_cast<size_t>(demos), false);
+    {
+      const int count = static_cast<int>(std::lround(config_.label_noise_fraction() * demos));
+      std::vector<int> order(static_cast<size_t>(demos));
+      std::iota(order.begin(), order.end(), 0);
+      std::mt19937_64 rng(ExpertSeed(seed, 9999));
+      std::shuffle(order.begin(), order.end(), rng);
+      for (int k = 0; k < count; ++k) corrupt[static_cast<size_t>(order[static_cast<size_t>(k)])] = true;
+    }
+    corrupted_episodes_.clear();
     for (size_t i = 0; i < train_tasks_.size(); ++i) {
-      EpisodePlan plan;
-      plan.task = train_tasks_[i];
-      plan.server_task = train_names[i];
-      for (int e = 0; e < config_.expert_episodes_per_task(); ++e) plan.seeds.push_back(ExpertSeed(seed, e));
-      plan.episode_prefix = "expert-";
-      plan.keep_positions = dump;
-      ASSIGN_OR_RETURN(std::vector<EpisodeOutcome> outcomes, Drive(plan, nullptr));
-      LogEpisodes(seed, "expert", train_tasks_[i], "expert", 0, outcomes);
-      WritePositions(seed, train_tasks_[i], outcomes);
-      for (const EpisodeOutcome& o : outcomes) expert_steps += o.steps;
+      for (int e = 0; e < per_task; ++e) {
+        EpisodePlan plan;
+        plan.task = train_tasks_[i];
+        plan.server_task = train_names[i];
+        plan.seeds = {ExpertSeed(seed, e)};
+        plan.episode_prefix = "expert-";
+        plan.keep_positions = dump;
+        plan.corrupt_labels = corrupt[i * static_cast<size_t>(per_task) + static_cast<size_t>(e)];
+        plan.corruption_seed = ExpertSeed(seed, 5000 + static_cast<int>(i) * per_task + e);
+        ASSIGN_OR_RETURN(std::vector<EpisodeOutcome> outcomes, Drive(plan, nullptr));
+        LogEpisodes(seed, "expert", train_tasks_[i], "expert", 0, outcomes);
+        WritePositions(seed, train_tasks_[i], outcomes);
+        for (const EpisodeOutcome& o : outcomes) {
+          expert_steps += o.steps;
+          if (o.corrupted) corrupted_episodes_.insert(o.episode_id);
+        }
+      }
     }
     Time("1 expert demonstrations", t0);
-    Say(absl::StrFormat("seed %d: %d expert steps on %d train tasks", seed, expert_steps, train_names.size()));
+    Say(absl::StrFormat("seed %d: %d expert steps on %d train tasks (%d of %d demonstrations with corrupted labels)",
+                        seed, expert_steps, train_names.size(), corrupted_episodes_.size(), demos));
 
     // 2. The world model.
     t0 = absl::Now();
@@ -577,13 +629,22 @@ class Runner {
     request.set_test_task(server_task);
     request.set_limit(dump ? 0 : 1);
     request.set_audit_size(1);
+    const bool noisy = !corrupted_episodes_.empty();
+    if (noisy) request.set_limit(0);
     auto reader = models_->GetImportanceWeights(&context, request);
     v1::ImportanceWeightsChunk chunk;
     v1::WeightsSummary summary;
+    std::vector<double> clean_p, corrupted_p;
     while (reader->Read(&chunk)) {
       if (chunk.has_summary()) {
         summary = chunk.summary();
-      } else if (dump) {
+        continue;
+      }
+      if (noisy) {
+        (corrupted_episodes_.count(chunk.weight().episode_id()) > 0 ? corrupted_p : clean_p)
+            .push_back(chunk.weight().weight());
+      }
+      if (dump) {
         const v1::ImportanceWeight& w = chunk.weight();
         out_.weights_ << seed << ',' << task << ',' << arm.name() << ',' << trial << ',' << Csv(w.episode_id())
                       << ',' << w.step_index() << ',' << StripPrefix(seed, w.task()) << ','
@@ -592,6 +653,18 @@ class Runner {
     }
     RETURN_IF_ERROR(FromGrpcStatus(reader->Finish()));
     out_.weights_.flush();
+    if (noisy && !clean_p.empty() && !corrupted_p.empty()) {
+      auto add = [&](const std::string& metric, double v) {
+        out_.Add({"label_noise", seed, task, arm.name(), trial, metric, v});
+      };
+      const double clean_mean = std::accumulate(clean_p.begin(), clean_p.end(), 0.0) / clean_p.size();
+      const double corrupted_mean = std::accumulate(corrupted_p.begin(), corrupted_p.end(), 0.0) / corrupted_p.size();
+      add("mean_p_clean", clean_mean);
+      add("mean_p_corrupted", corrupted_mean);
+      add("mass_corrupted", corrupted_mean * corrupted_p.size());
+      add("sample_share_corrupted", static_cast<double>(corrupted_p.size()) / (clean_p.size() + corrupted_p.size()));
+      add("auroc_clean_above_corrupted", Auroc(clean_p, corrupted_p));
+    }
     std::string best;
     double best_mass = -1.0;
     for (const auto& [train_task, mass] : summary.mass_per_task()) {
@@ -715,11 +788,45 @@ class Runner {
     return md.str();
   }
 
+  // Claim 1: with corrupted demonstrations, do they get less P?
+  std::string LabelNoiseText() const {
+    if (config_.label_noise_fraction() <= 0.0f) {
+      return "- Robustness to corrupted labels: not measured in this run (label_noise_fraction 0; the "
+             "quick-noise and paper configs measure it).\n";
+    }
+    std::ostringstream md;
+    md << "- Robustness to corrupted labels: " << absl::StrFormat("%.0f", 100 * config_.label_noise_fraction())
+       << " % of the expert demonstrations were recorded with every label replaced by another action. After the "
+          "last trial:\n\n| test task | arm | share of samples corrupted | P mass on them | mean P clean / "
+          "corrupted | AUROC (P ranks clean above corrupted) | verdict |\n|---|---|---|---|---|---|---|\n";
+    const int t = config_.trials();
+    for (const std::string& task : test_tasks_) {
+      for (const ExperimentArm& arm : config_.arms()) {
+        const std::vector<double> auroc = out_.Values("label_noise", task, arm.name(), t, "auroc_clean_above_corrupted");
+        if (auroc.empty()) continue;
+        const MeanStd a = Summarize(auroc);
+        const MeanStd share = Summarize(out_.Values("label_noise", task, arm.name(), t, "sample_share_corrupted"));
+        const MeanStd mass = Summarize(out_.Values("label_noise", task, arm.name(), t, "mass_corrupted"));
+        const MeanStd clean = Summarize(out_.Values("label_noise", task, arm.name(), t, "mean_p_clean"));
+        const MeanStd bad = Summarize(out_.Values("label_noise", task, arm.name(), t, "mean_p_corrupted"));
+        md << "| " << task << " | " << arm.name() << " | " << absl::StrFormat("%.2f", share.mean) << " | "
+           << Cell("label_noise", task, arm.name(), t, "mass_corrupted", 1.0, "%.3f") << " | "
+           << absl::StrFormat("%.2f", bad.mean > 0 ? clean.mean / bad.mean : 0.0) << " | "
+           << Cell("label_noise", task, arm.name(), t, "auroc_clean_above_corrupted", 1.0, "%.3f") << " | "
+           << (mass.mean < share.mean && a.mean > 0.5 ? "corrupted samples get less P" : "corrupted samples do NOT get less P")
+           << " |\n";
+      }
+    }
+    md << "\nThe accuracies above are this run's with the corrupted D_train; compare them with a clean run's.\n\n";
+    return md.str();
+  }
+
   absl::Status WriteMarkdown(const std::string& plots) {
     std::ostringstream md;
     md << "# Experiment " << config_.name() << "\n\n";
     if (!config_.description().empty()) md << config_.description() << "\n\n";
-    md << "Simulator " << sim_.name() << "; config `" << options_.config_path << "` (as run: config.textproto); "
+    md << "Run `" << run_ << "` (server tasks `" << run_ << ".s<seed>.<task>[.<arm>]`); simulator " << sim_.name()
+       << "; config `" << options_.config_path << "` (as run: config.textproto); "
        << config_.seeds_size() << " seed(s): " << absl::StrJoin(config_.seeds(), ", ") << "; train tasks "
        << absl::StrJoin(train_tasks_, ", ") << "; test tasks " << absl::StrJoin(test_tasks_, ", ") << "; "
        << config_.expert_episodes_per_task() << " expert episode(s) per train task, " << config_.dagger_rounds()
@@ -780,8 +887,9 @@ class Runner {
        << config_.weight_dump_seeds() << " seed(s)), drawn along the trajectories in p_on_track_*.png and across "
           "trials in p_across_trials_*.png; the P mass per train task is in results.csv (metric mass:<task>) and "
           "p_mass_per_task.png.\n"
-       << "- Robustness to 50 % corrupted labels, and one iteration of adaptation on a train task: not measured by "
-          "this runner yet (no verdict).\n\n";
+       << LabelNoiseText()
+       << "- One iteration of adaptation on a train task improving theta* there: not measured by this runner yet "
+          "(no verdict).\n\n";
 
     md << "## Plots\n\nPlots: " << plots << ".\n\n";
     if (fs::exists(out_.Path("plots.log"))) {
@@ -811,8 +919,12 @@ class Runner {
   Outputs out_;
   std::unique_ptr<v1::TrainingService::Stub> training_;
   std::unique_ptr<v1::ModelService::Stub> models_;
+  // Prefixes every server task name: the config's name and the run id.
+  const std::string run_;
   std::vector<std::string> train_tasks_, test_tasks_;
   std::map<int64_t, v1::WorldModel> world_models_;
+  // The current seed's expert episodes recorded with corrupted labels.
+  std::set<std::string> corrupted_episodes_;
   std::map<std::string, double> phase_seconds_;
 };
 
@@ -915,6 +1027,9 @@ absl::Status ValidateExperimentConfig(const ExperimentConfig& config, const Simu
     }
   }
   if (config.weight_dump_seeds() < 0) return bad("weight_dump_seeds", "negative");
+  if (!(config.label_noise_fraction() >= 0.0f && config.label_noise_fraction() <= 1.0f)) {
+    return bad("label_noise_fraction", "must be in [0, 1]");
+  }
   return absl::OkStatus();
 }
 
@@ -922,7 +1037,11 @@ absl::Status RunExperiment(const ExperimentConfig& config, Simulator& simulator,
                            std::ostream& progress, std::ostream& log) {
   RETURN_IF_ERROR(ValidateExperimentConfig(config, simulator));
   if (options.server.empty()) return absl::InvalidArgumentError("--server is required");
-  if (options.out_dir.empty()) return absl::InvalidArgumentError("--out is required");
+  if (options.out_dir.empty()) return absl::InvalidArgumentError("--results is required");
+  if (!options.run_id.empty() && !ValidName(options.run_id, true)) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("--run_id: '", options.run_id, "' must be of [A-Za-z0-9-]"));
+  }
   Runner runner(config, simulator, options, progress, log);
   return runner.Run();
 }

@@ -5,7 +5,8 @@
 //
 // For each seed s (a repetition of the whole protocol):
 //   1. the expert drives each train task expert_episodes_per_task times,
-//      recorded as "<name>.s<s>.<task>";
+//      recorded as "<run>.s<s>.<task>" (<run>: the config's name, and the
+//      run id if given);
 //   2. TrainWorldModel on those episodes;
 //   3. TrainPolicy on them (theta_0), then dagger_rounds rounds: theta_r-1
 //      drives each train task once (recorded, expert-labelled, supervised),
@@ -13,7 +14,7 @@
 //      last. Its closed-loop accuracy on each train task is measured on
 //      held-out seeds;
 //   4. per test task T: theta* is evaluated on T's evaluation seeds; then
-//      per arm m, on the server task "<name>.s<s>.<T>.<m>" (so that each
+//      per arm m, on the server task "<run>.s<s>.<T>.<m>" (so that each
 //      arm's D_test holds only its own trials): for t = 1..trials, the
 //      arm's current policy (theta* before the first Adapt) drives one
 //      supervised trial, recorded, then Adapt(m) with tau^ =
@@ -43,6 +44,7 @@
 
 #include <ostream>
 #include <string>
+#include <vector>
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
@@ -71,7 +73,17 @@ struct ExperimentOptions {
   std::string plot_script;
   // The file the config was read from, named in results.md.
   std::string config_path;
+  // Server task names start "<config name>-<run_id>" ([A-Za-z0-9-]; empty:
+  // "<config name>"), so that one server holds several runs of a config
+  // apart. It does not change any seed: a run is reproducible from the
+  // config alone.
+  std::string run_id;
 };
+
+// P(a random x of `high` exceeds a random y of `low`), ties counting one
+// half: the AUROC of a score separating the two sets, by ranks
+// (Mann-Whitney U), O((n + m) log(n + m)). Both non-empty.
+double Auroc(const std::vector<double>& high, const std::vector<double>& low);
 
 // experiment_plots.py: METAADAPT_EXPERIMENT_PLOTS if set, else the
 // installed copy, else the source tree's.

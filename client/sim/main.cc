@@ -47,6 +47,9 @@ ABSL_FLAG(int, max_steps, 0, "Episode length limit in steps (0: the environment'
 ABSL_FLAG(std::string, episode_prefix, "", "record-expert: prefix for episode ids (e.g. a run name)");
 ABSL_FLAG(std::string, config, "", "experiment: the ExperimentConfig file (text format)");
 ABSL_FLAG(std::string, results, "", "experiment: output folder (default results/<config name>)");
+ABSL_FLAG(std::string, run_id, "",
+          "experiment: appended to the config's name in server task names ([A-Za-z0-9-]), so that a "
+          "second run on the same server keeps its data apart; seeds do not depend on it");
 ABSL_FLAG(std::string, python, "/usr/bin/python3", "experiment: the interpreter that draws the plots (matplotlib)");
 ABSL_FLAG(double, progress_seconds, 2.0, "Print progress every N seconds in long runs (0: never)");
 
@@ -67,7 +70,7 @@ constexpr char kUsage[] =
     "                            one), version V (0: the latest), through the world model it\n"
     "                            was trained on; recorded as agent trial T with expert labels\n"
     "                            and overrides\n"
-    "  experiment --server=HOST:PORT --config=FILE [--results=DIR --python=/usr/bin/python3]\n"
+    "  experiment --server=HOST:PORT --config=FILE [--results=DIR --run_id=ID --python=...]\n"
     "                            the paper's evaluation protocol end to end (experiment.h);\n"
     "                            configs: client/sim/experiments/{tiny,quick,paper}.textproto\n"
     "  common: --max_steps=N (episode length limit), --tasks=FILE, --progress_seconds=S\n";
@@ -137,6 +140,7 @@ int main(int argc, char** argv) {
          if (run.out_dir.empty()) run.out_dir = "results/" + config->name();
          run.python = absl::GetFlag(FLAGS_python);
          run.config_path = path;
+         run.run_id = absl::GetFlag(FLAGS_run_id);
          std::filesystem::create_directories(run.out_dir);
          std::ofstream detail(run.out_dir + "/run.log");
          return metaadapt::sim::RunExperiment(*config, **simulator, run, std::cout, detail);

@@ -83,7 +83,7 @@ absl::Status ServerSink::OnStep(const StepRecord& step) {
   image->set_data(std::move(png));
   image->set_width(step.observation->rgb.cols);
   image->set_height(step.observation->rgb.rows);
-  s.set_expert_action(step.expert_action);
+  s.set_expert_action(options_.relabel ? options_.relabel(step.index, step.expert_action) : step.expert_action);
   s.set_agent_action(step.agent_action);
   s.set_expert_in_control(step.expert_in_control);
   return recorder_->AddStep(std::move(s));

@@ -40,6 +40,10 @@ struct ServerSinkOptions {
   int64_t policy_version = 0;
   // Episode ids are "<prefix><task>-s<seed>"; a run prefix keeps reruns apart.
   std::string episode_prefix;
+  // Optional: the label recorded for step k in place of the expert's (the
+  // experiment runner's corrupted demonstrations); the rollout itself, and
+  // the summary's agreement, keep the expert's true label.
+  std::function<int(int64_t step, int expert_action)> relabel;
 };
 
 class ServerSink : public EpisodeSink {

@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <atomic>
 #include <mutex>
+#include <random>
 #include <sstream>
 #include <thread>
 
@@ -96,12 +97,24 @@ class CarRacingSimulator : public Simulator {
     record.sink.policy_version = plan.policy == nullptr ? 0 : plan.policy->version();
     record.sink.episode_prefix = plan.episode_prefix;
     record.seed = [&plan](const TaskSpec&, int e) { return plan.seeds[static_cast<size_t>(e)]; };
+    // Corrupted labels: step k of the episode gets another action than the
+    // expert's, uniform over the other four, from a generator seeded by the
+    // plan and reseeded per episode (on_episode below).
+    std::mt19937_64 noise(plan.corruption_seed);
+    if (plan.corrupt_labels) {
+      record.sink.relabel = [&noise](int64_t, int label) {
+        const int other = static_cast<int>(noise() % 4);
+        return other >= label ? other + 1 : other;
+      };
+    }
     CollectingSink collect;
     record.also_to = &collect;
     std::vector<EpisodeOutcome> outcomes;
     record.on_episode = [&](const RecordedEpisode& episode) {
       outcomes.push_back(ToOutcome(episode.summary, collect, plan.keep_positions));
       outcomes.back().episode_id = episode.episode_id;
+      outcomes.back().corrupted = plan.corrupt_labels;
+      noise.seed(plan.corruption_seed + outcomes.size());
     };
     RETURN_IF_ERROR(
         RecordEpisodes(Cli(static_cast<int>(plan.seeds.size())), record, log, log).status());

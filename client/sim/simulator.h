@@ -55,6 +55,11 @@ struct EpisodePlan {
   std::string episode_prefix;
   // Keep each step's 2-D position (EpisodeOutcome::xy).
   bool keep_positions = false;
+  // Recorded episodes: record every label as a uniformly drawn other action
+  // (corrupted demonstrations; the driving and the measured accuracy still
+  // follow the true labels), drawn from this seed and the episode's.
+  bool corrupt_labels = false;
+  uint64_t corruption_seed = 0;
 };
 
 // One supervised episode, measured.
@@ -72,6 +77,8 @@ struct EpisodeOutcome {
   // Takeovers by the expert, and the step index at which each began.
   int64_t overrides = 0;
   std::vector<int64_t> override_steps;
+  // Whether its recorded labels were corrupted (EpisodePlan::corrupt_labels).
+  bool corrupted = false;
   // The task's completion in [0, 1] (car racing: tiles visited) and reward.
   double progress = 0.0;
   double reward = 0.0;

@@ -25,6 +25,14 @@ bool Cancelled(const RunContext& context) {
   return context.cancel != nullptr && context.cancel->load(std::memory_order_relaxed);
 }
 
+absl::Status DivergedError(int64_t iteration, double J, const AdaptOptions& options) {
+  return absl::InvalidArgumentError(absl::StrCat(
+      "parameters: the weighted adaptation diverged at iteration ", iteration, " (J = ", J,
+      ", or a non-finite policy step): lower gamma (", options.gamma,
+      options.scale_free_gamma ? ", scale-free: times the rows in play" : "", ") or beta (",
+      options.beta, ")"));
+}
+
 absl::Status CancelledError(int64_t iteration) {
   return absl::CancelledError(absl::StrCat("cancelled at iteration ", iteration));
 }
@@ -343,6 +351,10 @@ absl::StatusOr<AdaptResult> AdaptBySgd(const SoftmaxPolicy& base, const Demonstr
                return Report(context, progress_at(step, batch_eval.mean_loss));
              });
   if (!status.ok()) return status;
+  if (!result.policy.parameters().allFinite()) {
+    return absl::InvalidArgumentError(absl::StrCat("parameters.beta: ", options.beta,
+                                                   " made the policy diverge (non-finite parameters); lower it"));
+  }
   MatrixRM R;
   const Evaluation train_eval =
       ComputeResiduals(result.policy, S, ConstVectorIMap(a, S.rows()), &R, nullptr, context.pool);
@@ -515,6 +527,10 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
     }
     if (options.lambda != 0.0f) phi_step += options.lambda * g_test;
     phi.mutable_parameters() -= options.beta * phi_step;
+    // A step too large for the problem overflows p or phi; the job must
+    // fail then, not publish a policy of NaNs.
+    const double J_now = single_pass ? fused.J() : matcher.J();
+    if (!std::isfinite(J_now) || !phi_step.allFinite()) return DivergedError(it, J_now, options);
   }
 
   // Final report at the returned phi, over all of D_train and D_test.

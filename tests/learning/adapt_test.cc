@@ -300,6 +300,30 @@ TEST(AdaptTest, DirectionObjectiveSinglePassEqualsTwoPassAndStepsByTheLeastSquar
             1e-5 * expected.cwiseAbs().maxCoeff());
 }
 
+// A step too large overflows: the run fails naming the parameters and
+// leaves the caller's weights untouched, for every method (it must not
+// return a policy of NaNs, which the server would publish).
+TEST(AdaptTest, ADivergingRunFailsAndLeavesTheWeightsUntouched) {
+  const Data train = RandomData(500, 8, 5, 41);
+  Data test = RandomData(100, 8, 5, 42);
+  test.S *= 50.0f;
+  const SoftmaxPolicy base = SoftmaxPolicy::Random(5, 8, 0.2f, 43);
+  RunContext context;
+  for (Method method : {Method::kWeighted, Method::kDagger, Method::kFinetune}) {
+    SCOPED_TRACE(std::string(MethodName(method)));
+    AdaptOptions options;
+    options.method = method;
+    options.iterations = 200;
+    options.beta = 3e38f;  // near FLT_MAX: the first steps overflow to inf
+    options.gamma = 3e38f;
+    ImportanceWeights weights;
+    weights.p = VectorF::Constant(500, 0.25f);
+    const absl::StatusOr<AdaptResult> result = Adapt(base, train.View(), test.View(), options, &weights, context);
+    EXPECT_THAT(result.status(), StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("diverge")));
+    EXPECT_EQ(weights.p, VectorF::Constant(500, 0.25f));
+  }
+}
+
 TEST(AdaptTest, Bfloat16StatesStayCloseToFloat32AndNeedPerSampleWeights) {
   const Data train = RandomData(2500, 40, 5, 16), test = RandomData(300, 40, 5, 17);
   const SoftmaxPolicy base = SoftmaxPolicy::Random(5, 40, 0.2f, 18);

@@ -12,6 +12,7 @@
 #include <filesystem>
 #include <fstream>
 #include <map>
+#include <random>
 #include <set>
 #include <sstream>
 #include <string>
@@ -101,6 +102,24 @@ TEST(ExperimentConfigTest, RefusesBadFieldsNamingThem) {
               StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("line 2")));
   EXPECT_THAT(LoadExperimentConfig("/nonexistent/config.textproto").status(),
               StatusIs(absl::StatusCode::kNotFound, HasSubstr("/nonexistent/config.textproto")));
+}
+
+TEST(AurocTest, EqualsThePairwiseCountWithTies) {
+  std::mt19937_64 rng(3);
+  std::uniform_int_distribution<int> value(0, 9);  // few values: many ties
+  for (int round = 0; round < 20; ++round) {
+    std::vector<double> high(1 + round * 3), low(2 + round * 2);
+    for (double& x : high) x = value(rng) + 1;
+    for (double& y : low) y = value(rng);
+    double wins = 0.0;
+    for (double x : high) {
+      for (double y : low) wins += x > y ? 1.0 : x == y ? 0.5 : 0.0;
+    }
+    EXPECT_NEAR(Auroc(high, low), wins / (high.size() * low.size()), 1e-12);
+  }
+  EXPECT_EQ(Auroc({2, 3}, {0, 1}), 1.0);
+  EXPECT_EQ(Auroc({0, 1}, {2, 3}), 0.0);
+  EXPECT_EQ(Auroc({1, 1}, {1}), 0.5);
 }
 
 // A CSV file as rows of fields (header first); quoted fields are not used
@@ -204,6 +223,23 @@ TEST(ExperimentTest, TinyRunProducesEveryArtifactWellFormed) {
   for (const auto& [trial, m] : mass) EXPECT_NEAR(m, 1.0, 1e-3) << "trial " << trial;
   EXPECT_EQ(rows["1"], rows["2"]);  // D_train is the same for both trials
 
+  // Claim 1: one demonstration per seed recorded with corrupted labels, and
+  // the weighted arm's P on them measured after every trial.
+  int corrupted = 0;
+  for (size_t i = 1; i < episodes.size(); ++i) corrupted += episodes[i][ec.at("labels")] == "corrupted";
+  EXPECT_EQ(corrupted, seeds);
+  int noise_rows = 0;
+  for (size_t i = 1; i < results.size(); ++i) {
+    if (results[i][0] != "label_noise") continue;
+    ++noise_rows;
+    EXPECT_EQ(results[i][3], "weighted-paper");
+    if (results[i][5] == "auroc_clean_above_corrupted" || results[i][5] == "sample_share_corrupted") {
+      EXPECT_GE(std::stod(results[i][6]), 0.0);
+      EXPECT_LE(std::stod(results[i][6]), 1.0);
+    }
+  }
+  EXPECT_EQ(noise_rows, seeds * config.trials() * 5);
+
   // The Adapt loss curves and the overrides' steps.
   EXPECT_GT(ReadCsv(out + "/adapt_progress.csv").size(), 1u);
   EXPECT_FALSE(ReadCsv(out + "/overrides.csv").empty());
@@ -217,6 +253,7 @@ TEST(ExperimentTest, TinyRunProducesEveryArtifactWellFormed) {
   EXPECT_THAT(table, HasSubstr("21.5 ± 5.1"));  // the paper's numbers beside ours
   EXPECT_THAT(md, HasSubstr("The paper's ordering (weighted-paper > fine-tune > DAgger) holds in"));
   EXPECT_THAT(md, HasSubstr("| total |"));
+  EXPECT_THAT(md, HasSubstr("| night | weighted-paper | 0."));  // the label-noise row
 
   // The config as run parses back to what was given.
   ASSERT_OK_AND_ASSIGN(ExperimentConfig as_run, ParseExperimentConfig(ReadFile(out + "/config.textproto")));
