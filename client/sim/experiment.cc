@@ -518,7 +518,16 @@ class Runner {
       AddEvaluation("evaluation", seed, task, "theta*", 0, base);
       Time("5 evaluation", t0);
       for (const ExperimentArm& arm : config_.arms()) {
-        RETURN_IF_ERROR(RunArm(seed, task, arm, theta, train_names, eval, dump));
+        // An arm whose Adapt fails (a diverging setting, say) is reported and
+        // the run goes on with the others; a lost server ends it.
+        const absl::Status arm_status = RunArm(seed, task, arm, theta, train_names, eval, dump);
+        if (!arm_status.ok()) {
+          if (absl::IsUnavailable(arm_status) || absl::IsDeadlineExceeded(arm_status)) return arm_status;
+          const std::string failure = absl::StrCat("seed ", seed, ", ", task, ", ", arm.name(), ": ",
+                                                   arm_status.ToString());
+          Say(absl::StrCat("arm failed, the run goes on without it: ", failure));
+          failures_.push_back(failure);
+        }
       }
     }
     return absl::OkStatus();
@@ -763,6 +772,10 @@ class Runner {
       int holds = 0, cells = 0;
       for (const std::string& task : test_tasks_) {
         for (int t : config_.evaluate_after()) {
+          if (mean(task, arm.name(), t).n == 0 || (finetune != nullptr && mean(task, finetune->name(), t).n == 0)) {
+            md << "- " << task << ", " << t << " trial(s): " << arm.name() << ": no evaluation (an arm failed)\n";
+            continue;
+          }
           const double w = mean(task, arm.name(), t).mean;
           const double f = finetune != nullptr ? mean(task, finetune->name(), t).mean : -1.0;
           const double g = dagger != nullptr ? mean(task, dagger->name(), t).mean : -1.0;
@@ -844,6 +857,10 @@ class Runner {
       md << "- `" << arm.name() << "` (" << v1::AdaptMethod_Name(arm.method()) << (params.empty() ? "" : ", ") << params
          << "): " << arm.description() << "\n";
     }
+    if (!failures_.empty()) {
+      md << "\n## Arms that failed\n\nTheir cells after the failure are n/a.\n\n";
+      for (const std::string& f : failures_) md << "- " << f << "\n";
+    }
     md << "\n## Table I: accuracy after n trials\n" << TableText("accuracy", 100.0, "accuracy on held-out seeds, %");
     md << "\n## Overrides per 1,000 steps\n" << TableText("overrides_per_1000_steps", 1.0, "overrides per 1,000 steps");
     md << "\n## Completion\n" << TableText("progress", 100.0, "tiles visited, %");
@@ -923,6 +940,8 @@ class Runner {
   const std::string run_;
   std::vector<std::string> train_tasks_, test_tasks_;
   std::map<int64_t, v1::WorldModel> world_models_;
+  // Arms that failed (seed, task, arm: status), for results.md.
+  std::vector<std::string> failures_;
   // The current seed's expert episodes recorded with corrupted labels.
   std::set<std::string> corrupted_episodes_;
   std::map<std::string, double> phase_seconds_;

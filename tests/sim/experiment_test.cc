@@ -22,6 +22,7 @@
 #include <google/protobuf/util/message_differencer.h>
 #include <gtest/gtest.h>
 
+#include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_join.h"
 #include "absl/strings/str_split.h"
@@ -144,8 +145,14 @@ TEST(ExperimentTest, TinyRunProducesEveryArtifactWellFormed) {
                                 std::vector<std::string>{"--job_threads=1"});
   ASSERT_OK(server.Start());
   const std::string out = dir + "/results";
+  // The shipped tiny config plus an arm that diverges at once: the runner
+  // reports it and goes on with the others.
+  const std::string config_path = dir + "/tiny.textproto";
+  std::ofstream(config_path) << ReadFile(METAADAPT_TINY_CONFIG)
+                             << "arms { name: \"diverging\" method: ADAPT_METHOD_WEIGHTED "
+                                "parameters { gamma: 3e38 beta: 3e38 } }\n";
   const std::string command = absl::StrCat(METAADAPT_SIM_BINARY, " experiment --server=", server.address(),
-                                           " --config=", METAADAPT_TINY_CONFIG, " --results=", out, " 2>&1");
+                                           " --config=", config_path, " --results=", out, " 2>&1");
   FILE* pipe = ::popen(command.c_str(), "r");
   ASSERT_NE(pipe, nullptr);
   std::string printed;
@@ -155,7 +162,7 @@ TEST(ExperimentTest, TinyRunProducesEveryArtifactWellFormed) {
   ASSERT_EQ(rc, 0) << printed << "\nserver log:\n" << server.ReadLog();
   EXPECT_THAT(printed, HasSubstr("done in"));
 
-  const ExperimentConfig config = Tiny();
+  ASSERT_OK_AND_ASSIGN(const ExperimentConfig config, LoadExperimentConfig(config_path));
   const std::vector<std::string> arms = {"dagger", "finetune", "weighted-paper"};
 
   // results.csv: every evaluation cell, per seed, arm and trial count, an
@@ -196,7 +203,8 @@ TEST(ExperimentTest, TinyRunProducesEveryArtifactWellFormed) {
   const int seeds = config.seeds_size();
   EXPECT_EQ(per_phase["expert"], seeds * 2 * config.expert_episodes_per_task());
   EXPECT_EQ(per_phase["dagger"], seeds * 2 * config.dagger_rounds());
-  EXPECT_EQ(per_phase["trial"], seeds * 3 * config.trials());
+  // (The diverging arm drives its first trial, then its Adapt fails.)
+  EXPECT_EQ(per_phase["trial"], seeds * (3 * config.trials() + 1));
   // theta* and each arm after 1 and 2 trials, on every evaluation seed.
   EXPECT_EQ(per_phase["evaluation"], seeds * (1 + 3 * 2) * config.evaluation_episodes());
 
@@ -249,10 +257,19 @@ TEST(ExperimentTest, TinyRunProducesEveryArtifactWellFormed) {
   EXPECT_THAT(md, HasSubstr("## Table I: accuracy after n trials"));
   for (const std::string& arm : arms) EXPECT_THAT(md, HasSubstr("| " + arm + " |"));
   const std::string table = md.substr(md.find("## Table I"), md.find("## Overrides") - md.find("## Table I"));
-  EXPECT_THAT(table, Not(HasSubstr("n/a")));
+  for (absl::string_view line : absl::StrSplit(table, '\n')) {
+    if (absl::StrContains(line, "| diverging |")) {
+      EXPECT_THAT(std::string(line), HasSubstr("n/a"));  // after its failure
+    } else {
+      EXPECT_THAT(std::string(line), Not(HasSubstr("n/a")));
+    }
+  }
   EXPECT_THAT(table, HasSubstr("21.5 ± 5.1"));  // the paper's numbers beside ours
   EXPECT_THAT(md, HasSubstr("The paper's ordering (weighted-paper > fine-tune > DAgger) holds in"));
   EXPECT_THAT(md, HasSubstr("| total |"));
+  EXPECT_THAT(md, HasSubstr("## Arms that failed"));
+  EXPECT_THAT(md, HasSubstr("seed 1, night, diverging: INVALID_ARGUMENT"));
+  EXPECT_THAT(printed, HasSubstr("arm failed, the run goes on without it"));
   EXPECT_THAT(md, HasSubstr("| night | weighted-paper | 0."));  // the label-noise row
 
   // The config as run parses back to what was given.
@@ -268,6 +285,19 @@ TEST(ExperimentTest, TinyRunProducesEveryArtifactWellFormed) {
     EXPECT_EQ(bytes.substr(1, 3), "PNG") << png;
     EXPECT_THAT(md, HasSubstr("](" + png + ")"));
   }
+
+  // The same config again on the same server: with a run id its data stays
+  // apart (without one, the agent-driven episodes would clash with the
+  // first run's).
+  const std::string again = dir + "/again";
+  FILE* second = ::popen(absl::StrCat(METAADAPT_SIM_BINARY, " experiment --server=", server.address(),
+                                      " --config=", METAADAPT_TINY_CONFIG, " --run_id=again --results=", again,
+                                      " 2>&1").c_str(), "r");
+  ASSERT_NE(second, nullptr);
+  printed.clear();
+  while (size_t n = std::fread(buffer, 1, sizeof(buffer), second)) printed.append(buffer, n);
+  ASSERT_EQ(::pclose(second), 0) << printed;
+  EXPECT_THAT(ReadFile(again + "/results.md"), HasSubstr("Run `tiny-again` (server tasks `tiny-again.s<seed>"));
   std::filesystem::remove_all(dir);
 }
 
