@@ -18,6 +18,8 @@
 #include <vector>
 
 #include "absl/strings/match.h"
+#include "absl/strings/numbers.h"
+#include "absl/strings/str_split.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "absl/strings/str_join.h"
@@ -39,6 +41,7 @@ uint64_t DaggerSeed(uint64_t s, int r) { return kSeedStride * s + 10000 + static
 uint64_t TrialSeed(uint64_t s, int t) { return kSeedStride * s + 20000 + static_cast<uint64_t>(t); }
 uint64_t EvaluationSeed(uint64_t s, int i) { return kSeedStride * s + 30000 + static_cast<uint64_t>(i); }
 uint64_t TrainCheckSeed(uint64_t s, int i) { return kSeedStride * s + 40000 + static_cast<uint64_t>(i); }
+uint64_t FrameSeed(uint64_t s, int e) { return kSeedStride * s + 50000 + static_cast<uint64_t>(e); }
 
 bool ValidName(const std::string& s, bool upper_ok) {
   if (s.empty()) return false;
@@ -409,9 +412,27 @@ class Runner {
         }
       }
     }
-    Time("1 expert demonstrations", t0);
     Say(absl::StrFormat("seed %d: %d expert steps on %d train tasks (%d of %d demonstrations with corrupted labels)",
                         seed, expert_steps, train_names.size(), corrupted_episodes_.size(), demos));
+
+    // Frames of the test tasks for the world model, if asked for.
+    std::vector<std::string> frame_tasks;
+    for (const std::string& task : test_tasks_) {
+      if (config_.test_frame_episodes() == 0) break;
+      EpisodePlan plan;
+      plan.task = task;
+      plan.server_task = absl::StrCat(run_, ".s", seed, ".", task, ".frames");
+      for (int e = 0; e < config_.test_frame_episodes(); ++e) plan.seeds.push_back(FrameSeed(seed, e));
+      plan.episode_prefix = "frames-";
+      ASSIGN_OR_RETURN(std::vector<EpisodeOutcome> outcomes, Drive(plan, nullptr));
+      LogEpisodes(seed, "test_frames", task, "expert", 0, outcomes);
+      frame_tasks.push_back(plan.server_task);
+    }
+    if (!frame_tasks.empty()) {
+      Say(absl::StrFormat("seed %d: %d episode(s) of frames of each test task for the world model (labels unused)",
+                          seed, config_.test_frame_episodes()));
+    }
+    Time("1 expert demonstrations", t0);
 
     // 2. The world model.
     t0 = absl::Now();
@@ -420,6 +441,7 @@ class Runner {
       grpc::ClientContext context;
       v1::TrainWorldModelRequest request;
       for (const std::string& t : train_names) request.add_tasks(t);
+      for (const std::string& t : frame_tasks) request.add_tasks(t);
       *request.mutable_parameters() = config_.world_model();
       auto reader = training_->TrainWorldModel(&context, request);
       std::string phase;
@@ -845,7 +867,12 @@ class Runner {
        << config_.expert_episodes_per_task() << " expert episode(s) per train task, " << config_.dagger_rounds()
        << " DAgger round(s), " << config_.trials() << " trials, tau^ = " << config_.adapt_iterations()
        << " for every arm, " << config_.evaluation_episodes()
-       << " held-out evaluation episode(s) per point. Accuracy is the agreement of the policy's action with the "
+       << " held-out evaluation episode(s) per point. The world model trained on the train tasks' frames"
+       << (config_.test_frame_episodes() > 0
+               ? absl::StrCat(" and on ", config_.test_frame_episodes(),
+                              " episode(s) of frames of each test task (their labels unused)")
+               : std::string(" only, as in the paper"))
+       << ". Accuracy is the agreement of the policy's action with the "
           "expert's label over every step of a supervised episode (the expert takes over in vulnerable states). "
           "Every number below comes from this run (results.csv).\n\n";
     md << "## Arms\n\n";
@@ -1046,8 +1073,45 @@ absl::Status ValidateExperimentConfig(const ExperimentConfig& config, const Simu
     }
   }
   if (config.weight_dump_seeds() < 0) return bad("weight_dump_seeds", "negative");
+  if (config.test_frame_episodes() < 0 || config.test_frame_episodes() > 1000) {
+    return bad("test_frame_episodes", "must be in [0, 1000]");
+  }
   if (!(config.label_noise_fraction() >= 0.0f && config.label_noise_fraction() <= 1.0f)) {
     return bad("label_noise_fraction", "must be in [0, 1]");
+  }
+  return absl::OkStatus();
+}
+
+absl::Status RestrictExperiment(const std::string& seeds, const std::string& test_tasks,
+                                ExperimentConfig* config) {
+  if (!seeds.empty()) {
+    std::vector<uint64_t> kept;
+    for (absl::string_view part : absl::StrSplit(seeds, ',', absl::SkipEmpty())) {
+      uint64_t seed = 0;
+      if (!absl::SimpleAtoi(part, &seed) ||
+          std::find(config->seeds().begin(), config->seeds().end(), seed) == config->seeds().end()) {
+        return absl::InvalidArgumentError(
+            absl::StrCat("--only_seeds: '", part, "' is not one of the config's seeds (",
+                         absl::StrJoin(config->seeds(), ","), ")"));
+      }
+      kept.push_back(seed);
+    }
+    config->clear_seeds();
+    for (uint64_t seed : kept) config->add_seeds(seed);
+  }
+  if (!test_tasks.empty()) {
+    std::vector<std::string> kept;
+    for (absl::string_view part : absl::StrSplit(test_tasks, ',', absl::SkipEmpty())) {
+      if (!config->test_tasks().empty() &&
+          std::find(config->test_tasks().begin(), config->test_tasks().end(), part) == config->test_tasks().end()) {
+        return absl::InvalidArgumentError(
+            absl::StrCat("--only_test_tasks: '", part, "' is not one of the config's test tasks (",
+                         absl::StrJoin(config->test_tasks(), ","), ")"));
+      }
+      kept.emplace_back(part);
+    }
+    config->clear_test_tasks();
+    for (const std::string& t : kept) config->add_test_tasks(t);
   }
   return absl::OkStatus();
 }

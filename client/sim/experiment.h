@@ -25,7 +25,8 @@
 // Simulator seeds, with B = 100000 s: expert episode e on a train task
 // B + e; DAgger round r B + 10000 + r; test trial t B + 20000 + t (the same
 // for every arm); evaluation episode i B + 30000 + i (the same for every
-// arm and trial count); theta*'s train-task check B + 40000 + i. Tasks mix
+// arm and trial count); theta*'s train-task check B + 40000 + i; test-task
+// frames for the world model (test_frame_episodes) B + 50000 + e. Tasks mix
 // their own salt into the seed, so equal seeds on two tasks differ.
 //
 // Outputs, in out_dir: results.md (the tables, beside the paper's),
@@ -61,6 +62,14 @@ absl::StatusOr<ExperimentConfig> ParseExperimentConfig(const std::string& text);
 absl::Status ValidateExperimentConfig(const ExperimentConfig& config, const Simulator& simulator);
 // Reads and parses a config file (NOT_FOUND if it cannot be read).
 absl::StatusOr<ExperimentConfig> LoadExperimentConfig(const std::string& path);
+
+// A partial run: keeps only the listed seeds and test tasks
+// (comma-separated; empty: all) of `config`. Each must be in the config
+// (INVALID_ARGUMENT naming the flag otherwise); with an empty test_tasks in
+// the config, any test task of the simulator may be named. The config as
+// run (config.textproto) then says what ran.
+absl::Status RestrictExperiment(const std::string& seeds, const std::string& test_tasks,
+                                ExperimentConfig* config);
 
 struct ExperimentOptions {
   // metaadapt-server host:port.

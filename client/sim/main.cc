@@ -20,6 +20,7 @@
 #include "client/sim/cli.h"
 #include "client/sim/experiment.h"
 #include "client/sim/record.h"
+#include "common/status.h"
 
 ABSL_FLAG(std::string, tasks, "", "Task file (text-format TaskSet); default: the shipped tasks");
 ABSL_FLAG(std::string, task, "", "rollout, record, trial: task name (see `list`)");
@@ -50,6 +51,10 @@ ABSL_FLAG(std::string, results, "", "experiment: output folder (default results/
 ABSL_FLAG(std::string, run_id, "",
           "experiment: appended to the config's name in server task names ([A-Za-z0-9-]), so that a "
           "second run on the same server keeps its data apart; seeds do not depend on it");
+ABSL_FLAG(std::string, only_seeds, "",
+          "experiment: run only these of the config's seeds (comma-separated), for a partial run");
+ABSL_FLAG(std::string, only_test_tasks, "",
+          "experiment: run only these of the config's test tasks (comma-separated)");
 ABSL_FLAG(std::string, python, "/usr/bin/python3", "experiment: the interpreter that draws the plots (matplotlib)");
 ABSL_FLAG(double, progress_seconds, 2.0, "Print progress every N seconds in long runs (0: never)");
 
@@ -70,7 +75,8 @@ constexpr char kUsage[] =
     "                            one), version V (0: the latest), through the world model it\n"
     "                            was trained on; recorded as agent trial T with expert labels\n"
     "                            and overrides\n"
-    "  experiment --server=HOST:PORT --config=FILE [--results=DIR --run_id=ID --python=...]\n"
+    "  experiment --server=HOST:PORT --config=FILE [--results=DIR --run_id=ID --python=...\n"
+    "             --only_seeds=1,2 --only_test_tasks=night]\n"
     "                            the paper's evaluation protocol end to end (experiment.h);\n"
     "                            configs: client/sim/experiments/{tiny,quick,paper}.textproto\n"
     "  common: --max_steps=N (episode length limit), --tasks=FILE, --progress_seconds=S\n";
@@ -126,6 +132,8 @@ int main(int argc, char** argv) {
          absl::StatusOr<metaadapt::sim::ExperimentConfig> config =
              metaadapt::sim::LoadExperimentConfig(path);
          if (!config.ok()) return config.status();
+         RETURN_IF_ERROR(metaadapt::sim::RestrictExperiment(absl::GetFlag(FLAGS_only_seeds),
+                                                            absl::GetFlag(FLAGS_only_test_tasks), &*config));
          metaadapt::sim::SimulatorOptions sim;
          sim.name = config->simulator();
          sim.tasks_file = config->tasks_file().empty() ? options.tasks_path : config->tasks_file();

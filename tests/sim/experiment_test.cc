@@ -58,12 +58,12 @@ ExperimentConfig Tiny() {
 TEST(ExperimentConfigTest, TheShippedConfigsAreValid) {
   const std::unique_ptr<Simulator> sim = CarRacing();
   ASSERT_NE(sim, nullptr);
-  for (const char* name : {"tiny", "quick", "paper"}) {
+  for (const char* name : {"tiny", "quick", "quick-variants", "paper"}) {
     SCOPED_TRACE(name);
     ASSERT_OK_AND_ASSIGN(ExperimentConfig config,
                          LoadExperimentConfig(absl::StrCat(METAADAPT_EXPERIMENTS_DIR, "/", name, ".textproto")));
     EXPECT_OK(ValidateExperimentConfig(config, *sim));
-    EXPECT_EQ(config.name(), name);
+    EXPECT_EQ(config.name(), name);  // results/<name> by default
   }
 }
 
@@ -121,6 +121,24 @@ TEST(AurocTest, EqualsThePairwiseCountWithTies) {
   EXPECT_EQ(Auroc({2, 3}, {0, 1}), 1.0);
   EXPECT_EQ(Auroc({0, 1}, {2, 3}), 0.0);
   EXPECT_EQ(Auroc({1, 1}, {1}), 0.5);
+}
+
+TEST(ExperimentConfigTest, RestrictKeepsTheNamedSeedsAndTestTasks) {
+  ExperimentConfig config = Tiny();
+  config.add_seeds(7);
+  ASSERT_OK(RestrictExperiment("7,1", "night", &config));
+  EXPECT_THAT(config.seeds(), ::testing::ElementsAre(7, 1));
+  EXPECT_THAT(config.test_tasks(), ::testing::ElementsAre("night"));
+  EXPECT_THAT(RestrictExperiment("3", "", &config),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("--only_seeds: '3' is not one of")));
+  EXPECT_THAT(RestrictExperiment("", "snow", &config),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("--only_test_tasks: 'snow'")));
+  // A config over every test task may be narrowed to any of them.
+  config.clear_test_tasks();
+  ASSERT_OK(RestrictExperiment("", "snow", &config));
+  EXPECT_THAT(config.test_tasks(), ::testing::ElementsAre("snow"));
+  ASSERT_OK(RestrictExperiment("", "", &config));  // empty: unchanged
+  EXPECT_THAT(config.seeds(), ::testing::ElementsAre(7, 1));
 }
 
 // A CSV file as rows of fields (header first); quoted fields are not used
@@ -203,6 +221,7 @@ TEST(ExperimentTest, TinyRunProducesEveryArtifactWellFormed) {
   const int seeds = config.seeds_size();
   EXPECT_EQ(per_phase["expert"], seeds * 2 * config.expert_episodes_per_task());
   EXPECT_EQ(per_phase["dagger"], seeds * 2 * config.dagger_rounds());
+  EXPECT_EQ(per_phase["test_frames"], seeds * config.test_frame_episodes());
   // (The diverging arm drives its first trial, then its Adapt fails.)
   EXPECT_EQ(per_phase["trial"], seeds * (3 * config.trials() + 1));
   // theta* and each arm after 1 and 2 trials, on every evaluation seed.
@@ -267,6 +286,7 @@ TEST(ExperimentTest, TinyRunProducesEveryArtifactWellFormed) {
   EXPECT_THAT(table, HasSubstr("21.5 ± 5.1"));  // the paper's numbers beside ours
   EXPECT_THAT(md, HasSubstr("The paper's ordering (weighted-paper > fine-tune > DAgger) holds in"));
   EXPECT_THAT(md, HasSubstr("| total |"));
+  EXPECT_THAT(md, HasSubstr("and on 1 episode(s) of frames of each test task"));
   EXPECT_THAT(md, HasSubstr("## Arms that failed"));
   EXPECT_THAT(md, HasSubstr("seed 1, night, diverging: INVALID_ARGUMENT"));
   EXPECT_THAT(printed, HasSubstr("arm failed, the run goes on without it"));
