@@ -373,12 +373,22 @@ class Runner {
   }
 
   absl::Status RunSeed(uint64_t seed, bool dump) {
-    const std::string s = absl::StrCat(seed);
     std::vector<std::string> train_names;
     for (const std::string& t : train_tasks_) train_names.push_back(TrainName(seed, t));
+    ASSIGN_OR_RETURN(const std::vector<std::string> wm_tasks, RecordDemonstrations(seed, train_names, dump));
+    ASSIGN_OR_RETURN(const int64_t wm_version, TrainWorld(seed, wm_tasks));
+    ASSIGN_OR_RETURN(const v1::Policy theta, TrainTheta(seed, train_names, wm_version, dump));
+    for (const std::string& task : test_tasks_) RETURN_IF_ERROR(RunTestTask(seed, task, theta, train_names, dump));
+    return absl::OkStatus();
+  }
 
-    // 1. Expert demonstrations.
-    absl::Time t0 = absl::Now();
+  // 1. The expert's demonstrations on the train tasks (some corrupted, with
+  // label_noise_fraction), then the test tasks' frames for the world model
+  // (test_frame_episodes); returns the server tasks the world model trains on.
+  absl::StatusOr<std::vector<std::string>> RecordDemonstrations(uint64_t seed,
+                                                                const std::vector<std::string>& train_names,
+                                                                bool dump) {
+    const absl::Time t0 = absl::Now();
     int64_t expert_steps = 0;
     // Corrupted demonstrations: round(fraction x count) of them, drawn per seed.
     const int per_task = config_.expert_episodes_per_task();
@@ -433,15 +443,20 @@ class Runner {
                           seed, config_.test_frame_episodes()));
     }
     Time("1 expert demonstrations", t0);
+    std::vector<std::string> wm_tasks = train_names;
+    wm_tasks.insert(wm_tasks.end(), frame_tasks.begin(), frame_tasks.end());
+    return wm_tasks;
 
-    // 2. The world model.
-    t0 = absl::Now();
+  }
+
+  // 2. TrainWorldModel on `tasks`; returns its version.
+  absl::StatusOr<int64_t> TrainWorld(uint64_t seed, const std::vector<std::string>& tasks) {
+    const absl::Time t0 = absl::Now();
     int64_t wm_version = 0;
     {
       grpc::ClientContext context;
       v1::TrainWorldModelRequest request;
-      for (const std::string& t : train_names) request.add_tasks(t);
-      for (const std::string& t : frame_tasks) request.add_tasks(t);
+      for (const std::string& t : tasks) request.add_tasks(t);
       *request.mutable_parameters() = config_.world_model();
       auto reader = training_->TrainWorldModel(&context, request);
       std::string phase;
@@ -464,9 +479,15 @@ class Runner {
                           seed, wm_version, p.frames(), p.final_reconstruction_loss(), p.final_mdn_nll()));
     }
     Time("2 world model", t0);
+    return wm_version;
 
-    // 3. theta*: TrainPolicy, then DAgger rounds on the train tasks.
-    t0 = absl::Now();
+  }
+
+  // 3. theta*: TrainPolicy, DAgger rounds on the train tasks, and theta*'s
+  // closed-loop check there.
+  absl::StatusOr<v1::Policy> TrainTheta(uint64_t seed, const std::vector<std::string>& train_names,
+                                        int64_t wm_version, bool dump) {
+    absl::Time t0 = absl::Now();
     ASSIGN_OR_RETURN(v1::Policy theta, TrainPolicy(train_names, wm_version, 0));
     auto add_theta = [&](int round, const v1::Policy& p) {
       out_.Add({"theta", seed, "", "", round, "version", static_cast<double>(p.version())});
@@ -525,31 +546,34 @@ class Runner {
                           seed, theta.version(), all.accuracy()));
     }
     Time("5 evaluation", t0);
+    return theta;
 
-    // 4. Per test task and arm: trials, each followed by the arm's Adapt.
-    for (const std::string& task : test_tasks_) {
-      t0 = absl::Now();
-      EpisodePlan eval;
-      eval.task = task;
-      for (int i = 0; i < config_.evaluation_episodes(); ++i) eval.seeds.push_back(EvaluationSeed(seed, i));
-      ASSIGN_OR_RETURN(std::vector<EpisodeOutcome> base_eval, Drive(eval, &theta));
-      LogEpisodes(seed, "evaluation", task, "theta*", 0, base_eval);
-      Aggregate base;
-      for (const EpisodeOutcome& o : base_eval) base.Add(o);
-      for (const ExperimentArm& arm : config_.arms()) AddEvaluation("evaluation", seed, task, arm.name(), 0, base);
-      AddEvaluation("evaluation", seed, task, "theta*", 0, base);
-      Time("5 evaluation", t0);
-      for (const ExperimentArm& arm : config_.arms()) {
-        // An arm whose Adapt fails (a diverging setting, say) is reported and
-        // the run goes on with the others; a lost server ends it.
-        const absl::Status arm_status = RunArm(seed, task, arm, theta, train_names, eval, dump);
-        if (!arm_status.ok()) {
-          if (absl::IsUnavailable(arm_status) || absl::IsDeadlineExceeded(arm_status)) return arm_status;
-          const std::string failure = absl::StrCat("seed ", seed, ", ", task, ", ", arm.name(), ": ",
-                                                   arm_status.ToString());
-          Say(absl::StrCat("arm failed, the run goes on without it: ", failure));
-          failures_.push_back(failure);
-        }
+  }
+
+  // 4. One test task: theta*'s evaluation, then every arm's trials.
+  absl::Status RunTestTask(uint64_t seed, const std::string& task, const v1::Policy& theta,
+                           const std::vector<std::string>& train_names, bool dump) {
+    const absl::Time t0 = absl::Now();
+    EpisodePlan eval;
+    eval.task = task;
+    for (int i = 0; i < config_.evaluation_episodes(); ++i) eval.seeds.push_back(EvaluationSeed(seed, i));
+    ASSIGN_OR_RETURN(std::vector<EpisodeOutcome> base_eval, Drive(eval, &theta));
+    LogEpisodes(seed, "evaluation", task, "theta*", 0, base_eval);
+    Aggregate base;
+    for (const EpisodeOutcome& o : base_eval) base.Add(o);
+    for (const ExperimentArm& arm : config_.arms()) AddEvaluation("evaluation", seed, task, arm.name(), 0, base);
+    AddEvaluation("evaluation", seed, task, "theta*", 0, base);
+    Time("5 evaluation", t0);
+    for (const ExperimentArm& arm : config_.arms()) {
+      // An arm whose Adapt fails (a diverging setting, say) is reported and
+      // the run goes on with the others; a lost server ends it.
+      const absl::Status arm_status = RunArm(seed, task, arm, theta, train_names, eval, dump);
+      if (!arm_status.ok()) {
+        if (absl::IsUnavailable(arm_status) || absl::IsDeadlineExceeded(arm_status)) return arm_status;
+        const std::string failure = absl::StrCat("seed ", seed, ", ", task, ", ", arm.name(), ": ",
+                                                 arm_status.ToString());
+        Say(absl::StrCat("arm failed, the run goes on without it: ", failure));
+        failures_.push_back(failure);
       }
     }
     return absl::OkStatus();

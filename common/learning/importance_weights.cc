@@ -21,17 +21,20 @@ double MatchResidual(MatchObjective objective, const VectorF& m, const ConstVect
     *u = m - g;
     return 0.5 * u->cast<double>().squaredNorm();
   }
-  // J = |g|^2 (1 - cos): dJ/dm = (|g| / |m|) ((m.g / |m|^2) m - g), in double.
-  const double mm = m.cast<double>().squaredNorm();
+  // J = |g|^2 - |g| m.g / |m|_e with |m|_e = sqrt(|m|^2 + e^2), e = 1e-3 |g|:
+  // the cosine criterion, smoothed where m -> 0 (P on samples the policy
+  // already fits, r_n ~ 0), where 1 / |m| would make the step blow up.
+  //   dJ/dm = (|g| / |m|_e) ((m.g / |m|_e^2) m - g), in double.
   const double gg = g.cast<double>().squaredNorm();
-  if (mm == 0.0 || gg == 0.0) {
-    *u = -g;
-    return gg;
+  if (gg == 0.0) {
+    u->setZero(m.size());
+    return 0.0;
   }
+  const double mm_e = m.cast<double>().squaredNorm() + kDirectionEpsilon * kDirectionEpsilon * gg;
   const double mg = m.cast<double>().dot(g.cast<double>());
-  const double norm_m = std::sqrt(mm), norm_g = std::sqrt(gg);
+  const double norm_m = std::sqrt(mm_e), norm_g = std::sqrt(gg);
   const double k = norm_g / norm_m;
-  *u = (static_cast<float>(k * mg / mm) * m - static_cast<float>(k) * g).eval();
+  *u = (static_cast<float>(k * mg / mm_e) * m - static_cast<float>(k) * g).eval();
   return gg - norm_g * mg / norm_m;
 }
 

@@ -71,12 +71,16 @@ absl::string_view WeightSharingName(WeightSharing sharing);
 //    makes <P, v> = u . m = 0). The policy step then uses c* G^T P, c* =
 //    max(0, <m, g_test> / ||m||^2), the least-squares multiple of the
 //    weighted training gradient closest to g_test (MatchScale).
+//    |m| is smoothed to sqrt(|m|^2 + e^2), e = kDirectionEpsilon |g_test|,
+//    since P on samples the policy already fits (r_n ~ 0) drives m to 0,
+//    where the exact criterion's gradient grows as 1 / |m|.
 enum class MatchObjective { kMagnitude, kDirection };
+inline constexpr double kDirectionEpsilon = 1e-3;
 absl::string_view MatchObjectiveName(MatchObjective objective);
 
 // u = dJ/dm at m = G^T P (m - g_test for kMagnitude, above for kDirection);
-// returns J. m, g: D entries; u is resized. m = 0 with kDirection: u = -g
-// (the direction to grow m in), J = ||g||^2.
+// returns J. m, g: D entries; u is resized. m = 0 with kDirection: u =
+// -g / e (the direction to grow m in), J = ||g||^2; g = 0: u = 0, J = 0.
 double MatchResidual(MatchObjective objective, const VectorF& m, const ConstVectorRef& g, VectorF* u);
 // The phi step's multiple of G^T P: 1 for kMagnitude, c* for kDirection.
 double MatchScale(MatchObjective objective, const VectorF& m, const ConstVectorRef& g);

@@ -277,14 +277,16 @@ TEST(MatchResidualTest, DirectionIsTheCosineCriterionWithItsGradient) {
   }
   VectorF u;
   const double J = MatchResidual(MatchObjective::kDirection, m, g, &u);
-  // Plainly: |g|^2 (1 - cos), in double.
+  // Plainly: |g|^2 (1 - cos) with |m| smoothed by e = kDirectionEpsilon |g|,
+  // in double; within 1e-6 of the exact cosine criterion here.
   const VectorD md = m.cast<double>(), gd = g.cast<double>();
-  const double cosine = md.dot(gd) / (md.norm() * gd.norm());
-  EXPECT_NEAR(J, gd.squaredNorm() * (1 - cosine), 1e-9 * gd.squaredNorm());
-  // u = dJ/dm, by central differences in double.
   auto J_at = [&](const VectorD& x) {
-    return gd.squaredNorm() * (1 - x.dot(gd) / (x.norm() * gd.norm()));
+    const double e2 = kDirectionEpsilon * kDirectionEpsilon * gd.squaredNorm();
+    return gd.squaredNorm() - gd.norm() * x.dot(gd) / std::sqrt(x.squaredNorm() + e2);
   };
+  const double cosine = md.dot(gd) / (md.norm() * gd.norm());
+  EXPECT_NEAR(J, J_at(md), 1e-9 * gd.squaredNorm());
+  EXPECT_NEAR(J, gd.squaredNorm() * (1 - cosine), 1e-5 * gd.squaredNorm());
   for (int i = 0; i < 30; ++i) {
     VectorD plus = md, minus = md;
     plus[i] += 1e-6;
@@ -293,7 +295,11 @@ TEST(MatchResidualTest, DirectionIsTheCosineCriterionWithItsGradient) {
   }
   // It matches the direction only: any positive multiple of m has the same J.
   VectorF u2;
-  EXPECT_NEAR(MatchResidual(MatchObjective::kDirection, (7.0f * m).eval(), g, &u2), J, 1e-6 * J);
+  EXPECT_NEAR(MatchResidual(MatchObjective::kDirection, (7.0f * m).eval(), g, &u2), J, 1e-5 * J);
+  // m -> 0 (P on samples already fitted): the gradient stays bounded, by |g|^2 / e.
+  MatchResidual(MatchObjective::kDirection, (1e-30f * m).eval(), g, &u2);
+  EXPECT_TRUE(u2.allFinite());
+  EXPECT_LT(u2.cast<double>().norm(), 1.01 * gd.norm() / kDirectionEpsilon);
   // c* minimises 1/2 |c m - g|^2 over c >= 0: checked on a fine grid.
   const double c = MatchScale(MatchObjective::kDirection, m, g);
   ASSERT_GT(c, 0.0);
@@ -335,6 +341,7 @@ TEST(GradientMatcherTest, DirectionObjectiveGradientMatchesFiniteDifferences) {
     const VectorD m = problem.G.transpose() * P;
     const double cosine = m.dot(problem.g_test) / (m.norm() * problem.g_test.norm());
     EXPECT_NEAR(matcher.J(), problem.g_test.squaredNorm() * (1 - cosine), 1e-4 * problem.g_test.squaredNorm());
+    // (Within the smoothing's 1e-6 of the exact criterion.)
     const VectorF grad = matcher.grad_p();
     const float h = 1e-2f;
     for (int64_t k = 0; k < p.size(); ++k) {
