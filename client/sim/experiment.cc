@@ -220,7 +220,10 @@ struct Aggregate {
   int64_t steps = 0, agreements = 0, agent_steps = 0, agent_agreements = 0, overrides = 0;
   double progress = 0.0, reward = 0.0;
   int episodes = 0;
+  std::vector<int64_t> action_counts;
   void Add(const EpisodeOutcome& o) {
+    if (action_counts.size() < o.action_counts.size()) action_counts.resize(o.action_counts.size(), 0);
+    for (size_t a = 0; a < o.action_counts.size(); ++a) action_counts[a] += o.action_counts[a];
     steps += o.steps;
     agreements += o.agreements;
     agent_steps += o.agent_steps;
@@ -339,6 +342,13 @@ class Runner {
     add("progress", a.episodes > 0 ? a.progress / a.episodes : 0.0);
     add("reward", a.episodes > 0 ? a.reward / a.episodes : 0.0);
     add("steps", static_cast<double>(a.steps));
+    int64_t total = 0, most = 0;
+    for (int64_t c : a.action_counts) {
+      total += c;
+      most = std::max(most, c);
+    }
+    // 1: the policy proposed one action throughout (it ignores its input).
+    if (total > 0) add("dominant_action_share", static_cast<double>(most) / total);
   }
 
   // The world model `version`, fetched once (one seed's at a time is kept).
@@ -378,7 +388,12 @@ class Runner {
     ASSIGN_OR_RETURN(const std::vector<std::string> wm_tasks, RecordDemonstrations(seed, train_names, dump));
     ASSIGN_OR_RETURN(const int64_t wm_version, TrainWorld(seed, wm_tasks));
     ASSIGN_OR_RETURN(const v1::Policy theta, TrainTheta(seed, train_names, wm_version, dump));
-    for (const std::string& task : test_tasks_) RETURN_IF_ERROR(RunTestTask(seed, task, theta, train_names, dump));
+    for (const std::string& task : test_tasks_) {
+      RETURN_IF_ERROR(RunTestTask(seed, task, theta, train_names, dump));
+      // So that a run stopped early leaves its tables so far.
+      RETURN_IF_ERROR(out_.WriteResultsCsv());
+      RETURN_IF_ERROR(WriteMarkdown("not drawn yet: the run is in progress, or was stopped"));
+    }
     return absl::OkStatus();
   }
 
@@ -920,7 +935,7 @@ class Runner {
 
     md << "## Why: the adaptation's own figures (after the last trial)\n\n";
     md << "| test task | arm | D_test accuracy | ESS | cos(G^T P, g_test) | D_test to D_train (z-units) | D_train to "
-          "other episodes | Adapt s |\n|---|---|---|---|---|---|---|---|\n";
+          "other episodes | most frequent action's share (evaluation) | Adapt s |\n|---|---|---|---|---|---|---|---|---|\n";
     for (const std::string& task : test_tasks_) {
       for (const ExperimentArm& arm : config_.arms()) {
         const int t = config_.trials();
@@ -930,9 +945,17 @@ class Runner {
            << Cell("adapt", task, arm.name(), t, "gradient_cosine", 1.0, "%.3f") << " | "
            << Cell("adapt", task, arm.name(), t, "test_manifold_distance", 1.0) << " | "
            << Cell("adapt", task, arm.name(), t, "train_manifold_distance", 1.0) << " | "
+           << Cell("evaluation", task, arm.name(), config_.evaluate_after(config_.evaluate_after_size() - 1),
+                   "dominant_action_share", 100.0) << " % | "
            << Cell("adapt", task, arm.name(), t, "seconds", 1.0) << " |\n";
       }
     }
+    md << "\ntheta* proposes its most frequent action on "
+       << Cell("evaluation", test_tasks_.empty() ? "" : test_tasks_[0], "theta*", 0, "dominant_action_share", 100.0)
+       << " % of the steps of " << (test_tasks_.empty() ? "" : test_tasks_[0])
+       << "'s evaluation episodes (100 %: one action throughout; its accuracy is then the share of the expert's labels "
+          "that happen to be that action), against "
+       << Cell("theta_train", "(all)", "theta*", 0, "dominant_action_share", 100.0) << " % on the train tasks.\n";
     md << "\nA test task whose D_test lies many times further from D_train than D_train's episodes lie from each "
           "other is off the world model's manifold: no reweighting of training gradients points there.\n\n";
 

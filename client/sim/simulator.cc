@@ -28,6 +28,10 @@ EpisodeOutcome ToOutcome(const EpisodeSummary& s, const CollectingSink& sink, bo
   o.overrides = s.overrides;
   o.progress = s.tile_fraction;
   o.reward = s.reward;
+  o.action_counts.assign(5, 0);
+  for (const CollectingSink::Step& step : sink.steps()) {
+    if (step.agent_action >= 0 && step.agent_action < 5) ++o.action_counts[static_cast<size_t>(step.agent_action)];
+  }
   for (const OverrideEvent& e : sink.overrides()) {
     if (e.kind == OverrideEvent::Kind::kStart) o.override_steps.push_back(e.step_index);
   }

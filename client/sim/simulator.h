@@ -77,6 +77,9 @@ struct EpisodeOutcome {
   // Takeovers by the expert, and the step index at which each began.
   int64_t overrides = 0;
   std::vector<int64_t> override_steps;
+  // How often the driver proposed each action (every step, also while the
+  // expert drove): a policy that has collapsed to one action shows here.
+  std::vector<int64_t> action_counts;
   // Whether its recorded labels were corrupted (EpisodePlan::corrupt_labels).
   bool corrupted = false;
   // The task's completion in [0, 1] (car racing: tiles visited) and reward.

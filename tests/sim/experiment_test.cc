@@ -189,16 +189,23 @@ TEST(ExperimentTest, TinyRunProducesEveryArtifactWellFormed) {
   ASSERT_GT(results.size(), 1u);
   EXPECT_EQ(absl::StrJoin(results[0], ","), "table,seed,task,arm,trials,metric,value");
   std::set<std::string> cells;
+  int shares = 0;
   for (size_t i = 1; i < results.size(); ++i) {
     ASSERT_EQ(results[i].size(), 7u) << absl::StrJoin(results[i], ",");
     const double v = std::stod(results[i][6]);
     EXPECT_TRUE(std::isfinite(v)) << absl::StrJoin(results[i], ",");
+    if (results[i][5] == "dominant_action_share") {
+      EXPECT_GE(v, 0.2 - 1e-9);  // of 5 actions, the most frequent has at least a fifth
+      EXPECT_LE(v, 1.0);
+      ++shares;
+    }
     if (results[i][0] == "evaluation" && results[i][5] == "accuracy") {
       EXPECT_GE(v, 0.0);
       EXPECT_LE(v, 1.0);
       cells.insert(absl::StrCat(results[i][1], "/", results[i][2], "/", results[i][3], "/", results[i][4]));
     }
   }
+  EXPECT_GT(shares, 0);
   for (uint64_t seed : config.seeds()) {
     for (const std::string& arm : arms) {
       for (int trials : {0, 1, 2}) {
