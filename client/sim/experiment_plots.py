@@ -65,6 +65,14 @@ def grid(n):
     return fig, flat
 
 
+def label(ax, title, xlabel, ylabel, legend_size=8):
+    ax.set_title(title)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=legend_size)
+
+
 def save(fig, directory, name, written):
     fig.tight_layout()
     fig.savefig(os.path.join(directory, name), dpi=110)
@@ -88,11 +96,7 @@ def accuracy_vs_trials(d, results, written):
             xs = sorted(by_trials)
             stats = [mean_std(by_trials[x]) for x in xs]
             ax.errorbar(xs, [s[0] for s in stats], yerr=[s[1] for s in stats], marker="o", capsize=3, label=arm)
-        ax.set_title(task)
-        ax.set_xlabel("trials")
-        ax.set_ylabel("accuracy on held-out seeds, %")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        label(ax, task, "trials", "accuracy on held-out seeds, %")
     save(fig, d, "accuracy_vs_trials.png", written)
 
 
@@ -114,11 +118,7 @@ def cumulative_overrides(d, episodes, overrides, written):
                 ys = [0] + list(range(1, len(steps) + 1)) + [len(steps)]
                 ax.step(xs, ys, where="post", color=colour, alpha=0.9 if j == 0 else 0.45,
                         label=arm if j == 0 else None)
-        ax.set_title(task)
-        ax.set_xlabel("time steps over the trials")
-        ax.set_ylabel("cumulative overrides")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        label(ax, task, "time steps over the trials", "cumulative overrides")
     save(fig, d, "cumulative_overrides.png", written)
 
 
@@ -139,11 +139,7 @@ def loss_curves(d, progress, written):
             train = [float(p["weighted_train_loss"]) for p in mine]
             if any(t > 0 for t in train):
                 ax.plot(xs, train, color="C%d" % i, linestyle="--", label="%s D_train (weighted)" % arm)
-        ax.set_title("%s, trial %s, seed %s" % (task, "last", first_seed))
-        ax.set_xlabel("Adapt iteration")
-        ax.set_ylabel("loss (NLL per sample)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        label(ax, "%s, last trial, seed %s" % (task, first_seed), "Adapt iteration", "loss (NLL per sample)", 7)
     save(fig, d, "loss_curves.png", written)
 
 
@@ -195,11 +191,7 @@ def weights_plots(d, weights, positions, written):
                 ax.plot(range(1, len(ps) + 1), ps, label="after trial %d (ESS %.1f)" % (t, ess))
             ax.set_xscale("log")
             ax.set_yscale("log")
-            ax.set_xlabel("training samples, heaviest first")
-            ax.set_ylabel("P")
-            ax.set_title("P across trials: %s, %s, seed %s" % (task, arm, seed))
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=8)
+            label(ax, "P across trials: %s, %s, seed %s" % (task, arm, seed), "training samples, heaviest first", "P")
             save(fig, d, "p_across_trials_%s_%s.png" % (task, arm), written)
 
 

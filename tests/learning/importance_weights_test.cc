@@ -5,6 +5,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <functional>
 #include <numeric>
 #include <random>
 #include <tuple>
@@ -238,6 +239,20 @@ INSTANTIATE_TEST_SUITE_P(Sizes, GradientMatcherTest,
 
 // The fast objective and its fast gradient agree with each other (float
 // central differences in p), grouped and with the penalty.
+// grad (at logits p) against central differences of objective, step 1e-2,
+// to `tolerance` relative to the entry and the gradient's largest entry.
+void ExpectCentralDifferences(const std::function<double(const VectorF&)>& objective, const VectorF& p,
+                              const VectorF& grad, double tolerance) {
+  const float h = 1e-2f;
+  for (int64_t k = 0; k < p.size(); ++k) {
+    VectorF plus = p, minus = p;
+    plus[k] += h;
+    minus[k] -= h;
+    const double fd = (objective(plus) - objective(minus)) / (2 * h);
+    EXPECT_NEAR(grad[k], fd, tolerance * (std::abs(fd) + grad.cwiseAbs().maxCoeff())) << "logit " << k;
+  }
+}
+
 TEST(GradientMatcherTest, FastGradientMatchesFastFiniteDifferences) {
   const int64_t N = 40;
   const Problem problem = MakeProblem(N, 6, 3, 77);
@@ -253,15 +268,7 @@ TEST(GradientMatcherTest, FastGradientMatchesFastFiniteDifferences) {
   };
   matcher.Evaluate(problem.S, problem.R, problem.g_test_f, layout.group_of().data(),
                    layout.offsets().data(), p, 0.25f, true);
-  const VectorF grad = matcher.grad_p();
-  const float h = 1e-2f;
-  for (int64_t k = 0; k < p.size(); ++k) {
-    VectorF plus = p, minus = p;
-    plus[k] += h;
-    minus[k] -= h;
-    const double fd = (objective(plus) - objective(minus)) / (2 * h);
-    EXPECT_NEAR(grad[k], fd, 1e-3 * (std::abs(fd) + grad.cwiseAbs().maxCoeff())) << "logit " << k;
-  }
+  ExpectCentralDifferences(objective, p, matcher.grad_p(), 1e-3);
 }
 
 // ---------------------------------------------------------------------------
@@ -342,15 +349,7 @@ TEST(GradientMatcherTest, DirectionObjectiveGradientMatchesFiniteDifferences) {
     const double cosine = m.dot(problem.g_test) / (m.norm() * problem.g_test.norm());
     EXPECT_NEAR(matcher.J(), problem.g_test.squaredNorm() * (1 - cosine), 1e-4 * problem.g_test.squaredNorm());
     // (Within the smoothing's 1e-6 of the exact criterion.)
-    const VectorF grad = matcher.grad_p();
-    const float h = 1e-2f;
-    for (int64_t k = 0; k < p.size(); ++k) {
-      VectorF plus = p, minus = p;
-      plus[k] += h;
-      minus[k] -= h;
-      const double fd = (objective(plus) - objective(minus)) / (2 * h);
-      EXPECT_NEAR(grad[k], fd, 2e-3 * (std::abs(fd) + grad.cwiseAbs().maxCoeff())) << "logit " << k;
-    }
+    ExpectCentralDifferences(objective, p, matcher.grad_p(), 2e-3);
   }
 }
 

@@ -58,7 +58,7 @@ ExperimentConfig Tiny() {
 TEST(ExperimentConfigTest, TheShippedConfigsAreValid) {
   const std::unique_ptr<Simulator> sim = CarRacing();
   ASSERT_NE(sim, nullptr);
-  for (const char* name : {"tiny", "quick", "quick-variants", "quick-noise", "quick-wm", "paper"}) {
+  for (const char* name : {"tiny", "quick", "quick-variants", "quick-noise", "quick-wm", "quick-raw", "paper"}) {
     SCOPED_TRACE(name);
     ASSERT_OK_AND_ASSIGN(ExperimentConfig config,
                          LoadExperimentConfig(absl::StrCat(METAADAPT_EXPERIMENTS_DIR, "/", name, ".textproto")));
