@@ -388,6 +388,7 @@ class Runner {
     ASSIGN_OR_RETURN(const std::vector<std::string> wm_tasks, RecordDemonstrations(seed, train_names, dump));
     ASSIGN_OR_RETURN(const int64_t wm_version, TrainWorld(seed, wm_tasks));
     ASSIGN_OR_RETURN(const v1::Policy theta, TrainTheta(seed, train_names, wm_version, dump));
+    if (config_.self_adaptation()) RETURN_IF_ERROR(AdaptToTrainTasks(seed, theta, train_names));
     for (const std::string& task : test_tasks_) {
       RETURN_IF_ERROR(RunTestTask(seed, task, theta, train_names, dump));
       // So that a run stopped early leaves its tables so far.
@@ -565,6 +566,44 @@ class Runner {
 
   }
 
+  // Claim 2: each train task as a test task, one trial and one Adapt of the
+  // first WEIGHTED arm, evaluated where theta* was (TrainTheta's check).
+  absl::Status AdaptToTrainTasks(uint64_t seed, const v1::Policy& theta, const std::vector<std::string>& train_names) {
+    const ExperimentArm* arm = nullptr;
+    for (const ExperimentArm& a : config_.arms()) {
+      if (a.method() == v1::ADAPT_METHOD_WEIGHTED && arm == nullptr) arm = &a;
+    }
+    if (arm == nullptr) return absl::OkStatus();  // validated: never (self_adaptation needs one)
+    const absl::Time t0 = absl::Now();
+    for (const std::string& task : train_tasks_) {
+      const std::string server_task = absl::StrCat(run_, ".s", seed, ".", task, ".self");
+      EpisodePlan plan;
+      plan.task = task;
+      plan.server_task = server_task;
+      plan.server_split = v1::SPLIT_TEST;
+      plan.seeds = {TrialSeed(seed, 1)};
+      plan.trial = 1;
+      plan.episode_prefix = "self-";
+      ASSIGN_OR_RETURN(std::vector<EpisodeOutcome> trial, Drive(plan, &theta));
+      LogEpisodes(seed, "self_trial", task, arm->name(), 1, trial);
+      ASSIGN_OR_RETURN(v1::JobProgress last, AdaptArm(seed, task, *arm, theta, train_names, server_task, 1));
+      ASSIGN_OR_RETURN(const v1::Policy adapted, client::FetchPolicy(*models_, server_task, last.policy_version()));
+      EpisodePlan eval;
+      eval.task = task;
+      for (int i = 0; i < std::max(1, config_.evaluation_episodes()); ++i) eval.seeds.push_back(TrainCheckSeed(seed, i));
+      ASSIGN_OR_RETURN(std::vector<EpisodeOutcome> outcomes, Drive(eval, &adapted));
+      LogEpisodes(seed, "self_evaluation", task, arm->name(), 1, outcomes);
+      Aggregate a;
+      for (const EpisodeOutcome& o : outcomes) a.Add(o);
+      AddEvaluation("self_adaptation", seed, task, arm->name(), 1, a);
+      Say(absl::StrFormat("seed %d: %s adapted to train task %s: accuracy %.3f on held-out seeds (theta* %.3f)", seed,
+                          arm->name(), task, a.accuracy(),
+                          Summarize(out_.Values("theta_train", task, "theta*", 0, "accuracy")).mean));
+    }
+    Time("4 self-adaptation", t0);
+    return absl::OkStatus();
+  }
+
   // 4. One test task: theta*'s evaluation, then every arm's trials.
   absl::Status RunTestTask(uint64_t seed, const std::string& task, const v1::Policy& theta,
                            const std::vector<std::string>& train_names, bool dump) {
@@ -592,6 +631,31 @@ class Runner {
       }
     }
     return absl::OkStatus();
+  }
+
+  // The arm's Adapt of theta* to `server_task` (its trials so far), with
+  // every progress report into adapt_progress.csv; the last report.
+  absl::StatusOr<v1::JobProgress> AdaptArm(uint64_t seed, const std::string& task, const ExperimentArm& arm,
+                                           const v1::Policy& theta, const std::vector<std::string>& train_names,
+                                           const std::string& server_task, int t) {
+    grpc::ClientContext context;
+    v1::AdaptRequest request;
+    request.set_test_task(server_task);
+    request.set_method(arm.method());
+    request.set_base_version(theta.version());
+    for (const std::string& n : train_names) request.add_train_tasks(n);
+    *request.mutable_parameters() = arm.parameters();
+    request.mutable_parameters()->set_iterations(config_.adapt_iterations());
+    auto reader = training_->Adapt(&context, request);
+    absl::StatusOr<v1::JobProgress> last = Drain(*reader, [&](const v1::JobProgress& p) {
+      if (p.state() != v1::JOB_STATE_RUNNING) return;
+      out_.adapt_ << seed << ',' << task << ',' << arm.name() << ',' << t << ',' << p.iteration() << ','
+                  << absl::StrFormat("%.6g,%.6g,%.6g,%.6g,%.6g,%.6g", p.j(), p.weighted_train_loss(), p.test_loss(),
+                                     p.test_accuracy(), p.effective_sample_size(), p.gradient_cosine())
+                  << '\n';
+    });
+    out_.adapt_.flush();
+    return last;
   }
 
   absl::Status RunArm(uint64_t seed, const std::string& task, const ExperimentArm& arm, const v1::Policy& theta,
@@ -624,23 +688,7 @@ class Runner {
       Time("4 trials", t0);
 
       t0 = absl::Now();
-      grpc::ClientContext context;
-      v1::AdaptRequest request;
-      request.set_test_task(server_task);
-      request.set_method(arm.method());
-      request.set_base_version(theta.version());
-      for (const std::string& n : train_names) request.add_train_tasks(n);
-      *request.mutable_parameters() = arm.parameters();
-      request.mutable_parameters()->set_iterations(config_.adapt_iterations());
-      auto reader = training_->Adapt(&context, request);
-      ASSIGN_OR_RETURN(v1::JobProgress last, Drain(*reader, [&](const v1::JobProgress& p) {
-        if (p.state() != v1::JOB_STATE_RUNNING) return;
-        out_.adapt_ << seed << ',' << task << ',' << arm.name() << ',' << t << ',' << p.iteration() << ','
-                    << absl::StrFormat("%.6g,%.6g,%.6g,%.6g,%.6g,%.6g", p.j(), p.weighted_train_loss(), p.test_loss(),
-                                       p.test_accuracy(), p.effective_sample_size(), p.gradient_cosine())
-                    << '\n';
-      }));
-      out_.adapt_.flush();
+      ASSIGN_OR_RETURN(v1::JobProgress last, AdaptArm(seed, task, arm, theta, train_names, server_task, t));
       const double adapt_seconds = Seconds(t0);
       Time(absl::StrCat("4 Adapt ", arm.name()), t0);
       auto add = [&](const std::string& metric, double v) { out_.Add({"adapt", seed, task, arm.name(), t, metric, v}); };
@@ -862,6 +910,34 @@ class Runner {
     return md.str();
   }
 
+  // Claim 2: does adapting to a train task improve theta* there?
+  std::string SelfAdaptationText() const {
+    if (!config_.self_adaptation()) {
+      return "- Adapting to a train task improves theta* there: not measured in this run (self_adaptation off).\n\n";
+    }
+    std::ostringstream md;
+    md << "- Adapting to a train task improves theta* there (one trial, then one Adapt of the first weighted arm; "
+          "accuracy on the held-out seeds of theta*'s check):\n\n| train task | theta* | adapted | verdict |\n"
+          "|---|---|---|---|\n";
+    int better = 0, tasks = 0;
+    for (const std::string& task : train_tasks_) {
+      std::string arm_name;
+      for (const ExperimentArm& a : config_.arms()) {
+        if (a.method() == v1::ADAPT_METHOD_WEIGHTED && arm_name.empty()) arm_name = a.name();
+      }
+      const MeanStd after = Summarize(out_.Values("self_adaptation", task, arm_name, 1, "accuracy"));
+      const MeanStd before = Summarize(out_.Values("theta_train", task, "theta*", 0, "accuracy"));
+      if (after.n == 0) continue;
+      ++tasks;
+      better += after.mean > before.mean;
+      md << "| " << task << " | " << Cell("theta_train", task, "theta*", 0, "accuracy", 100.0) << " % | "
+         << Cell("self_adaptation", task, arm_name, 1, "accuracy", 100.0) << " % | "
+         << (after.mean > before.mean ? "improved" : "NOT improved") << " |\n";
+    }
+    md << "\nImproved on " << better << " of " << tasks << " train tasks.\n\n";
+    return md.str();
+  }
+
   // Claim 1: with corrupted demonstrations, do they get less P?
   std::string LabelNoiseText() const {
     if (config_.label_noise_fraction() <= 0.0f) {
@@ -979,8 +1055,7 @@ class Runner {
           "trials in p_across_trials_*.png; the P mass per train task is in results.csv (metric mass:<task>) and "
           "p_mass_per_task.png.\n"
        << LabelNoiseText()
-       << "- One iteration of adaptation on a train task improving theta* there: not measured by this runner yet "
-          "(no verdict).\n\n";
+       << SelfAdaptationText();
 
     md << "## Plots\n\nPlots: " << plots << ".\n\n";
     if (fs::exists(out_.Path("plots.log"))) {
@@ -1120,6 +1195,11 @@ absl::Status ValidateExperimentConfig(const ExperimentConfig& config, const Simu
     }
   }
   if (config.weight_dump_seeds() < 0) return bad("weight_dump_seeds", "negative");
+  if (config.self_adaptation() &&
+      std::none_of(config.arms().begin(), config.arms().end(),
+                   [](const ExperimentArm& a) { return a.method() == v1::ADAPT_METHOD_WEIGHTED; })) {
+    return bad("self_adaptation", "needs a WEIGHTED arm (the first is used)");
+  }
   if (config.test_frame_episodes() < 0 || config.test_frame_episodes() > 1000) {
     return bad("test_frame_episodes", "must be in [0, 1000]");
   }

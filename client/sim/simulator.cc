@@ -90,6 +90,7 @@ class CarRacingSimulator : public Simulator {
                                                           std::ostream& log) {
     ASSIGN_OR_RETURN(std::unique_ptr<Driver> driver, MakeEpisodeDriver(plan));
     spec.name = plan.server_task;
+    if (plan.server_split.has_value()) spec.split = *plan.server_split == v1::SPLIT_TEST ? SPLIT_TEST : SPLIT_TRAIN;
     RecordPlan record;
     record.tasks = {spec};
     record.driver = driver.get();

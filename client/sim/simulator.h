@@ -19,6 +19,7 @@
 
 #include <cstdint>
 #include <memory>
+#include <optional>
 #include <ostream>
 #include <string>
 #include <vector>
@@ -43,6 +44,9 @@ struct EpisodePlan {
   // Record the episodes to the server as this task (created with the
   // simulator task's split if missing); empty: run them without recording.
   std::string server_task;
+  // With server_task: the split to create it with (unset: the simulator
+  // task's), e.g. a train task recorded as a TEST task to adapt to it.
+  std::optional<v1::Split> server_split;
   // One episode per seed, in order.
   std::vector<uint64_t> seeds;
   // Null: the expert drives (SOURCE_EXPERT). Otherwise this policy drives

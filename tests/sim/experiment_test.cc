@@ -229,6 +229,8 @@ TEST(ExperimentTest, TinyRunProducesEveryArtifactWellFormed) {
   EXPECT_EQ(per_phase["expert"], seeds * 2 * config.expert_episodes_per_task());
   EXPECT_EQ(per_phase["dagger"], seeds * 2 * config.dagger_rounds());
   EXPECT_EQ(per_phase["test_frames"], seeds * config.test_frame_episodes());
+  EXPECT_EQ(per_phase["self_trial"], seeds * 2);       // claim 2: each train task once
+  EXPECT_EQ(per_phase["self_evaluation"], seeds * 2 * config.evaluation_episodes());
   // (The diverging arm drives its first trial, then its Adapt fails.)
   EXPECT_EQ(per_phase["trial"], seeds * (3 * config.trials() + 1));
   // theta* and each arm after 1 and 2 trials, on every evaluation seed.
@@ -294,6 +296,8 @@ TEST(ExperimentTest, TinyRunProducesEveryArtifactWellFormed) {
   EXPECT_THAT(md, HasSubstr("The paper's ordering (weighted-paper > fine-tune > DAgger) holds in"));
   EXPECT_THAT(md, HasSubstr("| total |"));
   EXPECT_THAT(md, HasSubstr("and on 1 episode(s) of frames of each test task"));
+  EXPECT_THAT(md, HasSubstr("train tasks.\n"));  // "Improved on k of 2 train tasks."
+  EXPECT_THAT(md, HasSubstr("Improved on "));
   EXPECT_THAT(md, HasSubstr("## Arms that failed"));
   EXPECT_THAT(md, HasSubstr("seed 1, night, diverging: INVALID_ARGUMENT"));
   EXPECT_THAT(printed, HasSubstr("arm failed, the run goes on without it"));
