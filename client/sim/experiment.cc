@@ -389,12 +389,7 @@ class Runner {
     ASSIGN_OR_RETURN(const int64_t wm_version, TrainWorld(seed, wm_tasks));
     ASSIGN_OR_RETURN(const v1::Policy theta, TrainTheta(seed, train_names, wm_version, dump));
     if (config_.self_adaptation()) RETURN_IF_ERROR(AdaptToTrainTasks(seed, theta, train_names));
-    for (const std::string& task : test_tasks_) {
-      RETURN_IF_ERROR(RunTestTask(seed, task, theta, train_names, dump));
-      // So that a run stopped early leaves its tables so far.
-      RETURN_IF_ERROR(out_.WriteResultsCsv());
-      RETURN_IF_ERROR(WriteMarkdown("not drawn yet: the run is in progress, or was stopped"));
-    }
+    for (const std::string& task : test_tasks_) RETURN_IF_ERROR(RunTestTask(seed, task, theta, train_names, dump));
     return absl::OkStatus();
   }
 
@@ -629,6 +624,9 @@ class Runner {
         Say(absl::StrCat("arm failed, the run goes on without it: ", failure));
         failures_.push_back(failure);
       }
+      // So that a run stopped early leaves its tables so far.
+      RETURN_IF_ERROR(out_.WriteResultsCsv());
+      RETURN_IF_ERROR(WriteMarkdown("not drawn yet: the run is in progress, or was stopped"));
     }
     return absl::OkStatus();
   }
