@@ -959,9 +959,11 @@ class Runner {
         const MeanStd bad = Summarize(out_.Values("label_noise", task, arm.name(), t, "mean_p_corrupted"));
         md << "| " << task << " | " << arm.name() << " | " << absl::StrFormat("%.2f", share.mean) << " | "
            << Cell("label_noise", task, arm.name(), t, "mass_corrupted", 1.0, "%.3f") << " | "
-           << absl::StrFormat("%.2f", bad.mean > 0 ? clean.mean / bad.mean : 0.0) << " | "
+           << (bad.mean > 0 ? absl::StrFormat("%.3g", clean.mean / bad.mean) : std::string("inf")) << " | "
            << Cell("label_noise", task, arm.name(), t, "auroc_clean_above_corrupted", 1.0, "%.3f") << " | "
-           << (mass.mean < share.mean && a.mean > 0.5 ? "corrupted samples get less P" : "corrupted samples do NOT get less P")
+           << (std::abs(a.mean - 0.5) < 0.05 ? "no separation: P does not tell corrupted from clean (AUROC ~ 0.5)"
+               : mass.mean < share.mean && a.mean > 0.5 ? "corrupted samples get less P"
+                                                        : "corrupted samples do NOT get less P")
            << " |\n";
       }
     }

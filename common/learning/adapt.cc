@@ -25,6 +25,36 @@ bool Cancelled(const RunContext& context) {
   return context.cancel != nullptr && context.cancel->load(std::memory_order_relaxed);
 }
 
+// 1 / sum P_n^2 at P = softmax_n(t p[index n] + offset n) over n rows
+// (index, offset null: row n uses p[n], no offset), in double.
+double EssAtTemperature(const VectorF& p, int64_t n, const int32_t* index, const float* offset, double t) {
+  double l_max = -INFINITY;
+  auto logit = [&](int64_t r) {
+    return t * double{p[index != nullptr ? index[r] : r]} + (offset != nullptr ? double{offset[r]} : 0.0);
+  };
+  for (int64_t r = 0; r < n; ++r) l_max = std::max(l_max, logit(r));
+  double z = 0.0, z2 = 0.0;
+  for (int64_t r = 0; r < n; ++r) {
+    const double e = std::exp(logit(r) - l_max);
+    z += e;
+    z2 += e * e;
+  }
+  return z * z / z2;
+}
+
+// The largest t in [0, 1] (to 1e-4) with ESS(t p) >= floor; ESS(0) is the
+// rows' count (or the groups' spread) and falls with t, so bisection finds
+// it. A floor above ESS(0) gives t = 0: P back at its spread without logits.
+float TemperForEss(const VectorF& p, int64_t n, const int32_t* index, const float* offset, double floor) {
+  double lo = 0.0, hi = 1.0;
+  if (EssAtTemperature(p, n, index, offset, hi) >= floor) return 1.0f;
+  for (int i = 0; i < 14; ++i) {
+    const double mid = 0.5 * (lo + hi);
+    (EssAtTemperature(p, n, index, offset, mid) >= floor ? lo : hi) = mid;
+  }
+  return static_cast<float>(lo);
+}
+
 absl::Status DivergedError(int64_t iteration, double J, const AdaptOptions& options) {
   return absl::InvalidArgumentError(absl::StrCat(
       "parameters: the weighted adaptation diverged at iteration ", iteration, " (J = ", J,
@@ -281,6 +311,13 @@ absl::Status AdaptOptions::Validate() const {
   if (test_batch_size < 0) return Negative("test_batch_size", double(test_batch_size));
   if (!(lambda >= 0.0f) || !std::isfinite(lambda)) return Negative("lambda", lambda);
   if (!(kl_weight >= 0.0f) || !std::isfinite(kl_weight)) return Negative("kl_weight", kl_weight);
+  if (!(min_effective_sample_size >= 0.0) || !std::isfinite(min_effective_sample_size)) {
+    return Negative("min_effective_sample_size", min_effective_sample_size);
+  }
+  if (min_effective_sample_size > 0.0 && state_precision == StatePrecision::kBfloat16) {
+    return absl::InvalidArgumentError(
+        "min_effective_sample_size: needs float32 states (state_precision BFLOAT16 is set)");
+  }
   if (sharing != WeightSharing::kPerSample && sharing != WeightSharing::kPerEpisode &&
       sharing != WeightSharing::kPerTask) {
     return absl::InvalidArgumentError(
@@ -462,6 +499,9 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
 
   for (int64_t it = 0; it < options.iterations; ++it) {
     if (Cancelled(context)) return CancelledError(it);
+    // Single pass: whether fused's G^T P and J are those of the current p
+    // (not after the ESS floor tempered it).
+    bool fused_is_current = true;
     // g_test = mean_n g_n(phi) over D_test (or its minibatch).
     if (!full_test)
       Gather(S_test, test.actions, test_sampler.Next(), B_test, &S_test_batch, &a_test_batch);
@@ -498,6 +538,16 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
       }
       matcher.Evaluate(S_in, R_train, g_test, index, offset, p, options.kl_weight, false);
     }
+    // The ESS floor: temper the logits until the rows in play reach it, and
+    // take G^T P (and J) at the tempered P.
+    if (options.min_effective_sample_size > 0.0 &&
+        (single_pass ? fused.effective_sample_size() : matcher.effective_sample_size()) <
+            options.min_effective_sample_size) {
+      const float t = TemperForEss(p, B, index, offset, options.min_effective_sample_size);
+      p *= t;
+      matcher.Evaluate(S_in, R_train, g_test, index, offset, p, options.kl_weight, false);
+      fused_is_current = false;
+    }
     if (it % options.progress_every == 0) {
       if (!full_test) {
         test_eval = ComputeResiduals(phi, S_test, test.a(), &R_test_full, nullptr, context.pool);
@@ -505,23 +555,24 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
       Progress progress;
       progress.iteration = it;
       progress.iterations = options.iterations;
-      if (single_pass) fused.P(&P_now);
-      progress.J = single_pass ? fused.J() : matcher.J();
-      progress.kl = single_pass ? fused.kl() : matcher.kl();
+      const bool use_fused = single_pass && fused_is_current;
+      if (use_fused) fused.P(&P_now);
+      progress.J = use_fused ? fused.J() : matcher.J();
+      progress.kl = use_fused ? fused.kl() : matcher.kl();
       progress.weighted_train_loss =
-          weighted_loss(single_pass ? ConstVectorRef(P_now) : ConstVectorRef(matcher.P()),
+          weighted_loss(use_fused ? ConstVectorRef(P_now) : ConstVectorRef(matcher.P()),
                         loss_train.data());
       progress.test_loss = test_eval.mean_loss;
       progress.test_accuracy = test_eval.accuracy;
       progress.effective_sample_size =
-          single_pass ? fused.effective_sample_size() : matcher.effective_sample_size();
-      SetGradientAgreement(single_pass ? fused.GtP() : matcher.GtP(), g_test, &progress);
+          use_fused ? fused.effective_sample_size() : matcher.effective_sample_size();
+      SetGradientAgreement(use_fused ? fused.GtP() : matcher.GtP(), g_test, &progress);
       progress.elapsed_seconds = SecondsSince(start);
       if (!Report(context, progress)) return CancelledError(it);
     }
     // phi <- phi - beta (c sum_n P_n g_n(phi) + lambda g_test)   (Algorithm 1, line 24;
     // c = 1 as in the paper, c* with MatchObjective::kDirection)
-    phi_step = single_pass ? fused.GtP() : matcher.GtP();
+    phi_step = single_pass && fused_is_current ? fused.GtP() : matcher.GtP();
     if (options.objective != MatchObjective::kMagnitude) {
       phi_step *= static_cast<float>(MatchScale(options.objective, phi_step, g_test));
     }
@@ -529,7 +580,7 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
     phi.mutable_parameters() -= options.beta * phi_step;
     // A step too large for the problem overflows p or phi; the job must
     // fail then, not publish a policy of NaNs.
-    const double J_now = single_pass ? fused.J() : matcher.J();
+    const double J_now = single_pass && fused_is_current ? fused.J() : matcher.J();
     if (!std::isfinite(J_now) || !phi_step.allFinite()) return DivergedError(it, J_now, options);
   }
 

@@ -173,6 +173,11 @@ struct AdaptOptions {
   // direction; with kDirection the phi step is c* sum_n P_n g_n
   // (importance_weights.h, MatchObjective).
   MatchObjective objective = MatchObjective::kMagnitude;
+  // WEIGHTED: a floor on the effective sample size 1 / sum P_n^2 of the
+  // rows in play (0: none). After the K p-steps, if ESS is below it, the
+  // logits are tempered, p <- t p with t in (0, 1) found by bisection, until
+  // it is met; the phi step then uses the tempered P. Needs float32 states.
+  double min_effective_sample_size = 0.0;
   // WEIGHTED: one logit per sample (the paper's), per episode or per task
   // (the training rows' episode_ids / task_ids).
   WeightSharing sharing = WeightSharing::kPerSample;

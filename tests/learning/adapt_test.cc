@@ -324,6 +324,47 @@ TEST(AdaptTest, ADivergingRunFailsAndLeavesTheWeightsUntouched) {
   }
 }
 
+// The ESS floor: a run whose P collapses keeps ESS at the floor in every
+// report and at the end, in both orders of the p-steps and with shared
+// weights; floor 0 is the run without it, bit for bit.
+TEST(AdaptTest, TheEssFloorKeepsPSpreadAndZeroIsNoFloor) {
+  const Data train = RandomData(1200, 10, 5, 51);
+  Data test = RandomData(200, 10, 5, 52);
+  test.S *= 3.0f;
+  const SoftmaxPolicy base = SoftmaxPolicy::Random(5, 10, 0.2f, 53);
+  AdaptOptions options;
+  options.iterations = 20;
+  options.scale_free_gamma = true;
+  options.gamma = 5.0f;  // collapses P without the floor
+  RunContext context;
+  const AdaptResult free = AdaptFresh(base, train, test, options, context).first;
+  ASSERT_LT(free.final_progress.effective_sample_size, 20.0);
+  options.min_effective_sample_size = 0.0;
+  EXPECT_EQ(AdaptFresh(base, train, test, options, context).first.policy.parameters(), free.policy.parameters());
+  for (bool single_pass : {true, false}) {
+    for (WeightSharing sharing : {WeightSharing::kPerSample, WeightSharing::kPerEpisode}) {
+      SCOPED_TRACE(::testing::Message() << (single_pass ? "single pass " : "two pass ") << WeightSharingName(sharing));
+      options.single_pass = single_pass;
+      options.sharing = sharing;
+      options.min_effective_sample_size = sharing == WeightSharing::kPerSample ? 100.0 : 30.0;
+      std::vector<double> reported;
+      RunContext watching;
+      watching.progress = [&](const Progress& p) {
+        reported.push_back(p.effective_sample_size);
+        return true;
+      };
+      const AdaptResult floored = AdaptFresh(base, train, test, options, watching).first;
+      ASSERT_FALSE(reported.empty());
+      for (double ess : reported) EXPECT_GE(ess, 0.99 * options.min_effective_sample_size);
+      EXPECT_GE(floored.final_progress.effective_sample_size, 0.99 * options.min_effective_sample_size);
+      EXPECT_NEAR(EffectiveSampleSize(floored.P), floored.final_progress.effective_sample_size, 1e-3);
+    }
+  }
+  options.state_precision = StatePrecision::kBfloat16;
+  EXPECT_THAT(options.Validate(), StatusIs(absl::StatusCode::kInvalidArgument,
+                                           HasSubstr("min_effective_sample_size: needs float32 states")));
+}
+
 TEST(AdaptTest, Bfloat16StatesStayCloseToFloat32AndNeedPerSampleWeights) {
   const Data train = RandomData(2500, 40, 5, 16), test = RandomData(300, 40, 5, 17);
   const SoftmaxPolicy base = SoftmaxPolicy::Random(5, 40, 0.2f, 18);
