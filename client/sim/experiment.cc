@@ -130,7 +130,6 @@ class Outputs {
   std::string Path(const std::string& name) const { return (fs::path(dir_) / name).string(); }
 
   void Add(Row row) { rows_.push_back(std::move(row)); }
-  const std::vector<Row>& rows() const { return rows_; }
 
   // The values of one cell across seeds.
   std::vector<double> Values(const std::string& table, const std::string& task, const std::string& arm,
