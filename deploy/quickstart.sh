@@ -36,11 +36,14 @@ address=127.0.0.1:$(cat "$port_file")
 echo "quickstart: metaadapt-server on $address, database $db"
 
 "$bin/client/tools/metaadapt-ctl" wait --server="$address" --timeout_s=30
+# METAADAPT_EXPERIMENT=tiny (or any config under client/sim/experiments/)
+# runs another scale.
+scale=${METAADAPT_EXPERIMENT:-quick}
 run_id=$(date -u +%Y%m%dT%H%M%S)
-results=${METAADAPT_RESULTS:-results/quick-$run_id}
-echo "quickstart: the experiment runner, quick scale, run $run_id -> $results"
+results=${METAADAPT_RESULTS:-results/$scale-$run_id}
+echo "quickstart: the experiment runner, $scale scale, run $run_id -> $results"
 "$bin/client/sim/metaadapt-sim" experiment --server="$address" \
-  --config=client/sim/experiments/quick.textproto --run_id="$run_id" --results="$results"
+  --config="client/sim/experiments/$scale.textproto" --run_id="$run_id" --results="$results"
 echo "quickstart: server stats"
 "$bin/client/tools/metaadapt-ctl" stats --server="$address"
 
