@@ -2,6 +2,7 @@
 
 #include <google/protobuf/io/tokenizer.h>
 #include <google/protobuf/text_format.h>
+#include <google/protobuf/util/message_differencer.h>
 #include <grpcpp/grpcpp.h>
 
 #include <algorithm>
@@ -14,6 +15,7 @@
 #include <numeric>
 #include <random>
 #include <set>
+#include <tuple>
 #include <sstream>
 #include <vector>
 
@@ -27,6 +29,7 @@
 #include "client/lib/agent.h"
 #include "client/lib/channel.h"
 #include "common/status.h"
+#include "metaadapt/v1/demonstration.grpc.pb.h"
 #include "metaadapt/v1/model.grpc.pb.h"
 #include "metaadapt/v1/training.grpc.pb.h"
 
@@ -34,6 +37,9 @@ namespace metaadapt::sim {
 namespace {
 
 namespace fs = std::filesystem;
+
+// config.textproto's first line: the run id the run's server task names use.
+constexpr const char* kRunIdPrefix = "# run_id: ";
 
 constexpr uint64_t kSeedStride = 100000;
 uint64_t ExpertSeed(uint64_t s, int e) { return kSeedStride * s + static_cast<uint64_t>(e); }
@@ -81,6 +87,32 @@ std::string Csv(const std::string& s) {
   return out + "\"";
 }
 
+// One line of a CSV written by Csv(): fields, quotes undone.
+std::vector<std::string> SplitCsv(const std::string& line) {
+  std::vector<std::string> fields(1);
+  bool quoted = false;
+  for (size_t i = 0; i < line.size(); ++i) {
+    const char c = line[i];
+    if (quoted) {
+      if (c == '"' && i + 1 < line.size() && line[i + 1] == '"') {
+        fields.back() += '"';
+        ++i;
+      } else if (c == '"') {
+        quoted = false;
+      } else {
+        fields.back() += c;
+      }
+    } else if (c == '"') {
+      quoted = true;
+    } else if (c == ',') {
+      fields.emplace_back();
+    } else {
+      fields.back() += c;
+    }
+  }
+  return fields;
+}
+
 struct MeanStd {
   double mean = 0.0, std = 0.0;
   int n = 0;
@@ -111,14 +143,17 @@ struct Row {
 
 class Outputs {
  public:
-  absl::Status Open(const std::string& dir) {
+  // Resuming a run: whether a line of an existing CSV (its file name and
+  // fields) stays. Null: every CSV starts empty.
+  using Keep = std::function<bool(const std::string& file, const std::vector<std::string>& fields)>;
+
+  absl::Status Open(const std::string& dir, const Keep& keep = nullptr) {
     dir_ = dir;
+    keep_ = keep;
     std::error_code ec;
     fs::create_directories(dir, ec);
     if (ec) return absl::UnavailableError(absl::StrCat("out_dir: cannot create '", dir, "': ", ec.message()));
-    RETURN_IF_ERROR(OpenCsv("episodes.csv", &episodes_,
-                            "seed,phase,task,arm,trial,episode_id,env_seed,steps,accuracy,agent_steps,"
-                            "agent_accuracy,overrides,progress,reward,labels"));
+    RETURN_IF_ERROR(OpenCsv("episodes.csv", &episodes_, kEpisodesHeader));
     RETURN_IF_ERROR(OpenCsv("overrides.csv", &overrides_, "seed,task,arm,trial,episode_id,step,time_step"));
     RETURN_IF_ERROR(OpenCsv("adapt_progress.csv", &adapt_,
                             "seed,task,arm,trial,iteration,j,weighted_train_loss,test_loss,"
@@ -135,17 +170,25 @@ class Outputs {
   std::vector<double> Values(const std::string& table, const std::string& task, const std::string& arm,
                              int trials, const std::string& metric) const {
     std::vector<double> out;
+    for (const auto& [seed, value] : BySeed(table, task, arm, trials, metric)) out.push_back(value);
+    return out;
+  }
+  // The same keyed by seed (the last row of a seed counts).
+  std::map<uint64_t, double> BySeed(const std::string& table, const std::string& task, const std::string& arm,
+                                    int trials, const std::string& metric) const {
+    std::map<uint64_t, double> out;
     for (const Row& r : rows_) {
       if (r.table == table && r.task == task && r.arm == arm && r.trials == trials && r.metric == metric) {
-        out.push_back(r.value);
+        out[r.seed] = r.value;
       }
     }
     return out;
   }
+  const std::vector<Row>& rows() const { return rows_; }
 
   absl::Status WriteResultsCsv() const {
     std::ofstream out(Path("results.csv"));
-    out << "table,seed,task,arm,trials,metric,value\n";
+    out << kResultsHeader << '\n';
     for (const Row& r : rows_) {
       out << Csv(r.table) << ',' << r.seed << ',' << Csv(r.task) << ',' << Csv(r.arm) << ',' << r.trials
           << ',' << Csv(r.metric) << ',' << absl::StrFormat("%.9g", r.value) << '\n';
@@ -159,11 +202,69 @@ class Outputs {
 
  private:
   absl::Status OpenCsv(const std::string& name, std::ofstream* out, const char* header) {
-    out->open(Path(name), std::ios::trunc);
+    if (keep_) {
+      // The lines kept, rewritten, then appended to.
+      ASSIGN_OR_RETURN(std::vector<std::vector<std::string>> lines, ReadCsv(name, header));
+      out->open(Path(name), std::ios::trunc);
+      *out << header << '\n';
+      for (const std::vector<std::string>& fields : lines) {
+        if (!keep_(name, fields)) continue;
+        for (size_t i = 0; i < fields.size(); ++i) *out << (i > 0 ? "," : "") << Csv(fields[i]);
+        *out << '\n';
+      }
+    } else {
+      out->open(Path(name), std::ios::trunc);
+      *out << header << '\n';
+    }
     if (!*out) return absl::UnavailableError(absl::StrCat("cannot write ", Path(name)));
-    *out << header << '\n';
     return absl::OkStatus();
   }
+
+ public:
+  // The data lines of an existing CSV of this run (FAILED_PRECONDITION if
+  // missing or of another header: not a run this runner can resume).
+  absl::StatusOr<std::vector<std::vector<std::string>>> ReadCsv(const std::string& name,
+                                                                const std::string& header) const {
+    std::ifstream in(Path(name));
+    std::string line;
+    if (!in || !std::getline(in, line) || line != header) {
+      return absl::FailedPreconditionError(absl::StrCat(
+          "--resume: ", Path(name), " is missing or not this runner's (header '", header, "' expected)"));
+    }
+    std::vector<std::vector<std::string>> lines;
+    while (std::getline(in, line)) {
+      if (!line.empty()) lines.push_back(SplitCsv(line));
+    }
+    return lines;
+  }
+
+  // results.csv's rows that `keep` keeps, into this (resuming).
+  absl::Status LoadRows() {
+    ASSIGN_OR_RETURN(std::vector<std::vector<std::string>> lines,
+                     ReadCsv("results.csv", kResultsHeader));
+    for (const std::vector<std::string>& f : lines) {
+      Row row;
+      if (f.size() != 7 || !absl::SimpleAtoi(f[1], &row.seed) || !absl::SimpleAtoi(f[4], &row.trials) ||
+          !absl::SimpleAtod(f[6], &row.value)) {
+        return absl::FailedPreconditionError(
+            absl::StrCat("--resume: ", Path("results.csv"), ": cannot read the line '", absl::StrJoin(f, ","), "'"));
+      }
+      row.table = f[0];
+      row.task = f[2];
+      row.arm = f[3];
+      row.metric = f[5];
+      if (!keep_ || keep_("results.csv", f)) rows_.push_back(std::move(row));
+    }
+    return absl::OkStatus();
+  }
+  static constexpr const char* kResultsHeader = "table,seed,task,arm,trials,metric,value";
+  static constexpr const char* kEpisodesHeader =
+      "seed,phase,task,arm,trial,episode_id,env_seed,steps,accuracy,agent_steps,agent_accuracy,overrides,progress,"
+      "reward,labels";
+  void SetDir(const std::string& dir) { dir_ = dir; }
+
+ private:
+  Keep keep_;
 
   std::string dir_;
   std::vector<Row> rows_;
@@ -237,9 +338,13 @@ struct Aggregate {
 
 class Runner {
  public:
-  Runner(const ExperimentConfig& config, Simulator& sim, const ExperimentOptions& options,
-         std::ostream& progress, std::ostream& log)
+  // config: the run as a whole (what results.md reports); plan: what this
+  // invocation runs (the same, except when resuming a run with more seeds,
+  // test tasks or arms than it asks for).
+  Runner(const ExperimentConfig& config, const ExperimentConfig& plan, Simulator& sim,
+         const ExperimentOptions& options, std::ostream& progress, std::ostream& log)
       : config_(config),
+        plan_(plan),
         sim_(sim),
         options_(options),
         progress_(progress),
@@ -248,15 +353,6 @@ class Runner {
 
   absl::Status Run() {
     start_ = absl::Now();
-    RETURN_IF_ERROR(out_.Open(options_.out_dir));
-    {
-      std::string text;
-      google::protobuf::TextFormat::PrintToString(config_, &text);
-      std::ofstream(out_.Path("config.textproto")) << text;
-    }
-    ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> channel, client::ConnectToServer(options_.server));
-    training_ = v1::TrainingService::NewStub(channel);
-    models_ = v1::ModelService::NewStub(channel);
     for (const SimulatorTask& t : sim_.tasks()) {
       if (t.split == v1::SPLIT_TRAIN && (config_.train_tasks().empty() || Contains(config_.train_tasks(), t.name))) {
         train_tasks_.push_back(t.name);
@@ -264,14 +360,39 @@ class Runner {
       if (t.split == v1::SPLIT_TEST && (config_.test_tasks().empty() || Contains(config_.test_tasks(), t.name))) {
         test_tasks_.push_back(t.name);
       }
+      if (t.split == v1::SPLIT_TEST && (plan_.test_tasks().empty() || Contains(plan_.test_tasks(), t.name))) {
+        plan_test_tasks_.push_back(t.name);
+      }
     }
+    out_.SetDir(options_.out_dir);
+    if (options_.resume) {
+      RETURN_IF_ERROR(PrepareResume());
+      RETURN_IF_ERROR(out_.Open(options_.out_dir, [this](const std::string& file, const std::vector<std::string>& f) {
+        return KeepLine(file, f);
+      }));
+      RETURN_IF_ERROR(out_.LoadRows());
+    } else {
+      RETURN_IF_ERROR(out_.Open(options_.out_dir));
+    }
+    {
+      std::string text;
+      google::protobuf::TextFormat::PrintToString(config_, &text);
+      // The run id line lets --resume find the run's server tasks.
+      std::ofstream(out_.Path("config.textproto")) << kRunIdPrefix << options_.run_id << "\n" << text;
+    }
+    ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> channel, client::ConnectToServer(options_.server));
+    training_ = v1::TrainingService::NewStub(channel);
+    models_ = v1::ModelService::NewStub(channel);
+    demos_ = v1::DemonstrationService::NewStub(channel);
     Say(absl::StrFormat("experiment %s (server tasks %s.s<seed>.*) on %s: %d train tasks, %d test tasks, %d arms, %d seed(s), %d trials, "
                         "tau^ = %d; outputs in %s",
                         config_.name(), run_, sim_.name(), train_tasks_.size(), test_tasks_.size(),
                         config_.arms_size(), config_.seeds_size(), config_.trials(),
                         config_.adapt_iterations(), options_.out_dir));
-    for (int i = 0; i < config_.seeds_size(); ++i) {
-      RETURN_IF_ERROR(RunSeed(config_.seeds(i), i < config_.weight_dump_seeds()));
+    for (const uint64_t seed : plan_.seeds()) {
+      const int index = static_cast<int>(std::find(config_.seeds().begin(), config_.seeds().end(), seed) -
+                                         config_.seeds().begin());
+      RETURN_IF_ERROR(RunSeed(seed, index < config_.weight_dump_seeds()));
       RETURN_IF_ERROR(out_.WriteResultsCsv());
     }
     RETURN_IF_ERROR(out_.WriteResultsCsv());
@@ -384,12 +505,167 @@ class Runner {
   absl::Status RunSeed(uint64_t seed, bool dump) {
     std::vector<std::string> train_names;
     for (const std::string& t : train_tasks_) train_names.push_back(TrainName(seed, t));
-    ASSIGN_OR_RETURN(const std::vector<std::string> wm_tasks, RecordDemonstrations(seed, train_names, dump));
-    ASSIGN_OR_RETURN(const int64_t wm_version, TrainWorld(seed, wm_tasks));
-    ASSIGN_OR_RETURN(const v1::Policy theta, TrainTheta(seed, train_names, wm_version, dump));
+    v1::Policy theta;
+    if (const auto it = resumed_setups_.find(seed); it != resumed_setups_.end()) {
+      // Steps 1 to 3 finished in the run being resumed: its theta* (and so
+      // its world model) and its corrupted demonstrations.
+      ASSIGN_OR_RETURN(theta, client::FetchPolicy(*models_, "", it->second.theta_version));
+      corrupted_episodes_ = it->second.corrupted;
+      Say(absl::StrFormat("seed %d: resumed: theta* version %d on world model version %d, from the run in %s", seed,
+                          theta.version(), theta.provenance().world_model_version(), options_.out_dir));
+    } else {
+      ASSIGN_OR_RETURN(const std::vector<std::string> wm_tasks, RecordDemonstrations(seed, train_names, dump));
+      ASSIGN_OR_RETURN(const int64_t wm_version, TrainWorld(seed, wm_tasks));
+      ASSIGN_OR_RETURN(theta, TrainTheta(seed, train_names, wm_version, dump));
+    }
     if (config_.self_adaptation()) RETURN_IF_ERROR(AdaptToTrainTasks(seed, theta, train_names));
-    for (const std::string& task : test_tasks_) RETURN_IF_ERROR(RunTestTask(seed, task, theta, train_names, dump));
+    for (const std::string& task : plan_test_tasks_) {
+      RETURN_IF_ERROR(RunTestTask(seed, task, theta, train_names, dump));
+    }
     return absl::OkStatus();
+  }
+
+  // --resume: which of this invocation's units the run being resumed
+  // finished. A seed's setup (steps 1 to 3) is reused if it finished, and
+  // refused if it started and did not (its demonstrations are on the
+  // server; recording them again would double them). An arm on a test
+  // task, or a self-adaptation to a train task, counts as finished once its
+  // last Adapt and evaluation are in results.csv; an unfinished one runs
+  // again from its first trial, after its server task's episodes are
+  // deleted and with fresh importance weights. theta*'s evaluation on a
+  // test task is always run again (it is deterministic and not recorded).
+  absl::Status PrepareResume() {
+    ASSIGN_OR_RETURN(const std::vector<std::vector<std::string>> episodes,
+                     out_.ReadCsv("episodes.csv", Outputs::kEpisodesHeader));
+    Outputs previous;
+    previous.SetDir(options_.out_dir);
+    RETURN_IF_ERROR(previous.LoadRows());
+    for (const uint64_t seed : plan_.seeds()) {
+      const std::map<uint64_t, double> all = previous.BySeed("theta_train", "(all)", "theta*", 0, "accuracy");
+      const std::map<uint64_t, double> theta =
+          previous.BySeed("theta", "", "", config_.dagger_rounds(), "version");
+      bool started = false;
+      ResumedSetup setup;
+      for (const std::vector<std::string>& f : episodes) {
+        if (f.size() < 15 || f[0] != absl::StrCat(seed)) continue;
+        started = true;
+        if (f[1] == "expert" && f[14] == "corrupted") setup.corrupted.insert(f[5]);
+      }
+      if (all.count(seed) > 0 && theta.count(seed) > 0) {
+        setup.theta_version = static_cast<int64_t>(theta.at(seed));
+        resumed_setups_.emplace(seed, std::move(setup));
+      } else if (started) {
+        return absl::FailedPreconditionError(absl::StrCat(
+            "--resume: seed ", seed, ": its demonstrations, world model and theta* did not finish in the run in ",
+            options_.out_dir, "; its episodes are on the server, so it cannot run again in this run: start a new "
+            "run (another --run_id or --results) or resume without it (--only_seeds)"));
+      }
+      for (const std::string& task : plan_test_tasks_) {
+        for (const ExperimentArm& arm : plan_.arms()) {
+          const int last_evaluation = config_.evaluate_after(config_.evaluate_after_size() - 1);
+          if (previous.BySeed("adapt", task, arm.name(), config_.trials(), "seconds").count(seed) > 0 &&
+              previous.BySeed("evaluation", task, arm.name(), last_evaluation, "accuracy").count(seed) > 0) {
+            finished_.insert({seed, task, arm.name()});
+          } else {
+            rerun_.insert({seed, task, arm.name()});
+          }
+        }
+      }
+      if (const ExperimentArm* arm = SelfAdaptationArm(); arm != nullptr && config_.self_adaptation()) {
+        for (const std::string& task : train_tasks_) {
+          if (previous.BySeed("self_adaptation", task, arm->name(), 1, "accuracy").count(seed) > 0) {
+            finished_.insert({seed, task, arm->name()});
+          } else {
+            rerun_.insert({seed, task, arm->name()});
+          }
+        }
+      }
+    }
+    return absl::OkStatus();
+  }
+
+  // --resume: whether a line of the run's CSVs stays: everything but the
+  // lines of the units that run again (rerun_) and of theta*'s evaluations
+  // on the test tasks this invocation runs.
+  bool KeepLine(const std::string& file, const std::vector<std::string>& f) const {
+    uint64_t seed = 0;
+    // results.csv's seed is its second field, every other file's its first.
+    if (f.size() < 2 || !absl::SimpleAtoi(f[file == "results.csv" ? 1 : 0], &seed)) return true;
+    auto planned_task = [&](const std::string& task) {
+      return std::find(plan_.seeds().begin(), plan_.seeds().end(), seed) != plan_.seeds().end() &&
+             std::find(plan_test_tasks_.begin(), plan_test_tasks_.end(), task) != plan_test_tasks_.end();
+    };
+    auto rerun = [&](const std::string& task, const std::string& arm) {
+      return rerun_.count({seed, task, arm}) > 0;
+    };
+    if (file == "results.csv") {  // table,seed,task,arm,trials,...: the table is first
+      int trials = 0;
+      if (f.size() < 5 || !absl::SimpleAtoi(f[4], &trials)) return true;
+      const std::string& table = f[0];
+      if (table == "evaluation" && trials == 0) return !planned_task(f[2]);
+      if (table == "trial" || table == "adapt" || table == "evaluation" || table == "label_noise" ||
+          table == "self_adaptation") {
+        return !rerun(f[2], f[3]);
+      }
+      return true;
+    }
+    if (file == "episodes.csv") {  // seed,phase,task,arm,trial,...
+      if (f.size() < 5) return true;
+      const std::string& phase = f[1];
+      if (phase == "evaluation" && f[4] == "0") return !planned_task(f[2]);
+      if (phase == "trial" || phase == "evaluation" || phase == "self_trial" || phase == "self_evaluation") {
+        return !rerun(f[2], f[3]);
+      }
+      return true;
+    }
+    if (file == "positions.csv") return true;
+    // overrides.csv, adapt_progress.csv, weights.csv: seed,task,arm,...
+    return f.size() < 3 || !rerun(f[1], f[2]);
+  }
+
+  // A unit running again after an interrupted run: its server task's
+  // episodes go, so that its D_test holds only this run's trials.
+  absl::Status ClearServerTask(const std::string& server_task) {
+    grpc::ClientContext context;
+    v1::ListEpisodesRequest request;
+    request.set_task(server_task);
+    v1::ListEpisodesResponse response;
+    const absl::Status listed = FromGrpcStatus(demos_->ListEpisodes(&context, request, &response));
+    if (absl::IsNotFound(listed)) return absl::OkStatus();
+    RETURN_IF_ERROR(listed);
+    for (const v1::Episode& episode : response.episodes()) {
+      grpc::ClientContext delete_context;
+      v1::DeleteEpisodeRequest del;
+      del.set_episode_id(episode.episode_id());
+      v1::DeleteEpisodeResponse deleted;
+      RETURN_IF_ERROR(FromGrpcStatus(demos_->DeleteEpisode(&delete_context, del, &deleted)));
+    }
+    if (response.episodes_size() > 0) {
+      Say(absl::StrFormat("resume: %d episode(s) of the interrupted %s deleted; it runs again from trial 1",
+                          response.episodes_size(), server_task));
+    }
+    return absl::OkStatus();
+  }
+
+  // Whether this unit finished in the run being resumed (then it is
+  // skipped); an unfinished one is cleared on the server first.
+  absl::StatusOr<bool> SkipOrClear(uint64_t seed, const std::string& task, const std::string& arm,
+                                   const std::string& server_task) {
+    if (!options_.resume) return false;
+    if (finished_.count({seed, task, arm}) > 0) {
+      Say(absl::StrFormat("seed %d %s %s: finished in the run being resumed", seed, task, arm));
+      return true;
+    }
+    RETURN_IF_ERROR(ClearServerTask(server_task));
+    return false;
+  }
+
+  // The arm self-adaptation uses: the first WEIGHTED one of the run.
+  const ExperimentArm* SelfAdaptationArm() const {
+    for (const ExperimentArm& a : config_.arms()) {
+      if (a.method() == v1::ADAPT_METHOD_WEIGHTED) return &a;
+    }
+    return nullptr;
   }
 
   // 1. The expert's demonstrations on the train tasks (some corrupted, with
@@ -563,14 +839,13 @@ class Runner {
   // Claim 2: each train task as a test task, one trial and one Adapt of the
   // first WEIGHTED arm, evaluated where theta* was (TrainTheta's check).
   absl::Status AdaptToTrainTasks(uint64_t seed, const v1::Policy& theta, const std::vector<std::string>& train_names) {
-    const ExperimentArm* arm = nullptr;
-    for (const ExperimentArm& a : config_.arms()) {
-      if (a.method() == v1::ADAPT_METHOD_WEIGHTED && arm == nullptr) arm = &a;
-    }
+    const ExperimentArm* arm = SelfAdaptationArm();
     if (arm == nullptr) return absl::OkStatus();  // validated: never (self_adaptation needs one)
     const absl::Time t0 = absl::Now();
     for (const std::string& task : train_tasks_) {
       const std::string server_task = absl::StrCat(run_, ".s", seed, ".", task, ".self");
+      ASSIGN_OR_RETURN(const bool skip, SkipOrClear(seed, task, arm->name(), server_task));
+      if (skip) continue;
       EpisodePlan plan;
       plan.task = task;
       plan.server_task = server_task;
@@ -612,7 +887,9 @@ class Runner {
     for (const ExperimentArm& arm : config_.arms()) AddEvaluation("evaluation", seed, task, arm.name(), 0, base);
     AddEvaluation("evaluation", seed, task, "theta*", 0, base);
     Time("5 evaluation", t0);
-    for (const ExperimentArm& arm : config_.arms()) {
+    for (const ExperimentArm& arm : plan_.arms()) {
+      ASSIGN_OR_RETURN(const bool skip, SkipOrClear(seed, task, arm.name(), ArmName(seed, task, arm)));
+      if (skip) continue;
       // An arm whose Adapt fails (a diverging setting, say) is reported and
       // the run goes on with the others; a lost server ends it.
       const absl::Status arm_status = RunArm(seed, task, arm, theta, train_names, eval, dump);
@@ -643,6 +920,9 @@ class Runner {
     for (const std::string& n : train_names) request.add_train_tasks(n);
     *request.mutable_parameters() = arm.parameters();
     request.mutable_parameters()->set_iterations(config_.adapt_iterations());
+    // Trial 1 starts from P uniform, also when an interrupted run left
+    // weights on the task.
+    if (t == 1) request.mutable_parameters()->set_reset_weights(true);
     auto reader = training_->Adapt(&context, request);
     absl::StatusOr<v1::JobProgress> last = Drain(*reader, [&](const v1::JobProgress& p) {
       if (p.state() != v1::JOB_STATE_RUNNING) return;
@@ -812,7 +1092,10 @@ class Runner {
                    const std::string& metric, double scale, const char* format = "%.1f") const {
     const MeanStd m = Summarize(out_.Values(table, task, arm, trials, metric));
     if (m.n == 0) return "n/a";
-    return absl::StrCat(absl::StrFormat(format, scale * m.mean), " ± ", absl::StrFormat(format, scale * m.std));
+    // A cell over fewer seeds than the run has (an arm that failed on some,
+    // or a run resumed in parts) says over how many.
+    const std::string n = m.n < config_.seeds_size() ? absl::StrCat(" (n = ", m.n, ")") : "";
+    return absl::StrCat(absl::StrFormat(format, scale * m.mean), " ± ", absl::StrFormat(format, scale * m.std), n);
   }
 
   std::vector<int> Columns() const {
@@ -865,12 +1148,15 @@ class Runner {
     auto mean = [&](const std::string& task, const std::string& arm, int t) {
       return Summarize(out_.Values("evaluation", task, arm, t, "accuracy"));
     };
-    // Paired differences over seeds (the arms share trial and evaluation seeds).
+    // Paired differences over the seeds both arms have (they share trial
+    // and evaluation seeds).
     auto diff = [&](const std::string& task, const std::string& a, const std::string& b, int t) {
-      const std::vector<double> x = out_.Values("evaluation", task, a, t, "accuracy");
-      const std::vector<double> y = out_.Values("evaluation", task, b, t, "accuracy");
+      const std::map<uint64_t, double> x = out_.BySeed("evaluation", task, a, t, "accuracy");
+      const std::map<uint64_t, double> y = out_.BySeed("evaluation", task, b, t, "accuracy");
       std::vector<double> d;
-      for (size_t i = 0; i < std::min(x.size(), y.size()); ++i) d.push_back(x[i] - y[i]);
+      for (const auto& [seed, value] : x) {
+        if (const auto it = y.find(seed); it != y.end()) d.push_back(value - it->second);
+      }
       return Summarize(d);
     };
     for (const ExperimentArm& arm : config_.arms()) {
@@ -1076,6 +1362,7 @@ class Runner {
   }
 
   const ExperimentConfig& config_;
+  const ExperimentConfig& plan_;
   Simulator& sim_;
   const ExperimentOptions& options_;
   std::ostream& progress_;
@@ -1086,7 +1373,17 @@ class Runner {
   std::unique_ptr<v1::ModelService::Stub> models_;
   // Prefixes every server task name: the config's name and the run id.
   const std::string run_;
-  std::vector<std::string> train_tasks_, test_tasks_;
+  std::vector<std::string> train_tasks_, test_tasks_;  // the run's (results.md)
+  std::vector<std::string> plan_test_tasks_;           // this invocation's
+  std::unique_ptr<v1::DemonstrationService::Stub> demos_;
+  // --resume: seeds whose setup finished before, and the units (seed, task,
+  // arm) that finished (skipped) or run again (their lines dropped).
+  struct ResumedSetup {
+    int64_t theta_version = 0;
+    std::set<std::string> corrupted;
+  };
+  std::map<uint64_t, ResumedSetup> resumed_setups_;
+  std::set<std::tuple<uint64_t, std::string, std::string>> finished_, rerun_;
   std::map<int64_t, v1::WorldModel> world_models_;
   // Arms that failed (seed, task, arm: status), for results.md.
   std::vector<std::string> failures_;
@@ -1242,16 +1539,91 @@ absl::Status RestrictExperiment(const std::string& seeds, const std::string& tes
   return absl::OkStatus();
 }
 
-absl::Status RunExperiment(const ExperimentConfig& config, Simulator& simulator, const ExperimentOptions& options,
+absl::StatusOr<ExperimentConfig> MergeForResume(const ExperimentConfig& previous, const ExperimentConfig& requested) {
+  // Everything but the three lists must be the same run.
+  ExperimentConfig a = previous, b = requested;
+  for (ExperimentConfig* c : {&a, &b}) {
+    c->clear_seeds();
+    c->clear_test_tasks();
+    c->clear_arms();
+    c->clear_description();
+  }
+  if (!google::protobuf::util::MessageDifferencer::Equals(a, b)) {
+    google::protobuf::util::MessageDifferencer differ;
+    std::string report;
+    differ.ReportDifferencesToString(&report);
+    differ.Compare(a, b);
+    return absl::InvalidArgumentError(absl::StrCat(
+        "--resume: the config differs from the run being resumed beyond its seeds, test tasks and arms "
+        "(only those may grow): ",
+        report));
+  }
+  ExperimentConfig merged = previous;
+  merged.set_description(requested.description());
+  for (const uint64_t seed : requested.seeds()) {
+    if (std::find(merged.seeds().begin(), merged.seeds().end(), seed) == merged.seeds().end()) merged.add_seeds(seed);
+  }
+  if (!previous.test_tasks().empty()) {  // empty: every test task already
+    if (requested.test_tasks().empty()) {
+      merged.clear_test_tasks();
+    } else {
+      for (const std::string& task : requested.test_tasks()) {
+        if (std::find(merged.test_tasks().begin(), merged.test_tasks().end(), task) == merged.test_tasks().end()) {
+          merged.add_test_tasks(task);
+        }
+      }
+    }
+  }
+  for (const ExperimentArm& arm : requested.arms()) {
+    const auto same = std::find_if(merged.arms().begin(), merged.arms().end(),
+                                   [&](const ExperimentArm& m) { return m.name() == arm.name(); });
+    if (same == merged.arms().end()) {
+      *merged.add_arms() = arm;
+    } else if (!google::protobuf::util::MessageDifferencer::Equals(*same, arm)) {
+      return absl::InvalidArgumentError(absl::StrCat("--resume: arm '", arm.name(),
+                                                     "' is defined otherwise in the run being resumed; give the "
+                                                     "new definition another name"));
+    }
+  }
+  return merged;
+}
+
+absl::Status RunExperiment(const ExperimentConfig& config, Simulator& simulator, const ExperimentOptions& options_in,
                            std::ostream& progress, std::ostream& log) {
   RETURN_IF_ERROR(ValidateExperimentConfig(config, simulator));
+  ExperimentOptions options = options_in;
   if (options.server.empty()) return absl::InvalidArgumentError("--server is required");
   if (options.out_dir.empty()) return absl::InvalidArgumentError("--results is required");
   if (!options.run_id.empty() && !ValidName(options.run_id, true)) {
     return absl::InvalidArgumentError(
         absl::StrCat("--run_id: '", options.run_id, "' must be of [A-Za-z0-9-]"));
   }
-  Runner runner(config, simulator, options, progress, log);
+  if (!options.resume) {
+    Runner runner(config, config, simulator, options, progress, log);
+    return runner.Run();
+  }
+  // The run being resumed: its config as run, and its run id.
+  const std::string path = (fs::path(options.out_dir) / "config.textproto").string();
+  std::ifstream in(path);
+  if (!in) {
+    return absl::FailedPreconditionError(
+        absl::StrCat("--resume: no run in ", options.out_dir, " (", path, " cannot be read)"));
+  }
+  std::stringstream text;
+  text << in.rdbuf();
+  const std::string first_line = text.str().substr(0, text.str().find('\n'));
+  if (absl::StartsWith(first_line, kRunIdPrefix)) {
+    const std::string stored = first_line.substr(std::string(kRunIdPrefix).size());
+    if (!options.run_id.empty() && options.run_id != stored) {
+      return absl::InvalidArgumentError(absl::StrCat("--run_id: the run in ", options.out_dir, " is run id '", stored,
+                                                     "', not '", options.run_id, "' (leave --run_id out to resume it)"));
+    }
+    options.run_id = stored;
+  }
+  ASSIGN_OR_RETURN(const ExperimentConfig previous, ParseExperimentConfig(text.str()));
+  ASSIGN_OR_RETURN(const ExperimentConfig merged, MergeForResume(previous, config));
+  RETURN_IF_ERROR(ValidateExperimentConfig(merged, simulator));
+  Runner runner(merged, config, simulator, options, progress, log);
   return runner.Run();
 }
 

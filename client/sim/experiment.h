@@ -87,7 +87,24 @@ struct ExperimentOptions {
   // apart. It does not change any seed: a run is reproducible from the
   // config alone.
   std::string run_id;
+  // Continue the run in out_dir on the same server (the same database),
+  // after an interruption or to grow it by seeds, test tasks or arms:
+  // config.textproto there gives the run id (run_id must be empty or the
+  // same) and the config, which `config` may extend only by seeds, test
+  // tasks and arms (MergeForResume). What finished is kept and not run
+  // again; an interrupted arm runs again from its first trial (its server
+  // task's episodes deleted first); a seed whose demonstrations started but
+  // whose theta* did not finish is refused (FAILED_PRECONDITION). The
+  // outputs then describe the whole run; results.md's timings are this
+  // invocation's.
+  bool resume = false;
 };
+
+// --resume's config: `previous` (the run's config.textproto) with the
+// seeds, test tasks and arms of `requested` that it lacks appended.
+// INVALID_ARGUMENT if any other field differs (naming it), or if an arm
+// of the same name is defined otherwise.
+absl::StatusOr<ExperimentConfig> MergeForResume(const ExperimentConfig& previous, const ExperimentConfig& requested);
 
 // P(a random x of `high` exceeds a random y of `low`), ties counting one
 // half: the AUROC of a score separating the two sets, by ranks

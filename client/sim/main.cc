@@ -55,6 +55,8 @@ ABSL_FLAG(std::string, only_seeds, "",
           "experiment: run only these of the config's seeds (comma-separated), for a partial run");
 ABSL_FLAG(std::string, only_test_tasks, "",
           "experiment: run only these of the config's test tasks (comma-separated)");
+ABSL_FLAG(bool, resume, false,
+          "experiment: continue the run in --results (after an interruption, or grown by seeds, test tasks or arms)");
 ABSL_FLAG(std::string, python, "/usr/bin/python3", "experiment: the interpreter that draws the plots (matplotlib)");
 ABSL_FLAG(double, progress_seconds, 2.0, "Print progress every N seconds in long runs (0: never)");
 
@@ -76,7 +78,7 @@ constexpr char kUsage[] =
     "                            was trained on; recorded as agent trial T with expert labels\n"
     "                            and overrides\n"
     "  experiment --server=HOST:PORT --config=FILE [--results=DIR --run_id=ID --python=...\n"
-    "             --only_seeds=1,2 --only_test_tasks=night]\n"
+    "             --only_seeds=1,2 --only_test_tasks=night --resume]\n"
     "                            the paper's evaluation protocol end to end (experiment.h);\n"
     "                            configs: client/sim/experiments/{tiny,quick,paper}.textproto\n"
     "  common: --max_steps=N (episode length limit), --tasks=FILE, --progress_seconds=S\n";
@@ -149,8 +151,9 @@ int main(int argc, char** argv) {
          run.python = absl::GetFlag(FLAGS_python);
          run.config_path = path;
          run.run_id = absl::GetFlag(FLAGS_run_id);
+         run.resume = absl::GetFlag(FLAGS_resume);
          std::filesystem::create_directories(run.out_dir);
-         std::ofstream detail(run.out_dir + "/run.log");
+         std::ofstream detail(run.out_dir + "/run.log", run.resume ? std::ios::app : std::ios::trunc);
          return metaadapt::sim::RunExperiment(*config, **simulator, run, std::cout, detail);
        }},
   };

@@ -15,7 +15,8 @@
 //   metaadapt-ctl train-policy --server=... [--tasks=a,b] [--policy_steps=N] [--standardize_states]
 //        TrainPolicy (theta*) on the states AUTO picks
 //   metaadapt-ctl adapt --server=... --test_task=T [--method=weighted --tasks=a,b
-//        --iterations=N --beta --gamma --scale_free_gamma --kl_weight --objective=direction]
+//        --iterations=N --beta --gamma --scale_free_gamma --kl_weight --objective=direction
+//        --normalize_sample_gradients]
 //        Adapt theta* to T (on the states theta* was trained on)
 #include <algorithm>
 #include <cstdio>
@@ -66,6 +67,8 @@ ABSL_FLAG(bool, scale_free_gamma, false, "adapt: step p by gamma * N");
 ABSL_FLAG(double, kl_weight, 0, "adapt: KL(P || uniform) penalty");
 ABSL_FLAG(std::string, objective, "magnitude",
           "adapt: what the importance weights match: magnitude (the paper's J) or direction (cosine)");
+ABSL_FLAG(bool, normalize_sample_gradients, false,
+          "adapt: divide every training gradient by its norm (P weighs directions, not sizes)");
 ABSL_FLAG(bool, reset_weights, false, "adapt: start from p = 0, not the task's stored weights");
 ABSL_FLAG(int64_t, policy_steps, 0, "train-policy: SGD steps (0: the server's default, 3000)");
 ABSL_FLAG(bool, standardize_states, false,
@@ -435,6 +438,7 @@ absl::Status Adapt(const std::string& target) {
   p->set_scale_free_gamma(absl::GetFlag(FLAGS_scale_free_gamma));
   p->set_kl_weight(static_cast<float>(absl::GetFlag(FLAGS_kl_weight)));
   p->set_reset_weights(absl::GetFlag(FLAGS_reset_weights));
+  p->set_normalize_sample_gradients(absl::GetFlag(FLAGS_normalize_sample_gradients));
   const std::string objective = absl::GetFlag(FLAGS_objective);
   if (objective != "magnitude" && objective != "direction") {
     return absl::InvalidArgumentError(

@@ -473,6 +473,13 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
   const bool single_pass = options.single_pass && !layout.shared();
   SinglePassWeights fused(context.pool, &workspace);
   fused.set_objective(options.objective);
+  fused.set_normalize_gradients(options.normalize_sample_gradients);
+  // Two-pass path and final report: R's rows rescaled to unit g_n.
+  auto normalize = [&](const ConstMatrixRef& S, MatrixRM* R) {
+    if (options.normalize_sample_gradients) {
+      NormalizeGradientRows(S.data(), S.outerStride(), S.rows(), d, A, R->data());
+    }
+  };
   VectorF P_now;  // single pass: P at a progress report (one buffer, reused)
   const Bf16States S16 = bf16 ? Bf16States::From(S_train) : Bf16States();
   Bf16States S16_batch;
@@ -532,6 +539,7 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
       for (int k = 0; k < options.inner_steps; ++k) fused.Step(gamma_step);
     } else {
       ComputeResiduals(phi, S_in, a_in, &R_train, &loss_train, context.pool);
+      normalize(S_in, &R_train);
       for (int k = 0; k < options.inner_steps; ++k) {
         matcher.Evaluate(S_in, R_train, g_test, index, offset, p, options.kl_weight, true);
         p -= gamma_step * matcher.grad_p();
@@ -571,7 +579,8 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
       if (!Report(context, progress)) return CancelledError(it);
     }
     // phi <- phi - beta (c sum_n P_n g_n(phi) + lambda g_test)   (Algorithm 1, line 24;
-    // c = 1 as in the paper, c* with MatchObjective::kDirection)
+    // c = 1 as in the paper, c* with MatchObjective::kDirection; g_n / ||g_n||
+    // with normalize_sample_gradients)
     phi_step = single_pass && fused_is_current ? fused.GtP() : matcher.GtP();
     if (options.objective != MatchObjective::kMagnitude) {
       phi_step *= static_cast<float>(MatchScale(options.objective, phi_step, g_test));
@@ -592,6 +601,7 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
   MatrixRM R_full(N, A);
   VectorF loss_full(N);
   ComputeResiduals(phi, S_train, train.a(), &R_full, &loss_full, context.pool);
+  normalize(S_train, &R_full);
   matcher.Evaluate(S_train, R_full, g_test, layout.shared() ? layout.group_of().data() : nullptr,
                    layout.shared() ? layout.offsets().data() : nullptr, p, options.kl_weight,
                    false);

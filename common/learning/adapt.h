@@ -173,6 +173,12 @@ struct AdaptOptions {
   // direction; with kDirection the phi step is c* sum_n P_n g_n
   // (importance_weights.h, MatchObjective).
   MatchObjective objective = MatchObjective::kMagnitude;
+  // WEIGHTED: normalised per-sample gradients: every g_n is replaced by
+  // g_n / ||g_n|| in the p-steps and in the phi step, which is then
+  // beta sum_n P_n g_n / ||g_n|| (importance_weights.h,
+  // NormalizeGradientRows). J, the cosine and the ESS reported are those
+  // of the unit g_n.
+  bool normalize_sample_gradients = false;
   // WEIGHTED: a floor on the effective sample size 1 / sum P_n^2 of the
   // rows in play (0: none). After the K p-steps, if ESS is below it, the
   // logits are tempered, p <- t p with t in (0, 1) found by bisection, until

@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <cmath>
 #include <numeric>
+#include <type_traits>
 
 #include "absl/strings/str_cat.h"
 #include "common/learning/kernels.h"
@@ -43,6 +44,39 @@ double MatchScale(MatchObjective objective, const VectorF& m, const ConstVectorR
   const double mm = m.cast<double>().squaredNorm();
   if (mm == 0.0) return 0.0;
   return std::max(0.0, m.cast<double>().dot(g.cast<double>()) / mm);
+}
+
+namespace {
+// NormalizeGradientRows for either precision of S.
+template <typename Row>
+void NormalizeRows(const Row* S, int64_t lds, int64_t rows, int d, int A, float* R) {
+  for (int64_t n = 0; n < rows; ++n) {
+    const Row* s = S + n * lds;
+    double ss = 1.0;  // ||[s_n, 1]||^2: the bias's input is 1
+    for (int j = 0; j < d; ++j) {
+      double x;
+      if constexpr (std::is_same_v<Row, uint16_t>) {
+        x = internal::Bf16ToFloat(s[j]);
+      } else {
+        x = s[j];
+      }
+      ss += x * x;
+    }
+    float* r = R + n * A;
+    double rr = 0.0;
+    for (int a = 0; a < A; ++a) rr += double{r[a]} * r[a];
+    const double norm = std::sqrt(rr * ss);  // ||g_n|| = ||r_n|| ||[s_n, 1]||
+    const float scale = norm > 0.0 ? static_cast<float>(1.0 / norm) : 0.0f;
+    for (int a = 0; a < A; ++a) r[a] *= scale;
+  }
+}
+}  // namespace
+
+void NormalizeGradientRows(const float* S, int64_t lds, int64_t rows, int d, int A, float* R) {
+  NormalizeRows(S, lds, rows, d, A, R);
+}
+void NormalizeGradientRows(const uint16_t* S, int64_t lds, int64_t rows, int d, int A, float* R) {
+  NormalizeRows(S, lds, rows, d, A, R);
 }
 
 absl::string_view WeightSharingName(WeightSharing sharing) {
@@ -299,6 +333,13 @@ Evaluation SinglePassWeights::BeginRows(const SoftmaxPolicy& phi, const ConstVec
                                                    actions.data() + s, R_rows + s * A_, loss_out);
       residual_sums_[block].loss += sums.loss;
       residual_sums_[block].correct += sums.correct;
+      if (normalize_) {
+        if (S16_ != nullptr) {
+          NormalizeGradientRows(S16_ + s * lds_, lds_, e - s, d_, A_, R_rows + s * A_);
+        } else {
+          NormalizeGradientRows(S_ + s * lds_, lds_, e - s, d_, A_, R_rows + s * A_);
+        }
+      }
       for (int64_t n = s; n < e; ++n) {
         if (n + kSubBlockRows < end) PrefetchNextRow(n + kSubBlockRows);
         L_[n] = p_[index_ != nullptr ? index_[n] : n];

@@ -85,6 +85,17 @@ double MatchResidual(MatchObjective objective, const VectorF& m, const ConstVect
 // The phi step's multiple of G^T P: 1 for kMagnitude, c* for kDirection.
 double MatchScale(MatchObjective objective, const VectorF& m, const ConstVectorRef& g);
 
+// Normalised per-sample gradients (beyond the paper; issue 11): each
+// g_n = [r_n s_n^T, r_n] is replaced by g_n / ||g_n||, so that P weighs
+// the directions of the training gradients and not their sizes (a sample
+// the policy fits badly no longer outweighs the rest by its residual).
+// ||g_n|| = ||r_n|| sqrt(||s_n||^2 + 1), so the rescaling is of r_n alone
+// and the factored passes are unchanged; rows keep summing to 0. A row with
+// g_n = 0 stays 0. S: rows x d (leading dimension lds, float32 or
+// bfloat16); R: rows x A, row-major, rescaled in place.
+void NormalizeGradientRows(const float* S, int64_t lds, int64_t rows, int d, int A, float* R);
+void NormalizeGradientRows(const uint16_t* S, int64_t lds, int64_t rows, int d, int A, float* R);
+
 // How the rows of D_train map to logits.
 class WeightLayout {
  public:
@@ -228,6 +239,9 @@ class SinglePassWeights {
   SinglePassWeights(ThreadPool* pool, Workspace* workspace) : pool_(pool), workspace_(workspace) {}
   // What J is (default: the paper's); set before Begin.
   void set_objective(MatchObjective objective) { objective_kind_ = objective; }
+  // Normalised per-sample gradients (NormalizeGradientRows) from the next
+  // Begin: R is written rescaled, and every step uses the unit g_n.
+  void set_normalize_gradients(bool normalize) { normalize_ = normalize; }
 
   // S: n x d; actions: n; g_test: D = A (d + 1); index: n distinct logit
   // indices into *p (null: row n uses (*p)[n]). Writes R (n x A) and loss
@@ -307,6 +321,7 @@ class SinglePassWeights {
   float m_ = 0.0f;
   double Z_ = 1.0;
   MatchObjective objective_kind_ = MatchObjective::kMagnitude;
+  bool normalize_ = false;
   double J_ = 0.0, kl_ = 0.0, ess_ = 0.0;
   VectorF GtP_;     // G^T P
   VectorF u_;       // u = G^T P - g_test

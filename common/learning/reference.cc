@@ -100,10 +100,14 @@ void WeightedIteration(const ConstMatrixRef& S_train, const ConstVectorIRef& a_t
                        const ConstMatrixRef& S_test, const ConstVectorIRef& a_test,
                        const int32_t* index, const double* offset, int A, int d, double gamma,
                        int K, double beta, double lambda, double kl_weight, VectorD* theta,
-                       VectorD* p) {
+                       VectorD* p, bool normalize) {
   const MatrixRMd G_test = PerSampleGradients(*theta, A, d, S_test, a_test);
   const VectorD g_test = G_test.colwise().mean().transpose();
-  const MatrixRMd G = PerSampleGradients(*theta, A, d, S_train, a_train);
+  MatrixRMd G = PerSampleGradients(*theta, A, d, S_train, a_train);
+  for (int64_t n = 0; normalize && n < G.rows(); ++n) {
+    const double norm = G.row(n).norm();
+    if (norm > 0) G.row(n) /= norm;
+  }
   for (int k = 0; k < K; ++k) {
     *p -= gamma * GradObjectiveWrtLogits(G, *p, index, offset, g_test, kl_weight);
   }

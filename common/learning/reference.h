@@ -44,12 +44,13 @@ VectorD GradObjectiveWrtLogits(const MatrixRMd& G, const VectorD& p, const int32
 
 // One outer iteration of WEIGHTED over all rows, as Algorithm 1 reads:
 // g_test at theta, K times p <- p - gamma grad_p (J + kl_weight KL), then
-// theta <- theta - beta (G^T P + lambda g_test).
+// theta <- theta - beta (G^T P + lambda g_test). With normalize, every row
+// of G is divided by its norm first (rows of norm 0 stay 0).
 void WeightedIteration(const ConstMatrixRef& S_train, const ConstVectorIRef& a_train,
                        const ConstMatrixRef& S_test, const ConstVectorIRef& a_test,
                        const int32_t* index, const double* offset, int A, int d, double gamma,
                        int K, double beta, double lambda, double kl_weight, VectorD* theta,
-                       VectorD* p);
+                       VectorD* p, bool normalize = false);
 
 // The materialised float baseline of the benchmark (PAPER.md section 3:
 // "materialising G costs about 5.5 ms a step"): G formed at phi, then each

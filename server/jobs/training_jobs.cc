@@ -252,6 +252,7 @@ absl::StatusOr<learning::AdaptOptions> ToOptions(const v1::AdaptParameters& p, v
   o.lambda = p.lambda();
   o.kl_weight = p.kl_weight();
   o.min_effective_sample_size = p.min_effective_sample_size();
+  o.normalize_sample_gradients = p.normalize_sample_gradients();
   o.sharing = ToSharing(p.sharing());
   switch (p.objective()) {
     case v1::MATCH_OBJECTIVE_UNSPECIFIED:

@@ -300,6 +300,47 @@ TEST(AdaptTest, DirectionObjectiveSinglePassEqualsTwoPassAndStepsByTheLeastSquar
             1e-5 * expected.cwiseAbs().maxCoeff());
 }
 
+// Normalised per-sample gradients: both p-step orders equal the
+// reference's Algorithm 1 on G with unit rows (explicit G, double), with the
+// penalty and lambda on; and the option changes the result.
+TEST(AdaptTest, NormalizedSampleGradientsEqualTheReferenceInBothPassOrders) {
+  const int A = 4, d = 6;
+  const Data train = RandomData(90, d, A, 51, 7);
+  Data test = RandomData(15, d, A, 52);
+  test.S *= 3.0f;
+  const SoftmaxPolicy base = SoftmaxPolicy::Random(A, d, 0.4f, 53);
+  AdaptOptions options;
+  options.normalize_sample_gradients = true;
+  options.iterations = 4;
+  options.inner_steps = 3;
+  options.gamma = 0.5f;
+  options.scale_free_gamma = true;
+  options.beta = 0.2f;
+  options.lambda = 0.5f;
+  options.kl_weight = 0.05f;
+  RunContext context;
+  VectorD theta = base.parameters().cast<double>();
+  VectorD p = VectorD::Zero(90);
+  for (int it = 0; it < 4; ++it) {
+    reference::WeightedIteration(train.S, train.a, test.S, test.a, nullptr, nullptr, A, d, 0.5 * 90, 3,
+                                 0.2, 0.5, 0.05, &theta, &p, /*normalize=*/true);
+  }
+  ASSERT_GT(p.cwiseAbs().maxCoeff(), 1e-3);  // the weights did move
+  for (bool single_pass : {true, false}) {
+    SCOPED_TRACE(single_pass ? "single pass" : "two pass");
+    options.single_pass = single_pass;
+    const auto [result, weights] = AdaptFresh(base, train, test, options, context);
+    EXPECT_LT((result.policy.parameters().cast<double>() - theta).cwiseAbs().maxCoeff(),
+              1e-4 * (1 + theta.cwiseAbs().maxCoeff()));
+    ASSERT_EQ(weights.size(), p.size());
+    EXPECT_LT((weights.cast<double>() - p).cwiseAbs().maxCoeff(), 1e-3 * p.cwiseAbs().maxCoeff());
+  }
+  options.normalize_sample_gradients = false;
+  const AdaptResult plain = AdaptFresh(base, train, test, options, context).first;
+  EXPECT_GT((plain.policy.parameters().cast<double>() - theta).cwiseAbs().maxCoeff(),
+            1e-2 * (1 + theta.cwiseAbs().maxCoeff()));
+}
+
 // A step too large overflows: the run fails naming the parameters and
 // leaves the caller's weights untouched, for every method (it must not
 // return a policy of NaNs, which the server would publish).

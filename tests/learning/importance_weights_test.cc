@@ -494,6 +494,39 @@ INSTANTIATE_TEST_SUITE_P(Sizes, SinglePassWeightsTest,
                                            SinglePassCase{2049, 33, 5, 0.0f, false, true},
                                            SinglePassCase{5000, 288, 5, 0.01f, false, true}));
 
+// Normalised per-sample gradients: the rescaled r_n, expanded as the
+// reference expands g_n, are the reference's rows divided by their norms,
+// in both state precisions, and a row with r_n = 0 stays 0.
+TEST(NormalizeGradientRowsTest, RescalesEachGradientToUnitNormInBothPrecisions) {
+  for (bool bf16 : {false, true}) {
+    SCOPED_TRACE(bf16 ? "bfloat16" : "float32");
+    Problem problem = MakeProblem(40, 7, 4, 61, bf16);
+    const int A = problem.A, d = problem.d;
+    problem.R.row(3).setZero();
+    MatrixRM R = problem.R;
+    if (bf16) {
+      const Bf16States S16 = Bf16States::From(problem.S);
+      NormalizeGradientRows(S16.values.data(), d, 40, d, A, R.data());
+    } else {
+      NormalizeGradientRows(problem.S.data(), d, 40, d, A, R.data());
+    }
+    for (int64_t n = 0; n < 40; ++n) {
+      VectorD g(int64_t{A} * (d + 1));  // g_n from the rescaled r_n, as PerSampleGradients lays it out
+      for (int a = 0; a < A; ++a) {
+        g.segment(int64_t{a} * d, d) = double{R(n, a)} * problem.S.row(n).transpose().cast<double>();
+        g[int64_t{A} * d + a] = R(n, a);
+      }
+      if (n == 3) {
+        EXPECT_EQ(g.norm(), 0.0);
+        continue;
+      }
+      const VectorD expected = problem.G.row(n).transpose() / problem.G.row(n).norm();
+      EXPECT_LT((g - expected).cwiseAbs().maxCoeff(), 1e-6) << "row " << n;
+      EXPECT_NEAR(R.row(n).sum(), 0.0f, 1e-6f);  // rows still sum to 0
+    }
+  }
+}
+
 TEST(Bf16Test, RoundsToNearestEvenAndWidensExactly) {
   EXPECT_EQ(internal::ToBf16(1.0f), 0x3f80);
   EXPECT_EQ(internal::Bf16ToFloat(0x3f80), 1.0f);

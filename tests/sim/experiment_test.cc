@@ -26,6 +26,8 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_join.h"
 #include "absl/strings/str_split.h"
+#include "client/lib/channel.h"
+#include "metaadapt/v1/demonstration.grpc.pb.h"
 #include "tests/testing/server_process.h"
 #include "tests/testing/status_matchers.h"
 
@@ -139,6 +141,35 @@ TEST(ExperimentConfigTest, RestrictKeepsTheNamedSeedsAndTestTasks) {
   EXPECT_THAT(config.test_tasks(), ::testing::ElementsAre("snow"));
   ASSERT_OK(RestrictExperiment("", "", &config));  // empty: unchanged
   EXPECT_THAT(config.seeds(), ::testing::ElementsAre(7, 1));
+}
+
+TEST(ExperimentConfigTest, ResumeGrowsSeedsTestTasksAndArmsAndRefusesOtherChanges) {
+  const ExperimentConfig previous = Tiny();
+  ExperimentConfig more = previous;
+  more.clear_seeds();
+  more.add_seeds(2);
+  more.add_seeds(9);
+  more.add_test_tasks("snow");
+  ExperimentArm* arm = more.add_arms();
+  arm->set_name("weighted-normalized");
+  arm->set_method(v1::ADAPT_METHOD_WEIGHTED);
+  arm->mutable_parameters()->set_normalize_sample_gradients(true);
+  more.set_description("grown");
+  ASSERT_OK_AND_ASSIGN(const ExperimentConfig merged, MergeForResume(previous, more));
+  EXPECT_THAT(merged.seeds(), ::testing::ElementsAre(1, 2, 9));  // the run's order, then the new ones
+  EXPECT_THAT(merged.test_tasks(), ::testing::ElementsAre("night", "snow"));
+  ASSERT_EQ(merged.arms_size(), previous.arms_size() + 1);
+  EXPECT_EQ(merged.arms(merged.arms_size() - 1).name(), "weighted-normalized");
+  EXPECT_EQ(merged.description(), "grown");
+
+  ExperimentConfig other = previous;
+  other.set_trials(previous.trials() + 1);
+  EXPECT_THAT(MergeForResume(previous, other).status(),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("trials")));
+  other = previous;
+  other.mutable_arms(0)->mutable_parameters()->set_beta(0.5f);
+  EXPECT_THAT(MergeForResume(previous, other).status(),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("arm 'dagger' is defined otherwise")));
 }
 
 // A CSV file as rows of fields (header first); quoted fields are not used
@@ -329,6 +360,103 @@ TEST(ExperimentTest, TinyRunProducesEveryArtifactWellFormed) {
   while (size_t n = std::fread(buffer, 1, sizeof(buffer), second)) printed.append(buffer, n);
   ASSERT_EQ(::pclose(second), 0) << printed;
   EXPECT_THAT(ReadFile(again + "/results.md"), HasSubstr("Run `tiny-again` (server tasks `tiny-again.s<seed>"));
+  EXPECT_TRUE(absl::StartsWith(ReadFile(again + "/config.textproto"), "# run_id: again\n"));
+
+  // --resume. The first run, as if stopped during weighted-paper's second
+  // trial on seed 2 (its last evaluation removed from results.csv), grown by
+  // an arm: the finished arms and seeds' setups are reused, weighted-paper
+  // on seed 2 runs again from trial 1 on a cleared server task, the new arm
+  // runs on both seeds, and every cell is there once.
+  {
+    std::string kept;
+    for (absl::string_view line : absl::StrSplit(ReadFile(out + "/results.csv"), '\n')) {
+      if (line.empty() || absl::StartsWith(line, "evaluation,2,night,weighted-paper,2,")) continue;
+      absl::StrAppend(&kept, line, "\n");
+    }
+    std::ofstream(out + "/results.csv") << kept;
+  }
+  const std::string grown = dir + "/grown.textproto";
+  std::ofstream(grown) << ReadFile(config_path)
+                       << "arms { name: \"weighted-normalized\" method: ADAPT_METHOD_WEIGHTED "
+                          "parameters { normalize_sample_gradients: true } }\n";
+  auto run = [&](const std::string& args) {
+    FILE* p = ::popen(absl::StrCat(METAADAPT_SIM_BINARY, " experiment --server=", server.address(), " ", args,
+                                   " 2>&1").c_str(), "r");
+    std::string text;
+    if (p == nullptr) return std::make_pair(-1, text);
+    while (size_t n = std::fread(buffer, 1, sizeof(buffer), p)) text.append(buffer, n);
+    return std::make_pair(::pclose(p), text);
+  };
+  const auto [resume_rc, resumed] = run(absl::StrCat("--config=", grown, " --results=", out, " --resume"));
+  ASSERT_EQ(resume_rc, 0) << resumed;
+  EXPECT_THAT(resumed, HasSubstr("seed 1: resumed: theta* version"));
+  EXPECT_THAT(resumed, HasSubstr("seed 1 night dagger: finished in the run being resumed"));
+  EXPECT_THAT(resumed, HasSubstr("seed 2 night weighted-paper trial 1"));
+  EXPECT_THAT(resumed, Not(HasSubstr("seed 1 night weighted-paper trial 1")));
+  EXPECT_THAT(resumed, HasSubstr("resume: 2 episode(s) of the interrupted tiny.s2.night.weighted-paper deleted"));
+  EXPECT_THAT(resumed, HasSubstr("seed 2 night weighted-normalized after 2 trial(s)"));
+  const auto after = ReadCsv(out + "/results.csv");
+  std::set<std::string> keys;
+  for (size_t i = 1; i < after.size(); ++i) {
+    ASSERT_EQ(after[i].size(), 7u);
+    const std::string key = absl::StrJoin(std::vector<std::string>(after[i].begin(), after[i].end() - 1), ",");
+    EXPECT_TRUE(keys.insert(key).second) << "twice: " << key;
+  }
+  for (uint64_t seed : config.seeds()) {
+    for (const char* arm : {"dagger", "finetune", "weighted-paper", "weighted-normalized"}) {
+      for (int trials : {0, 1, 2}) {
+        EXPECT_EQ(keys.count(absl::StrCat("evaluation,", seed, ",night,", arm, ",", trials, ",accuracy")), 1u)
+            << "seed " << seed << " " << arm << " after " << trials;
+      }
+    }
+  }
+  const auto resumed_episodes = ReadCsv(out + "/episodes.csv");
+  std::map<std::string, int> phases, unit_trials;
+  for (size_t i = 1; i < resumed_episodes.size(); ++i) {
+    const std::vector<std::string>& e = resumed_episodes[i];
+    ++phases[e[ec.at("phase")]];
+    if (e[ec.at("phase")] == "trial") ++unit_trials[absl::StrCat(e[ec.at("seed")], "/", e[ec.at("arm")])];
+  }
+  EXPECT_EQ(phases["expert"], per_phase["expert"]);  // the setups were not run again
+  EXPECT_EQ(phases["dagger"], per_phase["dagger"]);
+  EXPECT_EQ(unit_trials["2/weighted-paper"], config.trials());
+  EXPECT_EQ(unit_trials["1/weighted-normalized"], config.trials());
+  EXPECT_EQ(phases["trial"], seeds * (4 * config.trials() + 1));
+  {  // The server holds the rerun arm's trials once.
+    ASSERT_OK_AND_ASSIGN(std::shared_ptr<grpc::Channel> channel, client::ConnectToServer(server.address()));
+    auto demos = v1::DemonstrationService::NewStub(channel);
+    grpc::ClientContext context;
+    v1::ListEpisodesRequest request;
+    request.set_task("tiny.s2.night.weighted-paper");
+    v1::ListEpisodesResponse response;
+    ASSERT_TRUE(demos->ListEpisodes(&context, request, &response).ok());
+    EXPECT_EQ(response.episodes_size(), config.trials());
+  }
+  ASSERT_OK_AND_ASSIGN(const ExperimentConfig grown_config,
+                       ParseExperimentConfig(ReadFile(out + "/config.textproto")));
+  EXPECT_EQ(grown_config.arms_size(), config.arms_size() + 1);
+
+  // Refused: a changed protocol, another run id, and a seed whose setup
+  // started but did not finish (its theta* check removed from results.csv).
+  const auto [changed_rc, changed] =
+      run(absl::StrCat("--config=", METAADAPT_EXPERIMENTS_DIR, "/quick.textproto --results=", out, " --resume"));
+  EXPECT_NE(changed_rc, 0);
+  EXPECT_THAT(changed, HasSubstr("differs from the run being resumed"));
+  const auto [id_rc, id] = run(absl::StrCat("--config=", grown, " --results=", again, " --run_id=other --resume"));
+  EXPECT_NE(id_rc, 0);
+  EXPECT_THAT(id, HasSubstr("--run_id: the run in"));
+  {
+    std::string kept;
+    for (absl::string_view line : absl::StrSplit(ReadFile(again + "/results.csv"), '\n')) {
+      if (line.empty() || absl::StartsWith(line, "theta_train,2,")) continue;
+      absl::StrAppend(&kept, line, "\n");
+    }
+    std::ofstream(again + "/results.csv") << kept;
+  }
+  const auto [setup_rc, setup] =
+      run(absl::StrCat("--config=", METAADAPT_TINY_CONFIG, " --results=", again, " --resume"));
+  EXPECT_NE(setup_rc, 0);
+  EXPECT_THAT(setup, HasSubstr("seed 2: its demonstrations, world model and theta* did not finish"));
   std::filesystem::remove_all(dir);
 }
 
