@@ -227,12 +227,18 @@ class Outputs {
                                                                 const std::string& header) const {
     std::ifstream in(Path(name));
     std::string line;
-    if (!in || !std::getline(in, line) || line != header) {
+    // A CSV rewritten by another tool may end its lines with \r\n.
+    auto next = [&in, &line] {
+      if (!std::getline(in, line)) return false;
+      if (!line.empty() && line.back() == '\r') line.pop_back();
+      return true;
+    };
+    if (!in || !next() || line != header) {
       return absl::FailedPreconditionError(absl::StrCat(
           "--resume: ", Path(name), " is missing or not this runner's (header '", header, "' expected)"));
     }
     std::vector<std::vector<std::string>> lines;
-    while (std::getline(in, line)) {
+    while (next()) {
       if (!line.empty()) lines.push_back(SplitCsv(line));
     }
     return lines;

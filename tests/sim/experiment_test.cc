@@ -371,7 +371,7 @@ TEST(ExperimentTest, TinyRunProducesEveryArtifactWellFormed) {
     std::string kept;
     for (absl::string_view line : absl::StrSplit(ReadFile(out + "/results.csv"), '\n')) {
       if (line.empty() || absl::StartsWith(line, "evaluation,2,night,weighted-paper,2,")) continue;
-      absl::StrAppend(&kept, line, "\n");
+      absl::StrAppend(&kept, line, "\r\n");  // as another tool may rewrite it
     }
     std::ofstream(out + "/results.csv") << kept;
   }
