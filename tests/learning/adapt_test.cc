@@ -137,13 +137,10 @@ TEST(AdaptTest, RejectsBadInput) {
 // The WEIGHTED loop equals the reference's Algorithm 1 (explicit G and
 // Jacobian, double), with every option that changes the math turned on.
 
-class WeightedLoopTest : public ::testing::TestWithParam<WeightSharing> {};
-
-TEST_P(WeightedLoopTest, EqualsTheReferenceIterations) {
-  const WeightSharing sharing = GetParam();
-  const int A = 4, d = 6;
-  const Data train = RandomData(90, d, A, 3, 7), test = RandomData(15, d, A, 4);
-  const SoftmaxPolicy base = SoftmaxPolicy::Random(A, d, 0.4f, 5);
+// 4 outer iterations of K = 3 with scale-free gamma = 0.5 (so 0.5 N),
+// beta = 0.2, lambda = 0.5 and kl_weight = 0.05: the settings the
+// reference comparisons below replay.
+AdaptOptions EveryMathOption() {
   AdaptOptions options;
   options.iterations = 4;
   options.inner_steps = 3;
@@ -152,6 +149,17 @@ TEST_P(WeightedLoopTest, EqualsTheReferenceIterations) {
   options.beta = 0.2f;
   options.lambda = 0.5f;
   options.kl_weight = 0.05f;
+  return options;
+}
+
+class WeightedLoopTest : public ::testing::TestWithParam<WeightSharing> {};
+
+TEST_P(WeightedLoopTest, EqualsTheReferenceIterations) {
+  const WeightSharing sharing = GetParam();
+  const int A = 4, d = 6;
+  const Data train = RandomData(90, d, A, 3, 7), test = RandomData(15, d, A, 4);
+  const SoftmaxPolicy base = SoftmaxPolicy::Random(A, d, 0.4f, 5);
+  AdaptOptions options = EveryMathOption();
   options.sharing = sharing;
   ThreadPool pool(1);
   RunContext context;
@@ -309,15 +317,8 @@ TEST(AdaptTest, NormalizedSampleGradientsEqualTheReferenceInBothPassOrders) {
   Data test = RandomData(15, d, A, 52);
   test.S *= 3.0f;
   const SoftmaxPolicy base = SoftmaxPolicy::Random(A, d, 0.4f, 53);
-  AdaptOptions options;
+  AdaptOptions options = EveryMathOption();
   options.normalize_sample_gradients = true;
-  options.iterations = 4;
-  options.inner_steps = 3;
-  options.gamma = 0.5f;
-  options.scale_free_gamma = true;
-  options.beta = 0.2f;
-  options.lambda = 0.5f;
-  options.kl_weight = 0.05f;
   RunContext context;
   VectorD theta = base.parameters().cast<double>();
   VectorD p = VectorD::Zero(90);
