@@ -65,9 +65,14 @@ void NormalizeRows(const Row* S, int64_t lds, int64_t rows, int d, int A, float*
     float* r = R + n * A;
     double rr = 0.0;
     for (int a = 0; a < A; ++a) rr += double{r[a]} * r[a];
-    const double norm = std::sqrt(rr * ss);  // ||g_n|| = ||r_n|| ||[s_n, 1]||
-    const float scale = norm > 0.0 ? static_cast<float>(1.0 / norm) : 0.0f;
-    for (int a = 0; a < A; ++a) r[a] *= scale;
+    // ||g_n|| = ||r_n|| ||[s_n, 1]||, with ||r_n|| floored (kGradientNormFloor).
+    const double scale = 1.0 / (std::max(std::sqrt(rr), kGradientNormFloor) * std::sqrt(ss));
+    double sum = 0.0;
+    for (int a = 0; a + 1 < A; ++a) {
+      r[a] = static_cast<float>(r[a] * scale);
+      sum += r[a];
+    }
+    if (A > 0) r[A - 1] = static_cast<float>(-sum);  // rows of R keep summing to exactly 0
   }
 }
 }  // namespace

@@ -90,9 +90,14 @@ double MatchScale(MatchObjective objective, const VectorF& m, const ConstVectorR
 // the directions of the training gradients and not their sizes (a sample
 // the policy fits badly no longer outweighs the rest by its residual).
 // ||g_n|| = ||r_n|| sqrt(||s_n||^2 + 1), so the rescaling is of r_n alone
-// and the factored passes are unchanged; rows keep summing to 0. A row with
+// and the factored passes are unchanged; rows keep summing to 0. ||r_n||
+// is floored at kGradientNormFloor: a sample the policy fits to float
+// precision (r_n's entries underflow as the logits grow) has no direction
+// worth a unit vector, and 1 / ||g_n|| would overflow float there (an
+// Adapt then diverged to NaN); such a g_n is shrunk, not blown up, and
 // g_n = 0 stays 0. S: rows x d (leading dimension lds, float32 or
 // bfloat16); R: rows x A, row-major, rescaled in place.
+inline constexpr double kGradientNormFloor = 1e-6;
 void NormalizeGradientRows(const float* S, int64_t lds, int64_t rows, int d, int A, float* R);
 void NormalizeGradientRows(const uint16_t* S, int64_t lds, int64_t rows, int d, int A, float* R);
 

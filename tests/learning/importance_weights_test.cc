@@ -527,6 +527,25 @@ TEST(NormalizeGradientRowsTest, RescalesEachGradientToUnitNormInBothPrecisions) 
   }
 }
 
+// A fitted sample: r_n's entries underflow (1e-40 is a float denormal).
+// Its unit vector would be float noise and 1 / ||g_n|| overflows float, so
+// ||r_n|| is floored and the row shrinks instead: finite, still summing to
+// 0, and of norm ||r_n|| / kGradientNormFloor (an Adapt on such data
+// diverged to NaN before the floor).
+TEST(NormalizeGradientRowsTest, AFittedSampleIsShrunkNotBlownUp) {
+  const int A = 3, d = 2;
+  const float S[d] = {0.5f, -0.25f};
+  float R[A] = {2e-40f, 1e-40f, -3e-40f};
+  NormalizeGradientRows(S, d, 1, d, A, R);
+  for (float r : R) EXPECT_TRUE(std::isfinite(r)) << r;
+  EXPECT_EQ(R[0] + R[1] + R[2], 0.0f);
+  const double r_norm = std::sqrt(14e-80);
+  const double g_norm = std::sqrt(double{R[0]} * R[0] + double{R[1]} * R[1] + double{R[2]} * R[2]) *
+                        std::sqrt(1.0 + 0.25 + 0.0625);
+  EXPECT_NEAR(g_norm, r_norm / kGradientNormFloor, 1e-3 * r_norm / kGradientNormFloor);
+  EXPECT_LT(g_norm, 1e-30);
+}
+
 TEST(Bf16Test, RoundsToNearestEvenAndWidensExactly) {
   EXPECT_EQ(internal::ToBf16(1.0f), 0x3f80);
   EXPECT_EQ(internal::Bf16ToFloat(0x3f80), 1.0f);
