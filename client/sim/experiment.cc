@@ -203,15 +203,27 @@ class Outputs {
  private:
   absl::Status OpenCsv(const std::string& name, std::ofstream* out, const char* header) {
     if (keep_) {
-      // The lines kept, rewritten, then appended to.
+      // The lines kept go to a new file that replaces the old one in one
+      // rename, then that is appended to: a resumed run stopped at any
+      // point leaves either file whole, never a cut one (the runner may
+      // write nothing more to a CSV, such as positions.csv, for hours).
       ASSIGN_OR_RETURN(std::vector<std::vector<std::string>> lines, ReadCsv(name, header));
-      out->open(Path(name), std::ios::trunc);
-      *out << header << '\n';
-      for (const std::vector<std::string>& fields : lines) {
-        if (!keep_(name, fields)) continue;
-        for (size_t i = 0; i < fields.size(); ++i) *out << (i > 0 ? "," : "") << Csv(fields[i]);
-        *out << '\n';
+      const std::string rewritten = Path(name + ".resume");
+      {
+        std::ofstream tmp(rewritten, std::ios::trunc);
+        tmp << header << '\n';
+        for (const std::vector<std::string>& fields : lines) {
+          if (!keep_(name, fields)) continue;
+          for (size_t i = 0; i < fields.size(); ++i) tmp << (i > 0 ? "," : "") << Csv(fields[i]);
+          tmp << '\n';
+        }
+        tmp.flush();
+        if (!tmp) return absl::UnavailableError(absl::StrCat("cannot write ", rewritten));
       }
+      std::error_code ec;
+      fs::rename(rewritten, Path(name), ec);
+      if (ec) return absl::UnavailableError(absl::StrCat("cannot replace ", Path(name), ": ", ec.message()));
+      out->open(Path(name), std::ios::app);
     } else {
       out->open(Path(name), std::ios::trunc);
       *out << header << '\n';

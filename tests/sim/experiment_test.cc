@@ -7,6 +7,16 @@
 // produced and well-formed (this does not judge the science).
 #include "client/sim/experiment.h"
 
+#include <arpa/inet.h>
+#include <fcntl.h>
+#include <netinet/in.h>
+#include <signal.h>
+#include <spawn.h>
+#include <sys/socket.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <filesystem>
@@ -435,6 +445,61 @@ TEST(ExperimentTest, TinyRunProducesEveryArtifactWellFormed) {
   ASSERT_OK_AND_ASSIGN(const ExperimentConfig grown_config,
                        ParseExperimentConfig(ReadFile(out + "/config.textproto")));
   EXPECT_EQ(grown_config.arms_size(), config.arms_size() + 1);
+
+  // A resumed run killed at once (here while it waits for a server that
+  // never answers) leaves every CSV whole: it rewrites them, and a CSV the
+  // rest of the run never writes again (positions.csv) once lost its tail.
+  {
+    const int listener = ::socket(AF_INET, SOCK_STREAM, 0);
+    ASSERT_GE(listener, 0);
+    sockaddr_in addr{};
+    addr.sin_family = AF_INET;
+    addr.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+    socklen_t len = sizeof(addr);
+    ASSERT_EQ(::bind(listener, reinterpret_cast<sockaddr*>(&addr), sizeof(addr)), 0);
+    ASSERT_EQ(::listen(listener, 4), 0);  // accepts nothing: the client waits
+    ASSERT_EQ(::getsockname(listener, reinterpret_cast<sockaddr*>(&addr), &len), 0);
+    const std::string positions = ReadFile(out + "/positions.csv");
+    const std::string episode_lines = ReadFile(out + "/episodes.csv");
+    ASSERT_GT(positions.size(), 16384u);  // more than a stream's buffer
+    const auto written = std::filesystem::last_write_time(out + "/config.textproto");
+    const std::string server_flag = absl::StrCat("--server=127.0.0.1:", ntohs(addr.sin_port));
+    const std::string config_flag = "--config=" + grown;
+    const std::string results_flag = "--results=" + out;
+    std::vector<std::string> args = {METAADAPT_SIM_BINARY, "experiment", server_flag, config_flag,
+                                     results_flag, "--resume"};
+    std::vector<char*> argv;
+    for (std::string& a : args) argv.push_back(a.data());
+    argv.push_back(nullptr);
+    posix_spawn_file_actions_t actions;
+    posix_spawn_file_actions_init(&actions);
+    posix_spawn_file_actions_addopen(&actions, 1, "/dev/null", O_WRONLY, 0);
+    posix_spawn_file_actions_addopen(&actions, 2, "/dev/null", O_WRONLY, 0);
+    pid_t pid = 0;
+    ASSERT_EQ(::posix_spawn(&pid, argv[0], &actions, nullptr, argv.data(), environ), 0);
+    posix_spawn_file_actions_destroy(&actions);
+    // config.textproto is written once the CSVs are open; then kill.
+    for (int i = 0; i < 500 && std::filesystem::last_write_time(out + "/config.textproto") == written; ++i) {
+      ::usleep(10000);
+    }
+    ::kill(pid, SIGKILL);
+    int status = 0;
+    ::waitpid(pid, &status, 0);
+    ::close(listener);
+    EXPECT_EQ(ReadFile(out + "/positions.csv"), positions);  // resume drops none of its lines
+    // episodes.csv lost the lines of what runs again (theta*'s evaluations,
+    // the diverging arm) and nothing else: every other line is whole.
+    const std::string kept = ReadFile(out + "/episodes.csv");
+    ASSERT_FALSE(kept.empty());
+    EXPECT_EQ(kept.back(), '\n');
+    size_t lines = 0;
+    for (absl::string_view line : absl::StrSplit(kept, '\n', absl::SkipEmpty())) {
+      ++lines;
+      EXPECT_EQ(std::count(line.begin(), line.end(), ','), 14) << line;
+      EXPECT_THAT(episode_lines, HasSubstr(std::string(line)));
+    }
+    EXPECT_GT(lines, 60u);
+  }
 
   // Refused: a changed protocol, another run id, and a seed whose setup
   // started but did not finish (its theta* check removed from results.csv).
