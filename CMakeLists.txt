@@ -25,6 +25,7 @@ if(METAADAPT_MARCH)
   add_compile_options(-march=${METAADAPT_MARCH})
 endif()
 
+include(GNUInstallDirs)
 find_package(Threads REQUIRED)
 # Debian ships no protobuf CMake config: module mode.
 find_package(Protobuf REQUIRED)

@@ -1,5 +1,5 @@
 add_subdirectory(lib)
 add_subdirectory(tools)
-if(METAADAPT_BUILD_SIM AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/sim/CMakeLists.txt)
+if(METAADAPT_BUILD_SIM)
   add_subdirectory(sim)
 endif()

@@ -1,24 +1,40 @@
-# Code both server and clients link.
-add_library(metaadapt_common STATIC
+# Code both server and clients link, in three parts so that a library takes
+# only what it needs: the learning core links the base alone (no gRPC, no
+# OpenCV).
+
+# Status helpers, stable hash, logging, thread pool: Abseil only.
+add_library(metaadapt_base STATIC
   hash.cc
   log.cc
-  observation.cc
   status.cc
   thread_pool.cc
 )
-add_library(metaadapt::common ALIAS metaadapt_common)
-target_include_directories(metaadapt_common PUBLIC ${PROJECT_SOURCE_DIR})
-target_link_libraries(metaadapt_common
-  PUBLIC metaadapt::proto gRPC::grpc++ absl::status absl::statusor absl::strings absl::synchronization Threads::Threads
-         opencv_core opencv_imgproc opencv_imgcodecs Eigen3::Eigen
+add_library(metaadapt::base ALIAS metaadapt_base)
+target_include_directories(metaadapt_base PUBLIC ${PROJECT_SOURCE_DIR})
+target_link_libraries(metaadapt_base
+  PUBLIC absl::status absl::statusor absl::strings absl::synchronization Threads::Threads
+  PRIVATE metaadapt::warnings)
+
+# absl::Status <-> grpc::Status.
+add_library(metaadapt_grpc_status STATIC grpc_status.cc)
+add_library(metaadapt::grpc_status ALIAS metaadapt_grpc_status)
+target_link_libraries(metaadapt_grpc_status PUBLIC metaadapt::base gRPC::grpc++ PRIVATE metaadapt::warnings)
+
+# Observation codecs: images (OpenCV, libspng) and feature vectors of the
+# v1 messages.
+add_library(metaadapt_observation STATIC observation.cc)
+add_library(metaadapt::observation ALIAS metaadapt_observation)
+target_link_libraries(metaadapt_observation
+  PUBLIC metaadapt::base metaadapt::proto opencv_core opencv_imgproc opencv_imgcodecs
   PRIVATE PkgConfig::SPNG metaadapt::warnings)
 
-# The learning core (policy, importance weights, world model).
-if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/learning/CMakeLists.txt)
-  add_subdirectory(learning)
-endif()
+# All of it, for the server and the clients.
+add_library(metaadapt_common INTERFACE)
+add_library(metaadapt::common ALIAS metaadapt_common)
+target_link_libraries(metaadapt_common
+  INTERFACE metaadapt::base metaadapt::grpc_status metaadapt::observation Eigen3::Eigen)
 
-# The world model's neural-network layers (VAE and MDN-RNN building blocks).
-if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/world_model/CMakeLists.txt)
-  add_subdirectory(world_model)
-endif()
+# The learning core (policy, importance weights, adaptation).
+add_subdirectory(learning)
+# The world model (VAE and MDN-RNN, their layers and training).
+add_subdirectory(world_model)

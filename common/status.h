@@ -1,32 +1,21 @@
-// Status helpers shared by server and clients: propagation macros and the one
-// place where absl::Status and grpc::Status are converted.
+// Status helpers shared by every library: propagation macros and context.
+// Needs only Abseil; the conversion to and from grpc::Status is in
+// grpc_status.h.
 //
 // Usage:
 //   RETURN_IF_ERROR(store.Migrate());
 //   ASSIGN_OR_RETURN(Task task, store.GetTask(name));
-//   return ToGrpcStatus(status);   // in an RPC handler
+//   return Annotate(status, "episode 'e1'");
 #ifndef METAADAPT_COMMON_STATUS_H_
 #define METAADAPT_COMMON_STATUS_H_
 
 #include <string>
-#include "absl/strings/string_view.h"
-
-#include <grpcpp/support/status.h>
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
+#include "absl/strings/string_view.h"
 
 namespace metaadapt {
-
-// Messages longer than this are cut before they cross the wire, so that a
-// client's bad input cannot make the server echo megabytes back.
-inline constexpr size_t kMaxStatusMessageBytes = 1024;
-
-// absl -> gRPC, same canonical code, message cut to kMaxStatusMessageBytes.
-grpc::Status ToGrpcStatus(const absl::Status& status);
-
-// gRPC -> absl, same canonical code and message.
-absl::Status FromGrpcStatus(const grpc::Status& status);
 
 // Prefixes the message with context, keeping the code: "episode 'e1': ...".
 absl::Status Annotate(const absl::Status& status, absl::string_view context);

@@ -9,6 +9,7 @@ packages=(
   libeigen3-dev libopencv-dev libabsl-dev libsqlite3-dev sqlite3 libspng-dev
   libgtest-dev libgmock-dev libbenchmark-dev
   python3-matplotlib
+  python3-protobuf python3-grpcio
 )
 
 missing=()

@@ -5,16 +5,23 @@ add_library(metaadapt_server_lib STATIC
   jobs/policy_store.cc
   jobs/state_cache.cc
   jobs/training_jobs.cc
+  jobs/weights_report.cc
   jobs/world_model_jobs.cc
   jobs/world_model_store.cc
   service/demonstration_service.cc
   service/episode_registry.cc
   service/record_session.cc
+  service/model_service.cc
   service/training_service.cc
   storage/file_lock.cc
+  storage/job_table.cc
+  storage/labelled_steps.cc
+  storage/policy_table.cc
   storage/schema.cc
   storage/sqlite.cc
+  storage/step_state_table.cc
   storage/store.cc
+  storage/world_model_table.cc
 )
 add_library(metaadapt::server_lib ALIAS metaadapt_server_lib)
 target_include_directories(metaadapt_server_lib PUBLIC ${PROJECT_SOURCE_DIR})
@@ -27,3 +34,4 @@ target_link_libraries(metaadapt_server_lib
 add_executable(metaadapt-server main.cc)
 target_link_libraries(metaadapt-server PRIVATE metaadapt::server_lib absl::flags absl::flags_parse
                       absl::flags_usage absl::flags_config metaadapt::warnings)
+install(TARGETS metaadapt-server RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})

@@ -8,12 +8,13 @@
 #include "absl/flags/flag.h"
 #include "common/flags.h"
 #include "absl/flags/parse.h"
+#include "absl/strings/str_cat.h"
 #include "absl/synchronization/mutex.h"
 #include "common/log.h"
 #include "server/server.h"
 
 ABSL_FLAG(std::string, listen, "127.0.0.1:50051", "host:port to serve on (port 0: any free port)");
-ABSL_FLAG(std::string, db, "./var/metaadapt.db", "SQLite database file");
+ABSL_FLAG(std::string, db, metaadapt::storage::kDefaultDatabasePath, "SQLite database file");
 ABSL_FLAG(std::string, sync, "normal",
           "SQLite synchronous level: normal (survives crashes) or full (also power loss)");
 ABSL_FLAG(int, max_message_bytes, 16 << 20, "largest accepted request, bytes");
@@ -27,8 +28,10 @@ ABSL_FLAG(std::string, port_file, "", "write the bound port to this file once se
 int main(int argc, char** argv) {
   metaadapt::InitFlagsUsage("metaadapt training service: stores demonstrations and serves them");
   absl::ParseCommandLine(argc, argv);
-  // Abseil's lock-cycle detection costs a graph update per lock on every
-  // ingested step; the tests run it, production does not.
+  // Abseil's lock-cycle detection (on by default in debug builds) costs a
+  // graph update per lock on every ingested step: the server runs without
+  // it, in every build and test. The lock order it would check is written
+  // down in service/record_session.h.
   absl::SetMutexDeadlockDetectionMode(absl::OnDeadlockCycle::kIgnore);
 
   metaadapt::ServerOptions options;
@@ -37,34 +40,18 @@ int main(int argc, char** argv) {
   options.max_message_bytes = absl::GetFlag(FLAGS_max_message_bytes);
   options.port_file = absl::GetFlag(FLAGS_port_file);
   options.demonstrations.read_ahead_bytes_per_stream = absl::GetFlag(FLAGS_read_ahead_bytes);
-  if (options.demonstrations.read_ahead_bytes_per_stream < 1) {
-    std::fprintf(stderr, "metaadapt-server: --read_ahead_bytes must be >= 1\n");
-    return 2;
-  }
   options.jobs.workers = absl::GetFlag(FLAGS_job_workers);
   options.jobs.compute_threads = absl::GetFlag(FLAGS_job_threads);
-  if (options.jobs.workers < 1 || options.jobs.compute_threads < 0) {
-    std::fprintf(stderr, "metaadapt-server: --job_workers must be >= 1 and --job_threads >= 0\n");
-    return 2;
-  }
-  const std::string sync = absl::GetFlag(FLAGS_sync);
-  if (sync == "normal") {
-    options.sync = metaadapt::storage::Synchronous::kNormal;
-  } else if (sync == "full") {
-    options.sync = metaadapt::storage::Synchronous::kFull;
-  } else {
-    std::fprintf(stderr, "metaadapt-server: --sync: '%s' is not normal or full\n", sync.c_str());
-    return 2;
-  }
-  if (options.max_message_bytes < 1024) {
-    std::fprintf(stderr, "metaadapt-server: --max_message_bytes: at least 1024\n");
-    return 2;
-  }
+  absl::StatusOr<metaadapt::storage::Synchronous> sync = metaadapt::ParseSynchronous(absl::GetFlag(FLAGS_sync));
   absl::StatusOr<metaadapt::LogLevel> level = metaadapt::ParseLogLevel(absl::GetFlag(FLAGS_log_level));
-  if (!level.ok()) {
-    std::fprintf(stderr, "metaadapt-server: --%s\n", std::string(level.status().message()).c_str());
+  absl::Status valid = options.Validate();
+  if (valid.ok() && !sync.ok()) valid = sync.status();
+  if (valid.ok() && !level.ok()) valid = absl::InvalidArgumentError(absl::StrCat("--", level.status().message()));
+  if (!valid.ok()) {
+    std::fprintf(stderr, "metaadapt-server: %s\n", std::string(valid.message()).c_str());
     return 2;
   }
+  options.sync = *sync;
   metaadapt::SetLogLevel(*level);
 
   // Block the signals in every thread (gRPC's and SQLite's inherit the

@@ -91,7 +91,36 @@ bool IsLoopbackHost(absl::string_view host) {
   return false;
 }
 
+absl::Status ServerOptions::Validate() const {
+  RETURN_IF_ERROR(ParseListenAddress(listen).status());
+  if (demonstrations.read_ahead_bytes_per_stream < 1) {
+    return absl::InvalidArgumentError(absl::StrCat("--read_ahead_bytes: ",
+                                                   demonstrations.read_ahead_bytes_per_stream,
+                                                   " must be >= 1"));
+  }
+  if (jobs.workers < 1) {
+    return absl::InvalidArgumentError(absl::StrCat("--job_workers: ", jobs.workers, " must be >= 1"));
+  }
+  if (jobs.compute_threads < 0) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("--job_threads: ", jobs.compute_threads, " must be >= 0"));
+  }
+  if (max_message_bytes < 1024) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("--max_message_bytes: ", max_message_bytes, " is below the minimum of 1024"));
+  }
+  if (db_path.empty()) return absl::InvalidArgumentError("--db: empty");
+  return absl::OkStatus();
+}
+
+absl::StatusOr<storage::Synchronous> ParseSynchronous(absl::string_view sync) {
+  if (sync == "normal") return storage::Synchronous::kNormal;
+  if (sync == "full") return storage::Synchronous::kFull;
+  return absl::InvalidArgumentError(absl::StrCat("--sync: '", sync, "' is not normal or full"));
+}
+
 absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& options) {
+  RETURN_IF_ERROR(options.Validate());
   ASSIGN_OR_RETURN(const ListenAddress listen, ParseListenAddress(options.listen));
   std::unique_ptr<Server> server(new Server());
   server->options_ = options;

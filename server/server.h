@@ -1,6 +1,7 @@
-// metaadapt-server as a library: Options (every flag, with its default), and
-// a Server that builds, starts and stops the gRPC server and its store.
-// main.cc only parses flags into Options and waits for a signal.
+// metaadapt-server as a library: Options (every flag, with its default and
+// its checks), and a Server that builds, starts and stops the gRPC server
+// and its store. main.cc only parses flags into Options and waits for a
+// signal.
 #ifndef METAADAPT_SERVER_SERVER_H_
 #define METAADAPT_SERVER_SERVER_H_
 
@@ -17,6 +18,7 @@
 #include "server/jobs/state_cache.h"
 #include "server/jobs/world_model_store.h"
 #include "server/service/demonstration_service.h"
+#include "server/service/model_service.h"
 #include "server/service/training_service.h"
 #include "server/storage/store.h"
 
@@ -26,7 +28,7 @@ struct ServerOptions {
   // host:port to listen on; port 0 picks a free port (see Server::port()).
   std::string listen = "127.0.0.1:50051";
   // The SQLite database file (created with its directory if absent).
-  std::string db_path = "./var/metaadapt.db";
+  std::string db_path = storage::kDefaultDatabasePath;
   // NORMAL survives process crashes; FULL also power loss, at some cost.
   storage::Synchronous sync = storage::Synchronous::kNormal;
   // Largest request accepted; larger ones fail with RESOURCE_EXHAUSTED.
@@ -41,7 +43,14 @@ struct ServerOptions {
   // Training and adaptation jobs running at once, and the helper threads
   // each job's kernels use besides its own.
   jobs::JobManagerOptions jobs;
+
+  // INVALID_ARGUMENT naming the flag (--listen, --read_ahead_bytes,
+  // --job_workers, --job_threads, --max_message_bytes) and the reason.
+  absl::Status Validate() const;
 };
+
+// --sync: "normal" or "full"; INVALID_ARGUMENT naming --sync otherwise.
+absl::StatusOr<storage::Synchronous> ParseSynchronous(absl::string_view sync);
 
 // --listen split into its parts; the host without IPv6 brackets.
 struct ListenAddress {

@@ -5,6 +5,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "common/hash.h"
+#include "common/grpc_status.h"
 #include "common/status.h"
 
 namespace metaadapt::client {

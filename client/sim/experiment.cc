@@ -28,6 +28,7 @@
 #include "absl/time/clock.h"
 #include "client/lib/agent.h"
 #include "client/lib/channel.h"
+#include "common/grpc_status.h"
 #include "common/status.h"
 #include "metaadapt/v1/demonstration.grpc.pb.h"
 #include "metaadapt/v1/model.grpc.pb.h"

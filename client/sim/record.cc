@@ -12,6 +12,7 @@
 #include "client/lib/channel.h"
 #include "client/sim/policy_driver.h"
 #include "common/observation.h"
+#include "common/grpc_status.h"
 #include "common/status.h"
 
 namespace metaadapt::sim {

@@ -14,7 +14,7 @@ add_library(metaadapt::learning ALIAS metaadapt_learning)
 target_include_directories(metaadapt_learning PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(metaadapt_learning
   PUBLIC Eigen3::Eigen absl::status absl::statusor absl::strings absl::synchronization
-         metaadapt::common
+         metaadapt::base
   PRIVATE metaadapt::warnings)
 # The hot loops: contract a * b + c into FMAs where the instruction set has
 # them (the AVX2 variant; ISO C++ mode turns contraction off by default).

@@ -108,6 +108,71 @@ void Gather(const ConstMatrixRef& S, const int32_t* a, const int64_t* rows, int6
   }
 }
 
+// The rows of D_train or D_test an outer iteration of WEIGHTED works on:
+// all of them, or a minibatch of `batch` drawn each iteration and gathered
+// into buffers made once (nothing is allocated per iteration). The views
+// stay valid across Next() (they point at the dataset or at the buffers).
+// For D_train, `layout` gives each row's logit index and offset; with S16
+// (a bfloat16 copy of all rows) minibatches are gathered in bfloat16 only.
+class RowsInPlay {
+ public:
+  RowsInPlay(const Demonstrations& data, int64_t batch, const WeightLayout* layout, const Bf16States* S16,
+             uint64_t seed)
+      : data_(data),
+        layout_(layout),
+        S16_(S16),
+        full_(batch == 0 || batch >= data.size),
+        B_(full_ ? data.size : batch),
+        sampler_(full_ ? 0 : data.size, B_, seed),
+        S_batch_(full_ || S16 != nullptr ? 0 : B_, data.state_dim),
+        a_batch_(full_ ? 0 : B_),
+        index_batch_(full_ || layout == nullptr ? 0 : B_),
+        offset_batch_(full_ || layout == nullptr || !layout->shared() ? 0 : B_) {}
+
+  // A minibatch: draws and gathers the next rows. All rows: nothing.
+  void Next() {
+    if (full_) return;
+    const int64_t* rows = sampler_.Next();
+    Gather(data_.S(), data_.actions, rows, B_, S16_ != nullptr ? nullptr : &S_batch_, &a_batch_);
+    if (S16_ != nullptr) S16_batch_.Gather(*S16_, rows, B_);
+    if (layout_ == nullptr) return;
+    for (int64_t i = 0; i < B_; ++i) {
+      index_batch_[i] = layout_->index(rows[i]);
+      if (layout_->shared()) offset_batch_[i] = layout_->offset(rows[i]);
+    }
+  }
+
+  bool full() const { return full_; }
+  int64_t size() const { return B_; }
+  // float32 states (empty for bfloat16 minibatches: see S16()).
+  ConstMatrixRef S() const { return full_ ? ConstMatrixRef(data_.S()) : ConstMatrixRef(S_batch_); }
+  const Bf16States& S16() const { return full_ ? *S16_ : S16_batch_; }
+  ConstVectorIMap a() const { return ConstVectorIMap(full_ ? data_.actions : a_batch_.data(), B_); }
+  // Each row's logit index (null: per sample, row i uses logit i) and
+  // offset (null: none), as the matchers take them.
+  const int32_t* index() const {
+    if (!full_) return index_batch_.data();
+    return layout_->shared() ? layout_->group_of().data() : nullptr;
+  }
+  const float* offset() const {
+    if (!layout_->shared()) return nullptr;
+    return full_ ? layout_->offsets().data() : offset_batch_.data();
+  }
+
+ private:
+  const Demonstrations& data_;
+  const WeightLayout* const layout_;
+  const Bf16States* const S16_;
+  const bool full_;
+  const int64_t B_;
+  BatchSampler sampler_;
+  MatrixRM S_batch_;
+  VectorI a_batch_;
+  VectorI index_batch_;
+  VectorF offset_batch_;
+  Bf16States S16_batch_;
+};
+
 absl::Status NotPositive(absl::string_view field, double value) {
   return absl::InvalidArgumentError(absl::StrCat(field, ": must be > 0, got ", value));
 }
@@ -327,7 +392,6 @@ absl::Status AdaptOptions::Validate() const {
     return absl::InvalidArgumentError(
         absl::StrCat("progress_every: must be >= 1, got ", progress_every));
   }
-  if (summary_rows < 0) return Negative("summary_rows", summary_rows);
   if (state_precision != StatePrecision::kFloat32 && state_precision != StatePrecision::kBfloat16) {
     return absl::InvalidArgumentError(
         absl::StrCat("state_precision: unknown value ", static_cast<int>(state_precision)));
@@ -443,26 +507,20 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
 
   const ConstMatrixRMMap S_train = train.S();
   const ConstMatrixRMMap S_test = test.S();
-  const bool full_train = options.train_batch_size == 0 || options.train_batch_size >= N;
-  const bool full_test = options.test_batch_size == 0 || options.test_batch_size >= test.size;
-  const int64_t B = full_train ? N : options.train_batch_size;
-  const int64_t B_test = full_test ? test.size : options.test_batch_size;
+  // bfloat16: the rows of D_train rounded once, and a minibatch's gathered
+  // in that precision only.
+  const bool bf16 = options.state_precision == StatePrecision::kBfloat16;
+  const Bf16States S16 = bf16 ? Bf16States::From(S_train) : Bf16States();
+  // Buffers for the whole run (nothing N-sized is allocated in the loop).
+  std::mt19937_64 seeds(options.seed);
+  RowsInPlay train_rows(train, options.train_batch_size, &layout, bf16 ? &S16 : nullptr, seeds());
+  RowsInPlay test_rows(test, options.test_batch_size, nullptr, nullptr, seeds());
+  const int64_t B = train_rows.size();
+  const int64_t B_test = test_rows.size();
   const float gamma_step =
       options.scale_free_gamma
           ? options.gamma * static_cast<float>(layout.shared() ? nonempty_groups : B)
           : options.gamma;
-
-  // Buffers for the whole run (nothing N-sized is allocated in the loop).
-  std::mt19937_64 seeds(options.seed);
-  BatchSampler train_sampler(full_train ? 0 : N, B, seeds());
-  BatchSampler test_sampler(full_test ? 0 : test.size, B_test, seeds());
-  // bfloat16: the rows of D_train rounded once, and a minibatch's gathered
-  // in that precision only.
-  const bool bf16 = options.state_precision == StatePrecision::kBfloat16;
-  MatrixRM S_batch(full_train || bf16 ? 0 : B, d), S_test_batch(full_test ? 0 : B_test, d);
-  VectorI a_batch(full_train ? 0 : B), a_test_batch(full_test ? 0 : B_test);
-  VectorI index_batch(full_train ? 0 : B);
-  VectorF offset_batch(full_train || !layout.shared() ? 0 : B);
   MatrixRM R_train(B, A), R_test(B_test, A), R_test_full;
   VectorF loss_train(B), g_test, phi_step;
   Workspace workspace;
@@ -481,18 +539,12 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
     }
   };
   VectorF P_now;  // single pass: P at a progress report (one buffer, reused)
-  const Bf16States S16 = bf16 ? Bf16States::From(S_train) : Bf16States();
-  Bf16States S16_batch;
-
-  const int32_t* index =
-      full_train ? (layout.shared() ? layout.group_of().data() : nullptr) : index_batch.data();
-  const float* offset = full_train ? (layout.shared() ? layout.offsets().data() : nullptr)
-                                   : (layout.shared() ? offset_batch.data() : nullptr);
-  const ConstMatrixRef S_in = full_train ? ConstMatrixRef(S_train) : ConstMatrixRef(S_batch);
-  const ConstVectorIMap a_in(full_train ? train.actions : a_batch.data(), B);
-  const ConstMatrixRef S_test_in =
-      full_test ? ConstMatrixRef(S_test) : ConstMatrixRef(S_test_batch);
-  const ConstVectorIMap a_test_in(full_test ? test.actions : a_test_batch.data(), B_test);
+  const int32_t* const index = train_rows.index();
+  const float* const offset = train_rows.offset();
+  const ConstMatrixRef S_in = train_rows.S();
+  const ConstVectorIMap a_in = train_rows.a();
+  const ConstMatrixRef S_test_in = test_rows.S();
+  const ConstVectorIMap a_test_in = test_rows.a();
 
   AdaptResult result;
   result.policy = base;
@@ -510,28 +562,19 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
     // (not after the ESS floor tempered it).
     bool fused_is_current = true;
     // g_test = mean_n g_n(phi) over D_test (or its minibatch).
-    if (!full_test)
-      Gather(S_test, test.actions, test_sampler.Next(), B_test, &S_test_batch, &a_test_batch);
+    test_rows.Next();
     Evaluation test_eval =
         ComputeResiduals(phi, S_test_in, a_test_in, &R_test, nullptr, context.pool);
     WeightedGradient(S_test_in, R_test, nullptr, 1.0f / static_cast<float>(B_test), &g_test,
                      &workspace, context.pool);
     // r_n at phi for the D_train rows in play: once per outer iteration,
     // shared by the K p-steps.
-    if (!full_train) {
-      const int64_t* rows = train_sampler.Next();
-      Gather(S_train, train.actions, rows, B, bf16 ? nullptr : &S_batch, &a_batch);
-      if (bf16) S16_batch.Gather(S16, rows, B);
-      for (int64_t i = 0; i < B; ++i) {
-        index_batch[i] = layout.index(rows[i]);
-        if (layout.shared()) offset_batch[i] = layout.offset(rows[i]);
-      }
-    }
+    train_rows.Next();
     // K updates p <- p - gamma grad_p (J + kl_weight KL)   (Eqs. 5 to 8),
     // then sum_n P_n g_n at the final P (and J there).
     if (single_pass) {
       if (bf16) {
-        fused.Begin(phi, full_train ? S16 : S16_batch, a_in, index, g_test, options.kl_weight, &p,
+        fused.Begin(phi, train_rows.S16(), a_in, index, g_test, options.kl_weight, &p,
                     &R_train, &loss_train);
       } else {
         fused.Begin(phi, S_in, a_in, index, g_test, options.kl_weight, &p, &R_train, &loss_train);
@@ -557,7 +600,7 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
       fused_is_current = false;
     }
     if (it % options.progress_every == 0) {
-      if (!full_test) {
+      if (!test_rows.full()) {
         test_eval = ComputeResiduals(phi, S_test, test.a(), &R_test_full, nullptr, context.pool);
       }
       Progress progress;
@@ -617,8 +660,6 @@ absl::StatusOr<AdaptResult> AdaptWeighted(const SoftmaxPolicy& base, const Demon
   final_progress.elapsed_seconds = SecondsSince(start);
   if (!Report(context, final_progress)) return CancelledError(options.iterations);
   result.P = matcher.P();
-  result.summary =
-      SummarizeWeights(result.P, train.task_ids, train.episode_ids, options.summary_rows);
   weights->sharing = options.sharing;
   weights->p = std::move(p);
   return result;

@@ -199,7 +199,6 @@ struct AdaptOptions {
   StatePrecision state_precision = StatePrecision::kFloat32;
   uint64_t seed = 1;            // minibatches
   int64_t progress_every = 10;  // report every this many iterations (and the last)
-  int summary_rows = 10;        // WEIGHTED: lowest / highest rows in the summary
 
   absl::Status Validate() const;
 };
@@ -207,9 +206,9 @@ struct AdaptOptions {
 struct AdaptResult {
   SoftmaxPolicy policy;     // phi^i*
   Progress final_progress;  // at `policy`, on all of D_test (and D_train for WEIGHTED)
-  // WEIGHTED only: P over all of D_train at the end, and its audit.
+  // WEIGHTED only: P over all of D_train at the end (its audit:
+  // SummarizeWeights, which GetImportanceWeights applies to the stored P).
   VectorF P;
-  WeightsSummary summary;
   float gamma_used = 0.0f;  // WEIGHTED: the p step taken (gamma, or gamma * n)
 };
 

@@ -127,22 +127,6 @@ absl::StatusOr<WeightLayout> WeightLayout::Make(WeightSharing sharing, const int
   return layout;
 }
 
-VectorF SampleWeights(const WeightLayout& layout, const ConstVectorRef& p) {
-  const int64_t N = layout.num_rows();
-  VectorF P(N);
-  if (N == 0) return P;
-  float l_max = -INFINITY;
-  for (int64_t n = 0; n < N; ++n) {
-    P[n] = p[layout.index(n)] + layout.offset(n);
-    l_max = std::max(l_max, P[n]);
-  }
-  double Z = 0.0;
-  for (int64_t n = 0; n < N; ++n) Z += (P[n] = std::exp(P[n] - l_max));
-  const float inv_Z = static_cast<float>(1.0 / Z);
-  P *= inv_Z;
-  return P;
-}
-
 double EffectiveSampleSize(const ConstVectorRef& P) {
   double sum_sq = 0.0;
   for (int64_t n = 0; n < P.size(); ++n) sum_sq += double{P[n]} * P[n];

@@ -146,10 +146,6 @@ struct ImportanceWeights {
   VectorF p;  // logits: N (per sample) or G (shared); empty = all 0
 };
 
-// P over all rows of D_train: P_n = softmax_n(p[index(n)] + offset(n)).
-// p: layout.num_logits() entries.
-VectorF SampleWeights(const WeightLayout& layout, const ConstVectorRef& p);
-
 // 1 / sum_n P_n^2: N for uniform P, 1 when P is on one sample.
 double EffectiveSampleSize(const ConstVectorRef& P);
 

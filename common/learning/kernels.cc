@@ -9,8 +9,9 @@ namespace {
 
 #define METAADAPT_ALWAYS_INLINE __attribute__((always_inline)) inline
 
-// GCC/Clang vector extensions: one source, compiled for 4 lanes (SSE2) and
-// 8 lanes (AVX2). Rows of S start at any float offset, so every load and
+// GCC/Clang vector extensions: one source, compiled for 4 lanes (with the
+// build's -march, x86-64-v3 by default, so its 16-byte vectors use VEX
+// encodings), 8 lanes (AVX2 + FMA) and 16 lanes (AVX-512F). Rows of S start at any float offset, so every load and
 // store goes through memcpy (compiled to one unaligned move): attributes
 // lowering a vector type's alignment do not survive as template arguments.
 typedef float Vec4 __attribute__((vector_size(16)));

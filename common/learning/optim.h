@@ -1,7 +1,7 @@
-// First-order optimisers over flat parameter vectors (SoftmaxPolicy::
-// mutable_parameters(), and later the world model's).
+// Adam over flat parameter vectors (SoftmaxPolicy::mutable_parameters(),
+// the world model's layers): the paper's SGD steps are written where they
+// are taken (adapt.cc).
 //
-//   Sgd:  x <- x - lr * g                      (the paper's, Algorithm 1)
 //   Adam: Kingma & Ba 2015, with bias correction:
 //         m <- b1 m + (1 - b1) g,  v <- b2 v + (1 - b2) g.^2,
 //         x <- x - lr * mhat ./ (sqrt(vhat) + eps),
@@ -17,17 +17,6 @@
 #include "common/learning/eigen.h"
 
 namespace metaadapt::learning {
-
-class Sgd {
- public:
-  explicit Sgd(float learning_rate) : learning_rate_(learning_rate) {}
-  // x, g: same size.
-  void Step(Eigen::Ref<VectorF> x, const ConstVectorRef& g) const { x -= learning_rate_ * g; }
-  float learning_rate() const { return learning_rate_; }
-
- private:
-  float learning_rate_;
-};
 
 struct AdamOptions {
   float learning_rate = 1e-3f;

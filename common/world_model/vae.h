@@ -11,7 +11,8 @@
 //            losses.h).
 //
 // Parameters: the layers' flat vectors, in the order of tensors() (stable:
-// it is the serialisation order, serialize.h). Buffers are the layers' own,
+// it is the order WorldModel::ToProto writes them in, world_model.h).
+// Buffers are the layers' own,
 // resized only when the batch size changes.
 //
 // Not thread safe: one object serves one caller at a time; the pool (not
@@ -34,7 +35,7 @@
 namespace metaadapt::world_model {
 
 // One named parameter block of a model: its values and (after a backward
-// pass) their gradients, plus the shape it has in PyTorch's convention.
+// pass) their gradients. Shapes are the layers' (their headers state them).
 struct ParameterTensor {
   std::string name;
   VectorF* values = nullptr;         // owned by the layer

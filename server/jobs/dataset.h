@@ -5,10 +5,10 @@
 // importance weights can be reported per training step and persisted across
 // runs. Rows are in (episode id, step index) order.
 //
-// StateSource is the one interface through which jobs get states. Today's
-// source reads steps recorded with feature-vector observations; the world
-// model plugs image episodes in behind the same interface (states cached
-// per world-model version).
+// StateSource is the one interface through which jobs get states:
+// FeatureStateSource reads steps recorded with feature-vector observations,
+// WorldModelStateSource (state_cache.h) the states a world-model version
+// gives image steps.
 #ifndef METAADAPT_SERVER_JOBS_DATASET_H_
 #define METAADAPT_SERVER_JOBS_DATASET_H_
 
@@ -20,14 +20,14 @@
 #include "absl/status/statusor.h"
 #include "common/learning/adapt.h"
 #include "common/learning/eigen.h"
+#include "server/storage/labelled_steps.h"
 #include "server/storage/store.h"
 
 namespace metaadapt::jobs {
 
-// A step's identity that survives restarts: episodes.id << 24 | index.
-inline int64_t StepKey(int64_t episode_id, int64_t index) { return (episode_id << 24) | index; }
-inline int64_t StepKeyEpisode(int64_t key) { return key >> 24; }
-inline int64_t StepKeyIndex(int64_t key) { return key & ((int64_t{1} << 24) - 1); }
+using storage::StepKey;
+using storage::StepKeyEpisode;
+using storage::StepKeyIndex;
 
 struct Dataset {
   learning::MatrixRM S;             // N x d
@@ -48,8 +48,8 @@ struct Dataset {
   void Permute(const std::vector<int64_t>& order);
 };
 
-// "3,5,8": the tasks' row ids, for SQL's IN (...).
-std::string TaskIdList(const std::vector<storage::TaskRecord>& tasks);
+// The tasks' row ids (tasks.id), in order.
+std::vector<int64_t> TaskIds(const std::vector<storage::TaskRecord>& tasks);
 
 // Fills a Dataset's rows in (episode, step) order into buffers sized once
 // for n rows, keeping episode_ids and the per-row indices consistent.
@@ -57,9 +57,9 @@ class DatasetRows {
  public:
   // data's task_ids/task_names must list `tasks` (in order) already.
   DatasetRows(Dataset& data, int64_t n, int state_dim, const std::vector<storage::TaskRecord>& tasks);
-  // One row: episodes.id, step index, the expert's label, tasks.id (one of
-  // the tasks) and state_dim floats. At most n rows.
-  void Add(int64_t episode, int64_t index, int32_t action, int64_t task_id, const void* state);
+  // One row (state: state_dim floats; task_id one of the tasks). At most
+  // n rows.
+  void Add(const storage::LabelledStep& step);
   int64_t size() const { return row_; }
 
  private:
@@ -80,15 +80,15 @@ class StateSource {
   virtual absl::StatusOr<int64_t> Count(const std::vector<storage::TaskRecord>& tasks) = 0;
 };
 
-// States are the feature vectors clients recorded (obs_kind = features).
+// States are the feature vectors clients recorded (ObsKind::kFeatures).
 class FeatureStateSource : public StateSource {
  public:
-  explicit FeatureStateSource(storage::Store* store) : store_(store) {}
+  explicit FeatureStateSource(storage::Store* store) : steps_(store) {}
   absl::StatusOr<Dataset> Load(const std::vector<storage::TaskRecord>& tasks) override;
   absl::StatusOr<int64_t> Count(const std::vector<storage::TaskRecord>& tasks) override;
 
  private:
-  storage::Store* const store_;
+  storage::LabelledSteps steps_;
 };
 
 }  // namespace metaadapt::jobs

@@ -50,7 +50,7 @@ const char* JobIdPrefix(v1::JobKind kind) {
 }  // namespace
 
 JobManager::JobManager(storage::Store* store, JobManagerOptions options)
-    : store_(store), options_(options) {
+    : store_(store), table_(store), options_(options) {
   if (options_.compute_threads > 0) {
     compute_ = std::make_unique<ThreadPool>(options_.compute_threads, "job-compute");
   }
@@ -60,18 +60,13 @@ JobManager::JobManager(storage::Store* store, JobManagerOptions options)
 JobManager::~JobManager() { Shutdown(); }
 
 absl::Status JobManager::Init() {
+  ASSIGN_OR_RETURN(std::vector<v1::Job> stored, table_.LoadAll());
   std::vector<v1::Job> interrupted;
-  RETURN_IF_ERROR(store_->Read([&](storage::Database& db) -> absl::Status {
-    ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare("SELECT job FROM jobs ORDER BY create_time_ns"));
+  {
     absl::MutexLock lock(&mu_);
-    while (true) {
-      ASSIGN_OR_RETURN(bool row, q->Step());
-      if (!row) break;
+    for (v1::Job& job : stored) {
       auto entry = std::make_shared<Entry>();
-      const absl::string_view blob = q->ColumnBlob(0);
-      if (!entry->job.ParseFromArray(blob.data(), static_cast<int>(blob.size()))) {
-        return absl::DataLossError("jobs table: a row does not parse as metaadapt.v1.Job");
-      }
+      entry->job = std::move(job);
       if (!IsFinal(entry->job.state())) {
         entry->job.set_state(v1::JOB_STATE_FAILED);
         entry->job.set_error("interrupted: the server stopped before the job finished; start it again");
@@ -84,30 +79,16 @@ absl::Status JobManager::Init() {
       ++sequence_;
       jobs_[entry->job.job_id()] = entry;
     }
-    return absl::OkStatus();
-  }));
+  }
   for (const v1::Job& job : interrupted) Persist(job);
   return store_->Flush();
 }
 
 void JobManager::Persist(const v1::Job& job, std::function<void(const absl::Status&)> done) {
-  auto copy = std::make_shared<v1::Job>(job);
-  store_->Write(
-      [copy](storage::Database& db) -> absl::Status {
-        ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(
-            "INSERT INTO jobs(id, task, state, job, create_time_ns) VALUES(?1, ?2, ?3, ?4, ?5) "
-            "ON CONFLICT(id) DO UPDATE SET state = ?3, job = ?4"));
-        q->BindText(1, copy->job_id());
-        q->BindText(2, copy->task());
-        q->BindInt(3, copy->state());
-        q->BindBlob(4, copy->SerializeAsString());
-        q->BindInt(5, copy->create_time().seconds() * 1000000000LL + copy->create_time().nanos());
-        return q->Run();
-      },
-      [copy, done = std::move(done)](const absl::Status& status) {
-        if (!status.ok()) METAADAPT_LOG(ERROR) << "job " << copy->job_id() << " not saved: " << status;
-        if (done) done(status);
-      });
+  table_.Put(job, [id = job.job_id(), done = std::move(done)](const absl::Status& status) {
+    if (!status.ok()) METAADAPT_LOG(ERROR) << "job " << id << " not saved: " << status;
+    if (done) done(status);
+  });
 }
 
 absl::StatusOr<v1::Job> JobManager::Start(v1::Job job, Run run) {

@@ -34,6 +34,7 @@
 #include "common/learning/adapt.h"
 #include "common/thread_pool.h"
 #include "metaadapt/v1/training.pb.h"
+#include "server/storage/job_table.h"
 #include "server/storage/store.h"
 
 namespace metaadapt::jobs {
@@ -112,6 +113,7 @@ class JobManager {
   void Notify(Entry& entry) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_);
 
   storage::Store* const store_;
+  storage::JobTable table_;
   const JobManagerOptions options_;
   std::unique_ptr<ThreadPool> compute_;
   std::unique_ptr<ThreadPool> workers_;

@@ -4,6 +4,7 @@
 #include <cstring>
 #include <future>
 #include <memory>
+#include <optional>
 #include <utility>
 
 #include "absl/strings/str_cat.h"
@@ -47,37 +48,43 @@ absl::StatusOr<int64_t> ReadEpisodeFrames(storage::Store& store, const std::stri
   return n;
 }
 
+absl::StatusOr<StatesTarget> ResolveStatesTarget(storage::Store& store, WorldModelStore& models,
+                                                 const std::string& episode_key, int64_t version) {
+  ASSIGN_OR_RETURN(const v1::WorldModel header, models.GetHeader(version));
+  ASSIGN_OR_RETURN(std::optional<storage::EpisodeSnapshot> episode, store.LoadEpisode(episode_key));
+  if (!episode.has_value()) return absl::NotFoundError(absl::StrCat("episode '", episode_key, "' not found"));
+  const std::optional<storage::EpisodeShape>& shape = episode->shape;
+  if (!shape.has_value() || shape->kind == storage::ObsKind::kFeatures) {
+    return absl::FailedPreconditionError(absl::StrCat(
+        "episode '", episode_key, "' has no frames (", shape.has_value() ? "feature vectors" : "no steps yet",
+        "): only image steps have world-model states"));
+  }
+  const v1::Preprocessing& pre = header.preprocessing();
+  if (shape->width != pre.frame_width() || shape->height != pre.frame_height()) {
+    return absl::FailedPreconditionError(absl::StrCat(
+        "episode '", episode_key, "' has frames of ", shape->width, "x", shape->height,
+        "; world model version ", header.version(), " takes ", pre.frame_width(), "x",
+        pre.frame_height()));
+  }
+  return StatesTarget{episode->id, header.version()};
+}
+
 StateCache::StateCache(storage::Store* store, WorldModelStore* models)
-    : store_(store), models_(models), background_(1, "metaadapt-states") {}
+    : store_(store), states_(store), models_(models), background_(1, "metaadapt-states") {}
 
 StateCache::~StateCache() = default;  // background_'s destructor drains it
 
 absl::Status StateCache::EnsureEpisode(LoadedModel& loaded, int64_t episode_id, EnsureReport& report,
                                        int64_t* frames_done) {
-  std::string key;
-  int64_t kind = 0, width = 0, height = 0, steps = 0, cached = 0;
-  RETURN_IF_ERROR(store_->Read([&](storage::Database& db) -> absl::Status {
-    ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(
-        "SELECT episode_key, IFNULL(obs_kind, 0), IFNULL(obs_width, 0), IFNULL(obs_height, 0), "
-        "(SELECT COUNT(*) FROM steps WHERE episode_id = ?1), "
-        "(SELECT COUNT(*) FROM step_states WHERE world_model_version = ?2 AND episode_id = ?1) "
-        "FROM episodes WHERE id = ?1"));
-    q->BindInt(1, episode_id);
-    q->BindInt(2, loaded.version);
-    ASSIGN_OR_RETURN(bool row, q->Step());
-    if (!row) return absl::OkStatus();  // deleted meanwhile
-    key = std::string(q->ColumnText(0));
-    kind = q->ColumnInt(1);
-    width = q->ColumnInt(2);
-    height = q->ColumnInt(3);
-    steps = q->ColumnInt(4);
-    cached = q->ColumnInt(5);
-    return absl::OkStatus();
-  }));
-  if (key.empty() || steps == 0) return absl::OkStatus();
+  ASSIGN_OR_RETURN(std::optional<storage::EpisodeStateStatus> status,
+                   states_.Status(loaded.version, episode_id));
+  if (!status.has_value() || status->steps == 0) return absl::OkStatus();  // deleted, or empty
+  const std::string& key = status->key;
+  const int64_t width = status->width, height = status->height, steps = status->steps;
+  const int64_t cached = status->cached;
   ++report.episodes;
   const v1::Preprocessing& pre = loaded.header.preprocessing();
-  if (kind == static_cast<int64_t>(storage::ObsKind::kFeatures)) {
+  if (status->obs_kind == storage::ObsKind::kFeatures) {
     report.skipped.push_back(absl::StrCat("episode '", key, "': feature vectors, no frames"));
     return absl::OkStatus();
   }
@@ -113,26 +120,10 @@ absl::Status StateCache::EnsureEpisode(LoadedModel& loaded, int64_t episode_id, 
 }
 
 absl::Status StateCache::Insert(int64_t version, int64_t episode_id, learning::MatrixRM states) {
-  auto rows = std::make_shared<learning::MatrixRM>(std::move(states));
-  std::promise<absl::Status> committed;
-  store_->Write(
-      [rows, version, episode_id](storage::Database& db) -> absl::Status {
-        ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(
-            "INSERT OR IGNORE INTO step_states(world_model_version, episode_id, idx, state) "
-            "VALUES(?, ?, ?, ?)"));
-        for (int64_t t = 0; t < rows->rows(); ++t) {
-          q->Reset();
-          q->BindInt(1, version);
-          q->BindInt(2, episode_id);
-          q->BindInt(3, t);
-          q->BindBlob(4, absl::string_view(reinterpret_cast<const char*>(rows->row(t).data()),
-                                           sizeof(float) * rows->cols()));
-          RETURN_IF_ERROR(q->Run());
-        }
-        return absl::OkStatus();
-      },
-      [&committed](const absl::Status& status) { committed.set_value(status); });
-  return committed.get_future().get();
+  auto rows = std::make_shared<const learning::MatrixRM>(std::move(states));
+  // Aliasing: the pointer is the matrix's data, the ownership the matrix's.
+  std::shared_ptr<const float> data(rows, rows->data());
+  return states_.Insert(version, episode_id, std::move(data), rows->rows(), static_cast<int>(rows->cols()));
 }
 
 absl::StatusOr<EnsureReport> StateCache::Ensure(int64_t version, const std::vector<int64_t>& episode_ids,
@@ -159,16 +150,7 @@ absl::StatusOr<EnsureReport> StateCache::Ensure(int64_t version, const std::vect
 }
 
 absl::StatusOr<EnsureReport> StateCache::EnsureAll(int64_t version, const Progress& progress) {
-  std::vector<int64_t> ids;
-  RETURN_IF_ERROR(store_->Read([&](storage::Database& db) -> absl::Status {
-    ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare("SELECT id FROM episodes ORDER BY id"));
-    while (true) {
-      ASSIGN_OR_RETURN(bool row, q->Step());
-      if (!row) break;
-      ids.push_back(q->ColumnInt(0));
-    }
-    return absl::OkStatus();
-  }));
+  ASSIGN_OR_RETURN(std::vector<int64_t> ids, store_->EpisodeIds(nullptr));
   return Ensure(version, ids, progress);
 }
 
@@ -194,44 +176,13 @@ void StateCache::OnEpisodeEnded(int64_t episode_id) {
 
 absl::StatusOr<std::vector<StateCache::Row>> StateCache::Read(int64_t version, int64_t episode_id,
                                                               int64_t from, int64_t limit) {
-  std::vector<Row> rows;
-  RETURN_IF_ERROR(store_->Read([&](storage::Database& db) -> absl::Status {
-    ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(
-        "SELECT idx, state FROM step_states WHERE world_model_version = ?1 AND episode_id = ?2 "
-        "AND idx >= ?3 ORDER BY idx LIMIT ?4"));
-    q->BindInt(1, version);
-    q->BindInt(2, episode_id);
-    q->BindInt(3, from);
-    q->BindInt(4, limit > 0 ? limit : -1);
-    while (true) {
-      ASSIGN_OR_RETURN(bool more, q->Step());
-      if (!more) break;
-      Row& row = rows.emplace_back();
-      row.index = q->ColumnInt(0);
-      const absl::string_view blob = q->ColumnBlob(1);
-      row.state.resize(blob.size() / sizeof(float));
-      std::memcpy(row.state.data(), blob.data(), row.state.size() * sizeof(float));
-    }
-    return absl::OkStatus();
-  }));
-  return rows;
+  return states_.Read(version, episode_id, from, limit);
 }
 
 absl::StatusOr<int64_t> WorldModelStateSource::Count(const std::vector<storage::TaskRecord>& tasks) {
   if (tasks.empty()) return 0;
-  int64_t count = 0;
-  RETURN_IF_ERROR(store_->Read([&](storage::Database& db) -> absl::Status {
-    ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(absl::StrCat(
-        "SELECT COUNT(*) FROM steps s JOIN episodes e ON s.episode_id = e.id WHERE e.task_id IN (",
-        TaskIdList(tasks), ") AND e.obs_kind <> 4 AND e.obs_width = ?1 AND e.obs_height = ?2 "
-        "AND s.expert_action IS NOT NULL")));
-    q->BindInt(1, header_.preprocessing().frame_width());
-    q->BindInt(2, header_.preprocessing().frame_height());
-    ASSIGN_OR_RETURN(bool row, q->Step());
-    if (row) count = q->ColumnInt(0);
-    return absl::OkStatus();
-  }));
-  return count;
+  return steps_.CountImageSteps(TaskIds(tasks), header_.preprocessing().frame_width(),
+                                header_.preprocessing().frame_height());
 }
 
 absl::StatusOr<Dataset> WorldModelStateSource::Load(const std::vector<storage::TaskRecord>& tasks) {
@@ -243,44 +194,16 @@ absl::StatusOr<Dataset> WorldModelStateSource::Load(const std::vector<storage::T
   }
   if (tasks.empty()) return data;
   // The tasks' episodes get their missing states first.
-  std::vector<int64_t> episodes;
-  RETURN_IF_ERROR(store_->Read([&](storage::Database& db) -> absl::Status {
-    ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(absl::StrCat(
-        "SELECT id FROM episodes WHERE task_id IN (", TaskIdList(tasks), ") ORDER BY id")));
-    while (true) {
-      ASSIGN_OR_RETURN(bool row, q->Step());
-      if (!row) break;
-      episodes.push_back(q->ColumnInt(0));
-    }
-    return absl::OkStatus();
-  }));
+  ASSIGN_OR_RETURN(std::vector<int64_t> episodes, store_->EpisodeIds(&data.task_ids));
   ASSIGN_OR_RETURN(EnsureReport report, cache_->Ensure(header_.version(), episodes));
-  RETURN_IF_ERROR(store_->Read([&](storage::Database& db) -> absl::Status {
-    // One read transaction: the count and the rows see the same commit.
-    ASSIGN_OR_RETURN(storage::Transaction read, storage::Transaction::Begin(db));
-    const std::string from = absl::StrCat(
-        "FROM step_states ss JOIN steps s ON s.episode_id = ss.episode_id AND s.idx = ss.idx "
-        "JOIN episodes e ON e.id = ss.episode_id WHERE ss.world_model_version = ",
-        header_.version(), " AND e.task_id IN (", TaskIdList(tasks), ") AND s.expert_action IS NOT NULL");
-    ASSIGN_OR_RETURN(int64_t n, db.QueryInt(absl::StrCat("SELECT COUNT(*) ", from)));
-    DatasetRows rows(data, n, header_.state_dim(), tasks);
-    ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(absl::StrCat(
-        "SELECT ss.episode_id, ss.idx, s.expert_action, e.task_id, ss.state ", from,
-        " ORDER BY ss.episode_id, ss.idx")));
-    while (rows.size() < n) {
-      ASSIGN_OR_RETURN(bool more, q->Step());
-      if (!more) break;
-      const absl::string_view blob = q->ColumnBlob(4);
-      if (static_cast<int64_t>(blob.size()) != int64_t{header_.state_dim()} * 4) {
-        return absl::DataLossError(absl::StrCat("cached state of episode ", q->ColumnInt(0), " step ",
-                                                q->ColumnInt(1), " has the wrong size"));
-      }
-      rows.Add(q->ColumnInt(0), q->ColumnInt(1), static_cast<int32_t>(q->ColumnInt(2)), q->ColumnInt(3),
-               blob.data());
-    }
-    if (rows.size() != n) return absl::InternalError("states changed while being read");
-    return absl::OkStatus();
-  }));
+  std::optional<DatasetRows> rows;
+  RETURN_IF_ERROR(steps_.ScanCachedStates(
+      header_.version(), header_.state_dim(), data.task_ids,
+      [&](const storage::ScanSize& size) { rows.emplace(data, size.rows, size.state_dim, tasks); },
+      [&](const storage::LabelledStep& step) {
+        rows->Add(step);
+        return absl::OkStatus();
+      }));
   return data;
 }
 

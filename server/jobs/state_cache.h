@@ -27,6 +27,8 @@
 #include "common/thread_pool.h"
 #include "server/jobs/dataset.h"
 #include "server/jobs/world_model_store.h"
+#include "server/storage/labelled_steps.h"
+#include "server/storage/step_state_table.h"
 #include "server/storage/store.h"
 
 namespace metaadapt::jobs {
@@ -44,6 +46,17 @@ int32_t ExecutedAction(const v1::Step& step);
 absl::StatusOr<int64_t> ReadEpisodeFrames(storage::Store& store, const std::string& key, int64_t steps,
                                           const world_model::WorldModel& model, uint8_t* pixels,
                                           std::vector<int32_t>* actions);
+
+// What ReadStates serves: the episode (episodes.id) and the world-model
+// version (0 resolved to the latest). NOT_FOUND names a missing episode or
+// version; FAILED_PRECONDITION an episode without frames (feature vectors,
+// or no steps yet) or with frames of a size the model does not take.
+struct StatesTarget {
+  int64_t episode_id = 0;
+  int64_t version = 0;
+};
+absl::StatusOr<StatesTarget> ResolveStatesTarget(storage::Store& store, WorldModelStore& models,
+                                                 const std::string& episode_key, int64_t version);
 
 struct EnsureReport {
   int64_t episodes = 0;          // episodes looked at
@@ -86,10 +99,7 @@ class StateCache {
   void OnEpisodeEnded(int64_t episode_id);
 
   // Cached states of one episode, steps [from, from + limit) (limit 0: all).
-  struct Row {
-    int64_t index = 0;
-    std::vector<float> state;
-  };
+  using Row = storage::CachedState;
   absl::StatusOr<std::vector<Row>> Read(int64_t version, int64_t episode_id, int64_t from,
                                         int64_t limit);
 
@@ -99,6 +109,7 @@ class StateCache {
                              int64_t* frames) ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_);
 
   storage::Store* const store_;
+  storage::StepStateTable states_;
   WorldModelStore* const models_;
   absl::Mutex mu_;  // one computation at a time
   std::atomic<bool> stopping_{false};
@@ -111,13 +122,14 @@ class StateCache {
 class WorldModelStateSource : public StateSource {
  public:
   WorldModelStateSource(storage::Store* store, StateCache* cache, v1::WorldModel header)
-      : store_(store), cache_(cache), header_(std::move(header)) {}
+      : store_(store), steps_(store), cache_(cache), header_(std::move(header)) {}
   absl::StatusOr<Dataset> Load(const std::vector<storage::TaskRecord>& tasks) override;
   absl::StatusOr<int64_t> Count(const std::vector<storage::TaskRecord>& tasks) override;
   int64_t version() const { return header_.version(); }
 
  private:
   storage::Store* const store_;
+  storage::LabelledSteps steps_;
   StateCache* const cache_;
   const v1::WorldModel header_;
 };

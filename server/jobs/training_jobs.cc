@@ -1,6 +1,7 @@
 #include "server/jobs/training_jobs.h"
 
 #include <chrono>
+#include <cmath>
 #include <cstring>
 
 #include "absl/container/flat_hash_map.h"
@@ -25,18 +26,6 @@ learning::WeightSharing ToSharing(v1::WeightSharing s) {
 
 v1::WeightSharing Normalized(v1::WeightSharing s) {
   return s == v1::WEIGHT_SHARING_UNSPECIFIED ? v1::WEIGHT_SHARING_PER_SAMPLE : s;
-}
-
-template <typename T>
-std::string Blob(const std::vector<T>& values) {
-  return std::string(reinterpret_cast<const char*>(values.data()), values.size() * sizeof(T));
-}
-
-template <typename T>
-std::vector<T> FromBlob(absl::string_view blob) {
-  std::vector<T> values(blob.size() / sizeof(T));
-  std::memcpy(values.data(), blob.data(), values.size() * sizeof(T));
-  return values;
 }
 
 std::string Names(const std::vector<storage::TaskRecord>& tasks) {
@@ -92,7 +81,7 @@ absl::StatusOr<learning::SoftmaxPolicy> FromProto(const v1::Policy& p) {
 // means: per sample, rows seen before keep their order and new rows come
 // after; shared, each group keeps its logit index. Returns false (start
 // fresh) if a row or group the weights knew is gone.
-bool AlignWithStoredWeights(const StoredWeights& stored, Dataset& train) {
+bool AlignWithStoredWeights(const storage::ImportanceWeightsRecord& stored, Dataset& train) {
   const v1::WeightSharing sharing = Normalized(stored.sharing);
   if (sharing == v1::WEIGHT_SHARING_PER_SAMPLE) {
     absl::flat_hash_map<int64_t, int64_t> row_of;
@@ -249,7 +238,11 @@ absl::StatusOr<learning::AdaptOptions> ToOptions(const v1::AdaptParameters& p, v
   o.scale_free_gamma = p.scale_free_gamma();
   o.train_batch_size = p.train_batch_size();
   o.test_batch_size = p.test_batch_size();
-  o.lambda = p.lambda();
+  if (!(p.test_gradient_weight() >= 0.0f) || !std::isfinite(p.test_gradient_weight())) {
+    return absl::InvalidArgumentError(absl::StrCat("parameters.test_gradient_weight: ",
+                                                   p.test_gradient_weight(), " must be >= 0 and finite"));
+  }
+  o.lambda = p.test_gradient_weight();
   o.kl_weight = p.kl_weight();
   o.min_effective_sample_size = p.min_effective_sample_size();
   o.normalize_sample_gradients = p.normalize_sample_gradients();
@@ -378,8 +371,23 @@ absl::StatusOr<JobManager::Run> PrepareTrainPolicy(const TrainingDeps& deps,
   });
 }
 
-absl::StatusOr<JobManager::Run> PrepareAdapt(const TrainingDeps& deps, const v1::AdaptRequest& request) {
-  ASSIGN_OR_RETURN(learning::AdaptOptions options, ToOptions(request.parameters(), request.method()));
+namespace {
+
+// What an Adapt request resolves to before it is queued: its options, the
+// test task, D_train's tasks, the base policy and where states come from.
+struct AdaptInputs {
+  learning::AdaptOptions options;
+  storage::TaskRecord test_task;
+  std::vector<storage::TaskRecord> train_tasks;
+  bool needs_train = true;  // FINETUNE reads no D_train
+  v1::Policy base_policy;   // with parameters
+  StateChoice states;
+};
+
+// The checks Adapt makes on the RPC thread: every refusal names its field.
+absl::StatusOr<AdaptInputs> ResolveAdaptInputs(const TrainingDeps& deps, const v1::AdaptRequest& request) {
+  AdaptInputs in;
+  ASSIGN_OR_RETURN(in.options, ToOptions(request.parameters(), request.method()));
   absl::StatusOr<storage::TaskRecord> test_task = deps.store->FindTask(request.test_task());
   if (!test_task.ok()) return Annotate(test_task.status(), "test_task");
   if (test_task->task.split() != v1::SPLIT_TEST) {
@@ -400,161 +408,139 @@ absl::StatusOr<JobManager::Run> PrepareAdapt(const TrainingDeps& deps, const v1:
         "test_task: '", request.test_task(), "' has ", test_task->task.action_count(),
         " actions, the base policy ", base->action_count()));
   }
-  const bool needs_train = options.method != learning::Method::kFinetune;
-  std::vector<storage::TaskRecord> train_tasks;
-  if (needs_train || !request.train_tasks().empty()) {
-    ASSIGN_OR_RETURN(train_tasks, ResolveTrainTasks(*deps.store, request.train_tasks()));
+  in.needs_train = in.options.method != learning::Method::kFinetune;
+  if (in.needs_train || !request.train_tasks().empty()) {
+    ASSIGN_OR_RETURN(in.train_tasks, ResolveTrainTasks(*deps.store, request.train_tasks()));
   }
   // The base policy's states: those of the world model it was trained on.
-  StateChoice states = FeatureStates(deps);
+  in.states = FeatureStates(deps);
   if (const int64_t wm = base->provenance().world_model_version(); wm > 0) {
-    ASSIGN_OR_RETURN(states, WorldModelStates(deps, wm, "base_version's world model"));
+    ASSIGN_OR_RETURN(in.states, WorldModelStates(deps, wm, "base_version's world model"));
   }
-  ASSIGN_OR_RETURN(int64_t test_rows, states.source->Count({*test_task}));
+  ASSIGN_OR_RETURN(int64_t test_rows, in.states.source->Count({*test_task}));
   if (test_rows == 0) {
     return absl::FailedPreconditionError(absl::StrCat(
-        "D_test is empty: no labelled steps with ", states.Describe(), " (what base policy version ",
+        "D_test is empty: no labelled steps with ", in.states.Describe(), " (what base policy version ",
         base->version(), " takes) on '", request.test_task(), "'; record a trial on it first"));
   }
-  if (needs_train) {
-    ASSIGN_OR_RETURN(int64_t train_rows, states.source->Count(train_tasks));
+  if (in.needs_train) {
+    ASSIGN_OR_RETURN(int64_t train_rows, in.states.source->Count(in.train_tasks));
     if (train_rows == 0) {
       return absl::FailedPreconditionError(absl::StrCat(
-          "D_train is empty: no labelled steps with ", states.Describe(), " on ", Names(train_tasks),
+          "D_train is empty: no labelled steps with ", in.states.Describe(), " on ", Names(in.train_tasks),
           "; record expert demonstrations first"));
     }
   }
-  const storage::TaskRecord test_record = *test_task;
-  const v1::Policy base_policy = *base;
-  return JobManager::Run([deps, request, options, test_record, train_tasks, needs_train, base_policy,
-                          states](JobContext& context) -> absl::StatusOr<int64_t> {
-    ASSIGN_OR_RETURN(learning::SoftmaxPolicy phi0, FromProto(base_policy));
-    ASSIGN_OR_RETURN(Dataset test, states.source->Load({test_record}));
-    Dataset train;
-    if (needs_train) {
-      ASSIGN_OR_RETURN(train, states.source->Load(train_tasks));
-    }
-    for (const Dataset* d : {&test, &train}) {
-      if (d->size() > 0 && d->state_dim != phi0.state_dim()) {
-        return absl::InvalidArgumentError(absl::StrCat(
-            "states whose dimensions disagree: the base policy takes ", phi0.state_dim(),
-            " values, ", d == &test ? "D_test has " : "D_train has ", d->state_dim));
-      }
-    }
-    // The adapted policy takes the states its base takes.
-    ASSIGN_OR_RETURN(const learning::StateStandardization z, StandardizationOf(base_policy));
-    learning::Standardize(z, &test.S);
-    learning::Standardize(z, &train.S);
-    // The task's importance weights persist across iterations and trials.
-    learning::ImportanceWeights weights;
-    weights.sharing = options.sharing;
-    const bool weighted = options.method == learning::Method::kWeighted;
-    if (weighted && !request.parameters().reset_weights()) {
-      absl::StatusOr<StoredWeights> stored = LoadWeights(*deps.store, test_record.task.name());
-      if (stored.ok() && Normalized(stored->sharing) == Normalized(request.parameters().sharing())) {
-        if (AlignWithStoredWeights(*stored, train)) {
-          weights.p = Eigen::Map<const learning::VectorF>(stored->logits.data(),
-                                                          static_cast<int64_t>(stored->logits.size()));
-        } else {
-          METAADAPT_LOG(INFO) << "weights of '" << test_record.task.name()
-                              << "' refer to training steps that are gone: starting from p = 0";
-        }
-      }
-    }
-    learning::RunContext run;
-    run.pool = context.compute();
-    run.cancel = context.cancel();
-    run.progress = [&context](const learning::Progress& p) { return context.Report(p); };
-    ASSIGN_OR_RETURN(learning::AdaptResult result,
-                     learning::Adapt(phi0, train.View(), test.View(), options,
-                                     weighted ? &weights : nullptr, run));
-    if (context.cancel()->load()) return absl::CancelledError("cancel requested");
-
-    v1::Policy policy = MakePolicy(test_record.task.name(), result.policy, z);
-    v1::PolicyProvenance* p = policy.mutable_provenance();
-    p->set_job_id(context.job_id());
-    p->set_kind(v1::JOB_KIND_ADAPT);
-    p->set_method(request.method() == v1::ADAPT_METHOD_UNSPECIFIED ? v1::ADAPT_METHOD_WEIGHTED
-                                                                   : request.method());
-    p->set_base_version(base_policy.version());
-    for (const std::string& name : train.task_names) p->add_train_tasks(name);
-    p->set_train_samples(train.size());
-    p->set_test_samples(test.size());
-    *p->mutable_adapt_parameters() = request.parameters();
-    p->set_final_train_loss(result.final_progress.weighted_train_loss);
-    p->set_final_test_loss(result.final_progress.test_loss);
-    p->set_final_test_accuracy(result.final_progress.test_accuracy);
-    p->set_effective_sample_size(result.final_progress.effective_sample_size);
-    p->set_world_model_version(states.world_model_version);
-
-    std::function<absl::Status(storage::Database&, int64_t)> save_weights;
-    if (weighted) {
-      auto stored = std::make_shared<StoredWeights>();
-      stored->job_id = context.job_id();
-      stored->sharing = Normalized(request.parameters().sharing());
-      stored->logits.assign(weights.p.data(), weights.p.data() + weights.p.size());
-      stored->row_keys = train.row_keys;
-      stored->row_weights.assign(result.P.data(), result.P.data() + result.P.size());
-      stored->row_logits.resize(train.size());
-      for (int64_t i = 0; i < train.size(); ++i) {
-        int64_t logit = i;
-        if (stored->sharing == v1::WEIGHT_SHARING_PER_EPISODE) logit = train.episode_of[i];
-        if (stored->sharing == v1::WEIGHT_SHARING_PER_TASK) logit = train.task_of[i];
-        stored->row_logits[i] = logit < weights.p.size() ? weights.p[logit] : 0.0f;
-      }
-      stored->logit_keys = stored->sharing == v1::WEIGHT_SHARING_PER_SAMPLE ? train.row_keys
-                           : stored->sharing == v1::WEIGHT_SHARING_PER_EPISODE ? train.episode_ids
-                                                                                : train.task_ids;
-      const std::string task = test_record.task.name();
-      save_weights = [stored, task](storage::Database& db, int64_t version) -> absl::Status {
-        ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(
-            "INSERT OR REPLACE INTO importance_weights(task, job_id, policy_version, sharing, "
-            "logit_keys, logits, row_keys, row_logits, row_weights, update_time_ns) "
-            "VALUES(?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"));
-        q->BindText(1, task);
-        q->BindText(2, stored->job_id);
-        q->BindInt(3, version);
-        q->BindInt(4, stored->sharing);
-        q->BindBlob(5, Blob(stored->logit_keys));
-        q->BindBlob(6, Blob(stored->logits));
-        q->BindBlob(7, Blob(stored->row_keys));
-        q->BindBlob(8, Blob(stored->row_logits));
-        q->BindBlob(9, Blob(stored->row_weights));
-        q->BindInt(10, std::chrono::duration_cast<std::chrono::nanoseconds>(
-                           std::chrono::system_clock::now().time_since_epoch())
-                           .count());
-        return q->Run();
-      };
-    }
-    return deps.policies->Publish(std::move(policy), save_weights);
-  });
+  in.test_task = *std::move(test_task);
+  in.base_policy = *std::move(base);
+  return in;
 }
 
-absl::StatusOr<StoredWeights> LoadWeights(storage::Store& store, const std::string& task) {
-  StoredWeights w;
-  bool found = false;
-  RETURN_IF_ERROR(store.Read([&](storage::Database& db) -> absl::Status {
-    ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(
-        "SELECT job_id, policy_version, sharing, logit_keys, logits, row_keys, row_logits, "
-        "row_weights FROM importance_weights WHERE task = ?"));
-    q->BindText(1, task);
-    ASSIGN_OR_RETURN(found, q->Step());
-    if (!found) return absl::OkStatus();
-    w.job_id = std::string(q->ColumnText(0));
-    w.policy_version = q->ColumnInt(1);
-    w.sharing = static_cast<v1::WeightSharing>(q->ColumnInt(2));
-    w.logit_keys = FromBlob<int64_t>(q->ColumnBlob(3));
-    w.logits = FromBlob<float>(q->ColumnBlob(4));
-    w.row_keys = FromBlob<int64_t>(q->ColumnBlob(5));
-    w.row_logits = FromBlob<float>(q->ColumnBlob(6));
-    w.row_weights = FromBlob<float>(q->ColumnBlob(7));
-    return absl::OkStatus();
-  }));
-  if (!found) {
-    return absl::NotFoundError(absl::StrCat("no importance weights for task '", task,
-                                            "' yet: run Adapt with the WEIGHTED method first"));
+// The test task's importance weights after a WEIGHTED run, as stored with
+// its policy: the logits, and per D_train row its key, its logit and P.
+std::shared_ptr<storage::ImportanceWeightsRecord> WeightsRecord(
+    const std::string& task, const std::string& job_id, v1::WeightSharing sharing,
+    const learning::ImportanceWeights& weights, const learning::AdaptResult& result, const Dataset& train) {
+  auto stored = std::make_shared<storage::ImportanceWeightsRecord>();
+  stored->task = task;
+  stored->job_id = job_id;
+  stored->sharing = sharing;
+  stored->logits.assign(weights.p.data(), weights.p.data() + weights.p.size());
+  stored->row_keys = train.row_keys;
+  stored->row_weights.assign(result.P.data(), result.P.data() + result.P.size());
+  stored->row_logits.resize(train.size());
+  for (int64_t i = 0; i < train.size(); ++i) {
+    int64_t logit = i;
+    if (stored->sharing == v1::WEIGHT_SHARING_PER_EPISODE) logit = train.episode_of[i];
+    if (stored->sharing == v1::WEIGHT_SHARING_PER_TASK) logit = train.task_of[i];
+    stored->row_logits[i] = logit < weights.p.size() ? weights.p[logit] : 0.0f;
   }
-  return w;
+  stored->logit_keys = stored->sharing == v1::WEIGHT_SHARING_PER_SAMPLE ? train.row_keys
+                       : stored->sharing == v1::WEIGHT_SHARING_PER_EPISODE ? train.episode_ids
+                                                                            : train.task_ids;
+  return stored;
+}
+
+// The job: load D_test and D_train, adapt (PAPER.md section 4), publish the
+// policy with its weights (WEIGHTED) in one transaction.
+absl::StatusOr<int64_t> RunAdapt(const TrainingDeps& deps, const v1::AdaptRequest& request,
+                                 const AdaptInputs& in, JobContext& context) {
+  ASSIGN_OR_RETURN(learning::SoftmaxPolicy phi0, FromProto(in.base_policy));
+  ASSIGN_OR_RETURN(Dataset test, in.states.source->Load({in.test_task}));
+  Dataset train;
+  if (in.needs_train) {
+    ASSIGN_OR_RETURN(train, in.states.source->Load(in.train_tasks));
+  }
+  for (const Dataset* d : {&test, &train}) {
+    if (d->size() > 0 && d->state_dim != phi0.state_dim()) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "states whose dimensions disagree: the base policy takes ", phi0.state_dim(),
+          " values, ", d == &test ? "D_test has " : "D_train has ", d->state_dim));
+    }
+  }
+  // The adapted policy takes the states its base takes.
+  ASSIGN_OR_RETURN(const learning::StateStandardization z, StandardizationOf(in.base_policy));
+  learning::Standardize(z, &test.S);
+  learning::Standardize(z, &train.S);
+  // The task's importance weights persist across iterations and trials.
+  learning::ImportanceWeights weights;
+  weights.sharing = in.options.sharing;
+  const bool weighted = in.options.method == learning::Method::kWeighted;
+  if (weighted && !request.parameters().reset_weights()) {
+    absl::StatusOr<storage::ImportanceWeightsRecord> stored =
+        deps.policies->GetWeights(in.test_task.task.name());
+    if (stored.ok() && Normalized(stored->sharing) == Normalized(request.parameters().sharing())) {
+      if (AlignWithStoredWeights(*stored, train)) {
+        weights.p = Eigen::Map<const learning::VectorF>(stored->logits.data(),
+                                                        static_cast<int64_t>(stored->logits.size()));
+      } else {
+        METAADAPT_LOG(INFO) << "weights of '" << in.test_task.task.name()
+                            << "' refer to training steps that are gone: starting from p = 0";
+      }
+    }
+  }
+  learning::RunContext run;
+  run.pool = context.compute();
+  run.cancel = context.cancel();
+  run.progress = [&context](const learning::Progress& p) { return context.Report(p); };
+  ASSIGN_OR_RETURN(learning::AdaptResult result,
+                   learning::Adapt(phi0, train.View(), test.View(), in.options,
+                                   weighted ? &weights : nullptr, run));
+  if (context.cancel()->load()) return absl::CancelledError("cancel requested");
+
+  v1::Policy policy = MakePolicy(in.test_task.task.name(), result.policy, z);
+  v1::PolicyProvenance* p = policy.mutable_provenance();
+  p->set_job_id(context.job_id());
+  p->set_kind(v1::JOB_KIND_ADAPT);
+  p->set_method(request.method() == v1::ADAPT_METHOD_UNSPECIFIED ? v1::ADAPT_METHOD_WEIGHTED
+                                                                 : request.method());
+  p->set_base_version(in.base_policy.version());
+  for (const std::string& name : train.task_names) p->add_train_tasks(name);
+  p->set_train_samples(train.size());
+  p->set_test_samples(test.size());
+  *p->mutable_adapt_parameters() = request.parameters();
+  p->set_final_train_loss(result.final_progress.weighted_train_loss);
+  p->set_final_test_loss(result.final_progress.test_loss);
+  p->set_final_test_accuracy(result.final_progress.test_accuracy);
+  p->set_effective_sample_size(result.final_progress.effective_sample_size);
+  p->set_world_model_version(in.states.world_model_version);
+
+  std::shared_ptr<storage::ImportanceWeightsRecord> stored;
+  if (weighted) {
+    stored = WeightsRecord(in.test_task.task.name(), context.job_id(),
+                           Normalized(request.parameters().sharing()), weights, result, train);
+  }
+  return deps.policies->Publish(std::move(policy), std::move(stored));
+}
+
+}  // namespace
+
+absl::StatusOr<JobManager::Run> PrepareAdapt(const TrainingDeps& deps, const v1::AdaptRequest& request) {
+  ASSIGN_OR_RETURN(AdaptInputs inputs, ResolveAdaptInputs(deps, request));
+  auto in = std::make_shared<const AdaptInputs>(std::move(inputs));
+  return JobManager::Run([deps, request, in](JobContext& context) -> absl::StatusOr<int64_t> {
+    return RunAdapt(deps, request, *in, context);
+  });
 }
 
 }  // namespace metaadapt::jobs

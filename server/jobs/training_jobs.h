@@ -49,20 +49,6 @@ absl::StatusOr<JobManager::Run> PrepareTrainPolicy(const TrainingDeps& deps,
                                                    const v1::TrainPolicyRequest& request);
 absl::StatusOr<JobManager::Run> PrepareAdapt(const TrainingDeps& deps, const v1::AdaptRequest& request);
 
-// The stored importance weights of a test task, as GetImportanceWeights
-// streams them; NOT_FOUND if the task has none.
-struct StoredWeights {
-  std::string job_id;
-  int64_t policy_version = 0;
-  v1::WeightSharing sharing = v1::WEIGHT_SHARING_PER_SAMPLE;
-  std::vector<int64_t> logit_keys;
-  std::vector<float> logits;
-  std::vector<int64_t> row_keys;
-  std::vector<float> row_logits;
-  std::vector<float> row_weights;
-};
-absl::StatusOr<StoredWeights> LoadWeights(storage::Store& store, const std::string& task);
-
 }  // namespace metaadapt::jobs
 
 #endif  // METAADAPT_SERVER_JOBS_TRAINING_JOBS_H_

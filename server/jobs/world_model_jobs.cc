@@ -36,12 +36,6 @@ struct Plan {
   uint64_t seed = 1;
 };
 
-struct EpisodeRef {
-  int64_t id = 0;
-  std::string key;
-  int64_t steps = 0;
-};
-
 absl::Status Range(const char* field, int64_t value, int64_t lo, int64_t hi) {
   if (value < lo || value > hi) {
     return absl::InvalidArgumentError(
@@ -120,51 +114,28 @@ absl::StatusOr<std::vector<storage::TaskRecord>> ResolveTasks(
   return tasks;
 }
 
-// The image episodes of the tasks from the sources; all must share one
-// frame size (returned in *width, *height).
-absl::StatusOr<std::vector<EpisodeRef>> FindEpisodes(storage::Store& store,
-                                                     const std::vector<storage::TaskRecord>& tasks,
-                                                     const std::vector<int>& sources,
-                                                     const std::vector<int64_t>& episode_ids,
-                                                     int* width, int* height) {
-  std::vector<EpisodeRef> episodes;
-  std::string first_key;
+// The image episodes of the tasks from the sources (or those chosen by
+// id); all must share one frame size (returned in *width, *height).
+absl::StatusOr<std::vector<storage::ImageEpisode>> FindEpisodes(
+    storage::Store& store, const std::vector<storage::TaskRecord>& tasks, const std::vector<int>& sources,
+    const std::vector<int64_t>& episode_ids, int* width, int* height) {
+  storage::ImageEpisodeFilter filter;
+  filter.episode_ids = episode_ids;
+  filter.task_ids = TaskIds(tasks);
+  filter.sources.assign(sources.begin(), sources.end());
+  ASSIGN_OR_RETURN(std::vector<storage::ImageEpisode> episodes, store.ListImageEpisodes(filter));
   *width = *height = 0;
-  std::vector<std::string> source_list;
-  for (int s : sources) source_list.push_back(absl::StrCat(s));
-  absl::Status mismatch;
-  RETURN_IF_ERROR(store.Read([&](storage::Database& db) -> absl::Status {
-    const std::string which =
-        episode_ids.empty()
-            ? absl::StrCat("e.task_id IN (", TaskIdList(tasks), ") AND e.source IN (",
-                           absl::StrJoin(source_list, ","), ")")
-            : absl::StrCat("e.id IN (", absl::StrJoin(episode_ids, ","), ")");
-    ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(absl::StrCat(
-        "SELECT e.id, e.episode_key, e.obs_width, e.obs_height, "
-        "(SELECT COUNT(*) FROM steps s WHERE s.episode_id = e.id) FROM episodes e WHERE ", which,
-        " AND e.obs_kind IS NOT NULL AND e.obs_kind <> 4 ORDER BY e.id")));
-    while (true) {
-      ASSIGN_OR_RETURN(bool row, q->Step());
-      if (!row) break;
-      EpisodeRef ref{q->ColumnInt(0), std::string(q->ColumnText(1)), q->ColumnInt(4)};
-      const int w = static_cast<int>(q->ColumnInt(2));
-      const int h = static_cast<int>(q->ColumnInt(3));
-      if (ref.steps == 0) continue;
-      if (episodes.empty()) {
-        *width = w;
-        *height = h;
-        first_key = ref.key;
-      } else if ((w != *width || h != *height) && mismatch.ok()) {
-        mismatch = absl::InvalidArgumentError(absl::StrCat(
-            "tasks: frames of more than one size: episode '", first_key, "' has ", *width, "x",
-            *height, ", episode '", ref.key, "' ", w, "x", h,
-            "; one world model takes one frame size (choose tasks or sources that agree)"));
-      }
-      episodes.push_back(std::move(ref));
+  if (episodes.empty()) return episodes;
+  *width = episodes[0].width;
+  *height = episodes[0].height;
+  for (const storage::ImageEpisode& e : episodes) {
+    if (e.width != *width || e.height != *height) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "tasks: frames of more than one size: episode '", episodes[0].key, "' has ", *width, "x",
+          *height, ", episode '", e.key, "' ", e.width, "x", e.height,
+          "; one world model takes one frame size (choose tasks or sources that agree)"));
     }
-    return absl::OkStatus();
-  }));
-  RETURN_IF_ERROR(mismatch);
+  }
   return episodes;
 }
 
@@ -203,8 +174,22 @@ absl::StatusOr<std::string> ReconstructionSheet(world_model::WorldModel& model, 
   return EncodePngRgb(big);
 }
 
-absl::StatusOr<JobManager::Run> PrepareTrainWorldModel(const TrainingDeps& deps,
-                                                       const v1::TrainWorldModelRequest& request) {
+namespace {
+
+// What a TrainWorldModel request resolves to before it is queued.
+struct WorldModelJob {
+  Plan plan;
+  std::vector<storage::ImageEpisode> episodes;
+  int width = 0;  // their frames' size
+  int height = 0;
+  std::vector<std::string> task_names;
+};
+
+// The checks TrainWorldModel makes on the RPC thread: the episodes (chosen,
+// or of the tasks and sources), one action set and one frame size, and the
+// parameters; every refusal names its field.
+absl::StatusOr<WorldModelJob> ValidateTrainWorldModel(const TrainingDeps& deps,
+                                                      const v1::TrainWorldModelRequest& request) {
   // Chosen episodes: their ids, and their tasks (for the action count).
   std::vector<int64_t> episode_ids;
   std::vector<storage::TaskRecord> tasks;
@@ -247,10 +232,10 @@ absl::StatusOr<JobManager::Run> PrepareTrainWorldModel(const TrainingDeps& deps,
   }
   if (sources.empty()) sources.push_back(v1::SOURCE_EXPERT);
   ASSIGN_OR_RETURN(Plan plan, ToPlan(request.parameters(), actions));
-  int width = 0, height = 0;
-  ASSIGN_OR_RETURN(std::vector<EpisodeRef> episodes,
-                   FindEpisodes(*deps.store, tasks, sources, episode_ids, &width, &height));
-  if (episodes.empty()) {
+  WorldModelJob job;
+  job.plan = plan;
+  ASSIGN_OR_RETURN(job.episodes, FindEpisodes(*deps.store, tasks, sources, episode_ids, &job.width, &job.height));
+  if (job.episodes.empty()) {
     std::vector<std::string> names;
     for (const auto& t : tasks) names.push_back(absl::StrCat("'", t.task.name(), "'"));
     return absl::FailedPreconditionError(absl::StrCat(
@@ -258,146 +243,204 @@ absl::StatusOr<JobManager::Run> PrepareTrainWorldModel(const TrainingDeps& deps,
         " have no recorded frames from the chosen sources (default: expert rollouts); record some "
         "first (metaadapt-sim record-expert)"));
   }
-  std::vector<std::string> task_names;
-  for (const auto& t : tasks) task_names.push_back(t.task.name());
+  for (const auto& t : tasks) job.task_names.push_back(t.task.name());
+  return job;
+}
 
-  return JobManager::Run([deps, request, plan, episodes, width, height,
-                          task_names](JobContext& context) -> absl::StatusOr<int64_t> {
-    const auto start = std::chrono::steady_clock::now();
-    auto elapsed = [&] {
-      return std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
-    };
-    const int total_epochs = plan.vae_options.epochs + (plan.mdn ? plan.mdn_options.epochs : 0);
-    auto report = [&](const std::string& phase, int epoch_offset, const world_model::TrainProgress* p,
-                      double items_per_second) {
-      learning::Progress progress;
-      progress.iteration = epoch_offset + (p ? p->epoch - (p->epoch_end ? 0 : 1) : 0);
-      progress.iterations = total_epochs;
-      progress.elapsed_seconds = elapsed();
-      v1::WorldModelProgress wm;
-      wm.set_phase(phase);
-      if (p != nullptr) {
-        wm.set_epoch(p->epoch);
-        wm.set_epochs(p->epochs);
-        wm.set_loss(p->loss);
-        wm.set_reconstruction_loss(p->reconstruction);
-        wm.set_kl_loss(p->kl);
-        progress.weighted_train_loss = p->loss;
-      }
-      wm.set_items_per_second(items_per_second);
-      return context.Report(progress, wm);
-    };
+// Progress of a TrainWorldModel job: epochs across V then M, the phase's
+// own figures in WorldModelProgress.
+class WorldModelReporter {
+ public:
+  WorldModelReporter(JobContext& context, int total_epochs)
+      : context_(context), total_epochs_(total_epochs), start_(std::chrono::steady_clock::now()) {}
 
-    ASSIGN_OR_RETURN(world_model::WorldModel model,
-                     world_model::WorldModel::Create(plan.vae, plan.mdn,
-                                                     world_model::DefaultPreprocessing(width, height),
-                                                     context.compute()));
-    std::mt19937 rng(static_cast<uint32_t>(plan.seed));
-    model.Initialize(rng);
+  double elapsed() const {
+    return std::chrono::duration<double>(std::chrono::steady_clock::now() - start_).count();
+  }
+  // Returns false once cancellation was requested.
+  bool Epoch(const std::string& phase, int epoch_offset, const world_model::TrainProgress* p,
+             double items_per_second) {
+    learning::Progress progress;
+    progress.iteration = epoch_offset + (p ? p->epoch - (p->epoch_end ? 0 : 1) : 0);
+    progress.iterations = total_epochs_;
+    progress.elapsed_seconds = elapsed();
+    v1::WorldModelProgress wm;
+    wm.set_phase(phase);
+    if (p != nullptr) {
+      wm.set_epoch(p->epoch);
+      wm.set_epochs(p->epochs);
+      wm.set_loss(p->loss);
+      wm.set_reconstruction_loss(p->reconstruction);
+      wm.set_kl_loss(p->kl);
+    }
+    wm.set_items_per_second(items_per_second);
+    return context_.Report(progress, wm);
+  }
+  bool States(int64_t done, int64_t of, double frames_per_second) {
+    learning::Progress progress;
+    progress.iteration = total_epochs_;
+    progress.iterations = total_epochs_;
+    progress.elapsed_seconds = elapsed();
+    v1::WorldModelProgress wm;
+    wm.set_phase("states");
+    wm.set_episodes_done(done);
+    wm.set_episodes(of);
+    wm.set_items_per_second(frames_per_second);
+    return context_.Report(progress, wm);
+  }
 
-    // Frames of every episode (preprocessed, CHW uint8) and the actions
-    // executed at each step. Preallocated from the step counts.
-    int64_t total = 0;
-    for (const EpisodeRef& e : episodes) total += e.steps;
-    FrameSet all;
-    all.shape = model.input();
-    all.pixels.resize(static_cast<size_t>(total * all.shape.size()));
-    std::vector<std::vector<int32_t>> actions(episodes.size());
-    std::vector<int64_t> first(episodes.size() + 1, 0);
-    int64_t n = 0;
-    for (size_t e = 0; e < episodes.size(); ++e) {
-      first[e] = n;
-      ASSIGN_OR_RETURN(const int64_t read,
-                       ReadEpisodeFrames(*deps.store, episodes[e].key, episodes[e].steps, model,
-                                         all.pixels.data() + n * all.shape.size(), &actions[e]));
-      n += read;
-      if (!report("frames", 0, nullptr, 0.0)) return absl::CancelledError("cancel requested");
-    }
-    first[episodes.size()] = n;
-    all.pixels.resize(static_cast<size_t>(n * all.shape.size()));
+ private:
+  JobContext& context_;
+  const int total_epochs_;
+  const std::chrono::steady_clock::time_point start_;
+};
 
-    // V on at most max_frames of them, evenly spaced.
-    FrameSet train_frames;
-    const FrameSet* vae_frames = &all;
-    if (n > plan.max_frames) {
-      train_frames.shape = all.shape;
-      train_frames.pixels.resize(static_cast<size_t>(plan.max_frames * all.shape.size()));
-      for (int64_t i = 0; i < plan.max_frames; ++i) {
-        const int64_t src = i * n / plan.max_frames;
-        std::copy_n(all.pixels.data() + src * all.shape.size(), all.shape.size(),
-                    train_frames.pixels.data() + i * all.shape.size());
-      }
-      vae_frames = &train_frames;
-    }
-    double vae_rate = 0.0;
-    ASSIGN_OR_RETURN(world_model::VaeLosses vae_losses,
-                     world_model::TrainVae(model.vae(), *vae_frames, plan.vae_options,
-                                           [&](const world_model::TrainProgress& p) {
-                                             vae_rate = p.items_per_second;
-                                             return report("vae", 0, &p, p.items_per_second);
-                                           }));
-    // The latent means of each episode with its executed actions: M's
-    // training sequences, and (with M) the episodes' states.
-    std::vector<LatentSequence> sequences(episodes.size());
-    for (size_t e = 0; e < episodes.size(); ++e) {
-      model.EncodeFrames(all, first[e], first[e + 1] - first[e], &sequences[e].z);
-      sequences[e].actions = actions[e];
-    }
-    double mdn_nll = 0.0;
-    if (world_model::MdnRnn* rnn = model.rnn()) {
-      ASSIGN_OR_RETURN(mdn_nll, world_model::TrainMdnRnn(*rnn, sequences, plan.mdn_options,
-                                                         [&](const world_model::TrainProgress& p) {
-                                                           return report("mdn_rnn", plan.vae_options.epochs,
-                                                                         &p, p.items_per_second);
-                                                         }));
-    }
-    if (context.cancel()->load()) return absl::CancelledError("cancel requested");
+// Every episode's frames (preprocessed, CHW uint8) in one buffer sized
+// once from the step counts, the actions executed at each step, and where
+// each episode starts (first[e]; first[episodes] = frames).
+struct EpisodeFrames {
+  FrameSet all;
+  std::vector<std::vector<int32_t>> actions;
+  std::vector<int64_t> first;
+  int64_t frames() const { return first.empty() ? 0 : first.back(); }
+};
 
-    ASSIGN_OR_RETURN(std::string sheet, ReconstructionSheet(model, all, 8));
-    v1::WorldModel message;
-    model.ToProto(&message);
-    v1::WorldModelProvenance* p = message.mutable_provenance();
-    p->set_job_id(context.job_id());
-    for (const std::string& t : task_names) p->add_tasks(t);
-    p->set_episodes(static_cast<int64_t>(episodes.size()));
-    p->set_frames(n);
-    *p->mutable_parameters() = request.parameters();
-    p->set_final_reconstruction_loss(vae_losses.reconstruction);
-    p->set_final_kl_loss(vae_losses.kl);
-    p->set_final_mdn_nll(mdn_nll);
-    p->set_vae_images_per_second(vae_rate);
-    ASSIGN_OR_RETURN(int64_t version, deps.world_models->Publish(std::move(message), std::move(sheet)));
+absl::StatusOr<EpisodeFrames> LoadFrames(storage::Store& store, const std::vector<storage::ImageEpisode>& episodes,
+                                         world_model::WorldModel& model, WorldModelReporter& report) {
+  int64_t total = 0;
+  for (const storage::ImageEpisode& e : episodes) total += e.steps;
+  EpisodeFrames out;
+  out.all.shape = model.input();
+  out.all.pixels.resize(static_cast<size_t>(total * out.all.shape.size()));
+  out.actions.resize(episodes.size());
+  out.first.assign(episodes.size() + 1, 0);
+  int64_t n = 0;
+  for (size_t e = 0; e < episodes.size(); ++e) {
+    out.first[e] = n;
+    ASSIGN_OR_RETURN(const int64_t read,
+                     ReadEpisodeFrames(store, episodes[e].key, episodes[e].steps, model,
+                                       out.all.pixels.data() + n * out.all.shape.size(), &out.actions[e]));
+    n += read;
+    if (!report.Epoch("frames", 0, nullptr, 0.0)) return absl::CancelledError("cancel requested");
+  }
+  out.first[episodes.size()] = n;
+  out.all.pixels.resize(static_cast<size_t>(n * out.all.shape.size()));
+  return out;
+}
 
-    // The states of every stored image step under the new model: the
-    // training episodes' from their means (the cache's own computation,
-    // without encoding the frames again), then everyone else's. Published
-    // already: a cancel here only stops the precomputation (the states are
-    // then computed when first needed).
-    for (size_t e = 0; e < episodes.size(); ++e) {
-      learning::MatrixRM states;
-      RETURN_IF_ERROR(model.LatentStates(sequences[e].z, sequences[e].actions, &states));
-      RETURN_IF_ERROR(deps.state_cache->Insert(version, episodes[e].id, std::move(states)));
+// V (PAPER.md section 1) on at most max_frames of the frames, evenly
+// spaced. Returns the final losses; *rate: V's frames per second.
+absl::StatusOr<world_model::VaeLosses> TrainV(world_model::WorldModel& model, const FrameSet& all,
+                                              const Plan& plan, WorldModelReporter& report, double* rate) {
+  const int64_t n = all.count();
+  FrameSet subset;
+  const FrameSet* frames = &all;
+  if (n > plan.max_frames) {
+    subset.shape = all.shape;
+    subset.pixels.resize(static_cast<size_t>(plan.max_frames * all.shape.size()));
+    for (int64_t i = 0; i < plan.max_frames; ++i) {
+      const int64_t src = i * n / plan.max_frames;
+      std::copy_n(all.pixels.data() + src * all.shape.size(), all.shape.size(),
+                  subset.pixels.data() + i * all.shape.size());
     }
-    absl::StatusOr<EnsureReport> cached = deps.state_cache->EnsureAll(
-        version, [&](int64_t done, int64_t of, double fps) {
-          learning::Progress progress;
-          progress.iteration = total_epochs;
-          progress.iterations = total_epochs;
-          progress.elapsed_seconds = elapsed();
-          v1::WorldModelProgress wm;
-          wm.set_phase("states");
-          wm.set_epoch(static_cast<int32_t>(done));
-          wm.set_epochs(static_cast<int32_t>(of));
-          wm.set_items_per_second(fps);
-          return context.Report(progress, wm);
-        });
-    if (!cached.ok()) {
-      METAADAPT_LOG(WARNING) << "world model " << version << ": states not precomputed: " << cached.status();
-    } else {
-      METAADAPT_LOG(INFO) << "world model " << version << ": " << cached->computed_steps
-                          << " states computed, " << cached->skipped.size() << " episodes skipped";
+    frames = &subset;
+  }
+  return world_model::TrainVae(model.vae(), *frames, plan.vae_options,
+                               [&](const world_model::TrainProgress& p) {
+                                 *rate = p.items_per_second;
+                                 return report.Epoch("vae", 0, &p, p.items_per_second);
+                               });
+}
+
+// M on each episode's latent means with its executed actions (its
+// training sequences, returned in *sequences: the episodes' states are
+// computed from them). Returns M's final NLL (0 without M).
+absl::StatusOr<double> TrainM(world_model::WorldModel& model, const EpisodeFrames& frames, const Plan& plan,
+                              WorldModelReporter& report, std::vector<LatentSequence>* sequences) {
+  sequences->assign(frames.actions.size(), LatentSequence());
+  for (size_t e = 0; e < frames.actions.size(); ++e) {
+    model.EncodeFrames(frames.all, frames.first[e], frames.first[e + 1] - frames.first[e], &(*sequences)[e].z);
+    (*sequences)[e].actions = frames.actions[e];
+  }
+  world_model::MdnRnn* rnn = model.rnn();
+  if (rnn == nullptr) return 0.0;
+  return world_model::TrainMdnRnn(*rnn, *sequences, plan.mdn_options, [&](const world_model::TrainProgress& p) {
+    return report.Epoch("mdn_rnn", plan.vae_options.epochs, &p, p.items_per_second);
+  });
+}
+
+// The states of every stored image step under the new version: the
+// training episodes' from their means (the cache's own computation, without
+// encoding the frames again), then everyone else's. The version is
+// published already: a failure or cancel here only stops the
+// precomputation (the states are then computed when first needed).
+void PrecomputeStates(const TrainingDeps& deps, world_model::WorldModel& model, int64_t version,
+                      const std::vector<storage::ImageEpisode>& episodes,
+                      const std::vector<LatentSequence>& sequences, WorldModelReporter& report) {
+  for (size_t e = 0; e < episodes.size(); ++e) {
+    learning::MatrixRM states;
+    absl::Status status = model.LatentStates(sequences[e].z, sequences[e].actions, &states);
+    if (status.ok()) status = deps.state_cache->Insert(version, episodes[e].id, std::move(states));
+    if (!status.ok()) {
+      METAADAPT_LOG(WARNING) << "world model " << version << ": states of episode '" << episodes[e].key
+                             << "' not precomputed: " << status;
     }
-    return version;
+  }
+  absl::StatusOr<EnsureReport> cached = deps.state_cache->EnsureAll(
+      version, [&](int64_t done, int64_t of, double fps) { return report.States(done, of, fps); });
+  if (!cached.ok()) {
+    METAADAPT_LOG(WARNING) << "world model " << version << ": states not precomputed: " << cached.status();
+  } else {
+    METAADAPT_LOG(INFO) << "world model " << version << ": " << cached->computed_steps
+                        << " states computed, " << cached->skipped.size() << " episodes skipped";
+  }
+}
+
+// The job: create and initialise the model, load the frames, train V then
+// M, publish the version with its reconstruction sheet, precompute states.
+absl::StatusOr<int64_t> RunTrainWorldModel(const TrainingDeps& deps, const v1::TrainWorldModelRequest& request,
+                                           const WorldModelJob& job, JobContext& context) {
+  const Plan& plan = job.plan;
+  WorldModelReporter report(context, plan.vae_options.epochs + (plan.mdn ? plan.mdn_options.epochs : 0));
+  ASSIGN_OR_RETURN(world_model::WorldModel model,
+                   world_model::WorldModel::Create(plan.vae, plan.mdn,
+                                                   world_model::DefaultPreprocessing(job.width, job.height),
+                                                   context.compute()));
+  std::mt19937 rng(static_cast<uint32_t>(plan.seed));
+  model.Initialize(rng);
+  ASSIGN_OR_RETURN(const EpisodeFrames frames, LoadFrames(*deps.store, job.episodes, model, report));
+  double vae_rate = 0.0;
+  ASSIGN_OR_RETURN(const world_model::VaeLosses vae_losses, TrainV(model, frames.all, plan, report, &vae_rate));
+  std::vector<LatentSequence> sequences;
+  ASSIGN_OR_RETURN(const double mdn_nll, TrainM(model, frames, plan, report, &sequences));
+  if (context.cancel()->load()) return absl::CancelledError("cancel requested");
+
+  ASSIGN_OR_RETURN(std::string sheet, ReconstructionSheet(model, frames.all, 8));
+  v1::WorldModel message;
+  model.ToProto(&message);
+  v1::WorldModelProvenance* p = message.mutable_provenance();
+  p->set_job_id(context.job_id());
+  for (const std::string& t : job.task_names) p->add_tasks(t);
+  p->set_episodes(static_cast<int64_t>(job.episodes.size()));
+  p->set_frames(frames.frames());
+  *p->mutable_parameters() = request.parameters();
+  p->set_final_reconstruction_loss(vae_losses.reconstruction);
+  p->set_final_kl_loss(vae_losses.kl);
+  p->set_final_mdn_nll(mdn_nll);
+  p->set_vae_images_per_second(vae_rate);
+  ASSIGN_OR_RETURN(int64_t version, deps.world_models->Publish(std::move(message), std::move(sheet)));
+  PrecomputeStates(deps, model, version, job.episodes, sequences, report);
+  return version;
+}
+
+}  // namespace
+
+absl::StatusOr<JobManager::Run> PrepareTrainWorldModel(const TrainingDeps& deps,
+                                                       const v1::TrainWorldModelRequest& request) {
+  ASSIGN_OR_RETURN(WorldModelJob validated, ValidateTrainWorldModel(deps, request));
+  auto job = std::make_shared<const WorldModelJob>(std::move(validated));
+  return JobManager::Run([deps, request, job](JobContext& context) -> absl::StatusOr<int64_t> {
+    return RunTrainWorldModel(deps, request, *job, context);
   });
 }
 

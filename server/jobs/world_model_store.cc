@@ -28,72 +28,31 @@ absl::Status NotFound(int64_t version) {
 
 absl::StatusOr<int64_t> WorldModelStore::Publish(v1::WorldModel message, std::string sheet_png) {
   auto shared = std::make_shared<v1::WorldModel>(std::move(message));
-  auto sheet = std::make_shared<std::string>(std::move(sheet_png));
-  const int64_t now = NowNs();
+  auto sheet = std::make_shared<const std::string>(std::move(sheet_png));
   std::promise<absl::Status> committed;
-  store_->Write(
-      [shared, sheet, now](storage::Database& db) -> absl::Status {
-        ASSIGN_OR_RETURN(int64_t latest, db.QueryInt("SELECT IFNULL(MAX(version), 0) FROM world_models"));
-        shared->set_version(latest + 1);
-        *shared->mutable_create_time() = ToTimestamp(now);
-        const std::string bytes = shared->SerializeAsString();
-        v1::WorldModel header = *shared;
-        header.clear_parameters();
-        ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(
-            "INSERT INTO world_models(version, job_id, state_dim, header, model, model_xxh64, "
-            "reconstruction_sheet, create_time_ns) VALUES(?, ?, ?, ?, ?, ?, ?, ?)"));
-        q->BindInt(1, shared->version());
-        q->BindText(2, shared->provenance().job_id());
-        q->BindInt(3, shared->state_dim());
-        q->BindBlob(4, header.SerializeAsString());
-        q->BindBlob(5, bytes);
-        q->BindInt(6, static_cast<int64_t>(Hash64(bytes)));
-        q->BindBlob(7, *sheet);
-        q->BindInt(8, now);
-        return q->Run();
-      },
-      [&committed](const absl::Status& status) { committed.set_value(status); });
+  table_.Insert(shared, sheet, NowNs(),
+                [&committed](const absl::Status& status) { committed.set_value(status); });
   RETURN_IF_ERROR(committed.get_future().get());
   return shared->version();
 }
 
-absl::StatusOr<int64_t> WorldModelStore::LatestVersion() {
-  int64_t version = 0;
-  RETURN_IF_ERROR(store_->Read([&](storage::Database& db) -> absl::Status {
-    ASSIGN_OR_RETURN(version, db.QueryInt("SELECT IFNULL(MAX(version), 0) FROM world_models"));
-    return absl::OkStatus();
-  }));
-  return version;
-}
-
-absl::Status WorldModelStore::ReadVersion(int64_t version, absl::string_view columns,
-                                          const std::function<absl::Status(storage::Statement&)>& row) {
-  bool found = false;
-  RETURN_IF_ERROR(store_->Read([&](storage::Database& db) -> absl::Status {
-    ASSIGN_OR_RETURN(storage::StatementLease q, db.Prepare(absl::StrCat(
-        "SELECT ", columns, " FROM world_models WHERE ?1 = 0 OR version = ?1 ORDER BY version DESC LIMIT 1")));
-    q->BindInt(1, version);
-    ASSIGN_OR_RETURN(found, q->Step());
-    return found ? row(*q) : absl::OkStatus();
-  }));
-  return found ? absl::OkStatus() : NotFound(version);
-}
+absl::StatusOr<int64_t> WorldModelStore::LatestVersion() { return table_.LatestVersion(); }
 
 absl::StatusOr<v1::WorldModel> WorldModelStore::GetHeader(int64_t version) {
+  ASSIGN_OR_RETURN(std::optional<storage::StoredWorldModel> stored, table_.Get(version, false));
+  if (!stored.has_value()) return NotFound(version);
   v1::WorldModel header;
-  RETURN_IF_ERROR(ReadVersion(version, "header", [&](storage::Statement& q) {
-    return ParseHeader(q.ColumnBlob(0), version, &header);
-  }));
+  RETURN_IF_ERROR(ParseHeader(stored->header, version, &header));
   return header;
 }
 
 absl::StatusOr<SerializedWorldModel> WorldModelStore::GetSerialized(int64_t version) {
+  ASSIGN_OR_RETURN(std::optional<storage::StoredWorldModel> stored, table_.Get(version, true));
+  if (!stored.has_value()) return NotFound(version);
   SerializedWorldModel out;
-  RETURN_IF_ERROR(ReadVersion(version, "header, model, model_xxh64", [&](storage::Statement& q) {
-    out.bytes = std::string(q.ColumnBlob(1));
-    out.xxh64 = static_cast<uint64_t>(q.ColumnInt(2));
-    return ParseHeader(q.ColumnBlob(0), version, &out.header);
-  }));
+  RETURN_IF_ERROR(ParseHeader(stored->header, version, &out.header));
+  out.bytes = std::move(stored->model);
+  out.xxh64 = stored->xxh64;
   if (Hash64(out.bytes) != out.xxh64) {
     return absl::DataLossError(absl::StrCat("world model version ", out.header.version(),
                                             ": stored bytes do not match their hash"));
@@ -102,26 +61,15 @@ absl::StatusOr<SerializedWorldModel> WorldModelStore::GetSerialized(int64_t vers
 }
 
 absl::StatusOr<std::string> WorldModelStore::GetSheet(int64_t version) {
-  std::string sheet;
-  RETURN_IF_ERROR(ReadVersion(version, "IFNULL(reconstruction_sheet, x'')", [&](storage::Statement& q) {
-    sheet = std::string(q.ColumnBlob(0));
-    return absl::OkStatus();
-  }));
-  return sheet;
+  ASSIGN_OR_RETURN(std::optional<std::string> sheet, table_.GetSheet(version));
+  if (!sheet.has_value()) return NotFound(version);
+  return *std::move(sheet);
 }
 
 absl::StatusOr<std::vector<v1::WorldModel>> WorldModelStore::List() {
-  std::vector<v1::WorldModel> out;
-  RETURN_IF_ERROR(store_->Read([&](storage::Database& db) -> absl::Status {
-    ASSIGN_OR_RETURN(storage::StatementLease q,
-                     db.Prepare("SELECT header FROM world_models ORDER BY version DESC"));
-    while (true) {
-      ASSIGN_OR_RETURN(bool row, q->Step());
-      if (!row) break;
-      RETURN_IF_ERROR(ParseHeader(q->ColumnBlob(0), 0, &out.emplace_back()));
-    }
-    return absl::OkStatus();
-  }));
+  ASSIGN_OR_RETURN(std::vector<std::string> headers, table_.ListHeaders());
+  std::vector<v1::WorldModel> out(headers.size());
+  for (size_t i = 0; i < headers.size(); ++i) RETURN_IF_ERROR(ParseHeader(headers[i], 0, &out[i]));
   return out;
 }
 

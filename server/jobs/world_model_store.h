@@ -27,6 +27,7 @@
 #include "common/world_model/world_model.h"
 #include "metaadapt/v1/world_model.pb.h"
 #include "server/storage/store.h"
+#include "server/storage/world_model_table.h"
 
 namespace metaadapt::jobs {
 
@@ -46,7 +47,7 @@ struct SerializedWorldModel {
 class WorldModelStore {
  public:
   // pool: the threads loaded models compute with (not owned; may be null).
-  WorldModelStore(storage::Store* store, ThreadPool* pool) : store_(store), pool_(pool) {}
+  WorldModelStore(storage::Store* store, ThreadPool* pool) : table_(store), pool_(pool) {}
 
   // message: the full model (version and create_time are set here).
   // Blocks until committed; returns the version.
@@ -65,13 +66,8 @@ class WorldModelStore {
   absl::StatusOr<std::shared_ptr<LoadedModel>> Load(int64_t version) ABSL_LOCKS_EXCLUDED(mu_);
 
  private:
-  // Runs `row` on the row of `version` (0: the latest) with `columns`
-  // selected; NOT_FOUND if there is none.
-  absl::Status ReadVersion(int64_t version, absl::string_view columns,
-                           const std::function<absl::Status(storage::Statement&)>& row);
-
   static constexpr size_t kKeptModels = 2;
-  storage::Store* const store_;
+  storage::WorldModelTable table_;
   ThreadPool* const pool_;
   absl::Mutex mu_;  // guards loaded_
   std::list<std::shared_ptr<LoadedModel>> loaded_ ABSL_GUARDED_BY(mu_);  // most recent first

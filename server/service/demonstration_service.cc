@@ -6,6 +6,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "common/log.h"
+#include "common/grpc_status.h"
 #include "common/status.h"
 #include "common/time.h"
 #include "server/service/reactors.h"

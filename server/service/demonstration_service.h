@@ -17,6 +17,7 @@
 #include "absl/synchronization/mutex.h"
 #include "absl/time/time.h"
 #include "metaadapt/v1/demonstration.grpc.pb.h"
+#include "common/grpc_status.h"
 #include "common/thread_pool.h"
 #include "server/service/episode_registry.h"
 #include "server/service/record_session.h"

@@ -428,6 +428,14 @@ absl::Status RecordSession::ApplyStep(const v1::Step& step, const Checked& check
     return absl::InvalidArgumentError(absl::StrCat("step.index: ", index, " is negative (episode '",
                                                    id, "')"));
   }
+  if (index > storage::kMaxStepIndex) {
+    // Steps are keyed by (episode, index) in 24 bits wherever weights refer
+    // to them (storage/types.h).
+    return absl::InvalidArgumentError(absl::StrCat(
+        "step.index: ", index, " is above the limit of ", storage::kMaxStepIndex,
+        " (an episode holds at most ", storage::kMaxStepIndex + 1, " steps; episode '", id,
+        "'): start a new episode"));
+  }
   absl::MutexLock lock(&state->mu);
   if (state->poisoned) {
     return absl::UnavailableError(

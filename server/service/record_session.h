@@ -23,6 +23,24 @@
 // form for tests and must not be mixed with Submit(). Sink callbacks run on
 // pool and writer threads with the session's mutex held, so a Sink must not
 // call back into the session (other than the counters).
+//
+// Lock order of the ingest path, outermost first. A thread holding one of
+// these may take only those below it; the leaves are never nested.
+//   1. DemonstrationServiceImpl::mu_   (the service's streams; BeginShutdown)
+//   2. RecordSession::apply_mu_        (the sequencer: Apply runs under it)
+//   3. EpisodeRegistry::mu_            (live episodes; Open, Find, Evict)
+//   4. EpisodeState::mu                (one episode's shape, hashes, counts)
+//   5. RecordSession::mu_              (the sink; held while calling it)
+//   6. RecordReactor::mu_              (the stream's buffers; taken by the sink)
+//   7. leaves: ThreadPool's mutex, Store::queue_mu_, tasks_mu_, readers_mu_,
+//      stats_mu_ (Submit schedules on the pool under 6; Apply and Open
+//      enqueue writes under 2 and 3, never under 4).
+// Two rules keep callbacks out of it: the Store runs a write's `done` on its
+// writer thread with none of its own locks held (never inline in the caller,
+// which may hold 2 and 3), and a write's `done` takes 4, releases it, then
+// 3 (Evict), then 5 -> 6, one after another. RecordReactor calls gRPC
+// (StartWrite, Finish) under 6, which is safe because gRPC never runs a
+// reactor's callbacks inline in those calls.
 #ifndef METAADAPT_SERVER_SERVICE_RECORD_SESSION_H_
 #define METAADAPT_SERVER_SERVICE_RECORD_SESSION_H_
 
@@ -67,7 +85,9 @@ class RecordSession : public std::enable_shared_from_this<RecordSession> {
     virtual void OnProgress() = 0;
   };
 
-  // pool: where prevalidation runs (nullptr: inline, on the caller).
+  // pool: where prevalidation runs (nullptr: inline, on the caller - for
+  // direct use without a reactor, as the unit tests do: a reactor calls
+  // Submit under its own mutex, which an inline Apply would take again).
   RecordSession(storage::Store* store, EpisodeRegistry* registry, ThreadPool* pool,
                 RecordLimits limits)
       : store_(store), registry_(registry), pool_(pool), limits_(limits) {}

@@ -9,6 +9,7 @@
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "server/storage/sqlite.h"
+#include "server/storage/types.h"
 
 namespace metaadapt::storage {
 
@@ -20,14 +21,6 @@ absl::StatusOr<int> SchemaVersion(Database& db);
 // Migrates to target_version (default: latest), one transaction per step, so
 // that a crash leaves the file at a whole version.
 absl::Status Migrate(Database& db, int target_version = -1);
-
-// Observation kinds as stored in steps.obs_kind.
-enum class ObsKind : int {
-  kPng = 1,
-  kJpeg = 2,
-  kRawRgb8 = 3,
-  kFeatures = 4,
-};
 
 // The statement the writer inserts steps with; the ingest benchmark's bare
 // SQLite baseline uses the same one.

@@ -3,6 +3,7 @@
 #include <sqlite3.h>
 
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_join.h"
 
 namespace metaadapt::storage {
 
@@ -65,6 +66,9 @@ void Statement::BindBlobNoCopy(int index, absl::string_view value) {
                     SQLITE_STATIC);
 }
 void Statement::BindNull(int index) { sqlite3_bind_null(stmt_, index); }
+void Statement::BindIntList(int index, absl::Span<const int64_t> values) {
+  BindText(index, absl::StrCat("[", absl::StrJoin(values, ","), "]"));
+}
 
 absl::StatusOr<bool> Statement::Step() {
   const int rc = sqlite3_step(stmt_);
@@ -193,6 +197,16 @@ absl::Status Transaction::Commit() {
   absl::Status status = db_->Exec("COMMIT");
   if (status.ok()) db_ = nullptr;
   return status;
+}
+
+absl::StatusOr<ReadTransaction> ReadTransaction::Begin(Database& db) {
+  if (absl::Status s = db.Exec("BEGIN"); !s.ok()) return s;
+  return ReadTransaction(&db);
+}
+
+ReadTransaction::~ReadTransaction() {
+  // A read transaction has nothing to keep: COMMIT only ends it.
+  if (db_ != nullptr) (void)db_->Exec("COMMIT");
 }
 
 }  // namespace metaadapt::storage

@@ -17,6 +17,8 @@
 #include "absl/container/flat_hash_map.h"
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
+#include "absl/types/span.h"
+#include "server/storage/types.h"
 
 struct sqlite3;
 struct sqlite3_stmt;
@@ -45,6 +47,10 @@ class Statement {
   void BindBlob(int index, absl::string_view value);
   void BindBlobNoCopy(int index, absl::string_view value);
   void BindNull(int index);
+  // Binds a list of integers as a JSON array, for SQL of the form
+  // `x IN (SELECT value FROM json_each(?N))`: one statement text for every
+  // list, so that the connection's statement cache stays bounded.
+  void BindIntList(int index, absl::Span<const int64_t> values);
 
   // Advances: true when a row is ready, false when done.
   absl::StatusOr<bool> Step();
@@ -86,11 +92,8 @@ class StatementLease {
   Statement* statement_;
 };
 
-enum class Synchronous { kNormal, kFull };
-
 struct OpenOptions {
   bool read_only = false;
-  // NORMAL in WAL mode survives process crashes; FULL also power loss.
   Synchronous synchronous = Synchronous::kNormal;
   // How long a connection waits for another's lock before SQLITE_BUSY.
   int busy_timeout_ms = 10000;
@@ -112,6 +115,9 @@ class Database {
   absl::StatusOr<Statement> PrepareUncached(absl::string_view sql);
   // A statement prepared once per connection and cached by its SQL text.
   absl::StatusOr<StatementLease> Prepare(absl::string_view sql);
+
+  // Statements in the cache (tests: it stays bounded).
+  int64_t cached_statements() const { return static_cast<int64_t>(cache_.size()); }
 
   int64_t LastInsertRowId() const;
   int64_t Changes() const;
@@ -138,6 +144,23 @@ class Transaction {
 
  private:
   explicit Transaction(Database* db) : db_(db) {}
+  Database* db_;
+};
+
+// BEGIN (deferred) on construction, COMMIT on destruction: the
+// statements between see one commit, and no lock is taken beyond WAL's
+// read mark, so the writer is never kept waiting. For consistent
+// multi-statement reads; never writes inside (use Transaction).
+class ReadTransaction {
+ public:
+  static absl::StatusOr<ReadTransaction> Begin(Database& db);
+  ReadTransaction(ReadTransaction&& other) noexcept : db_(other.db_) { other.db_ = nullptr; }
+  ReadTransaction(const ReadTransaction&) = delete;
+  ReadTransaction& operator=(const ReadTransaction&) = delete;
+  ~ReadTransaction();
+
+ private:
+  explicit ReadTransaction(Database* db) : db_(db) {}
   Database* db_;
 };
 

@@ -11,6 +11,8 @@
 #include "common/observation.h"
 #include "common/status.h"
 #include "common/time.h"
+#include "server/storage/schema.h"
+#include "server/storage/sqlite.h"
 
 namespace metaadapt::storage {
 namespace {
@@ -113,6 +115,8 @@ absl::Status Store::Init() {
   return absl::OkStatus();
 }
 
+Store::Store(StoreOptions options) : options_(std::move(options)) {}
+
 Store::~Store() {
   {
     absl::MutexLock lock(&queue_mu_);
@@ -133,13 +137,16 @@ Store::~Store() {
 void Store::Enqueue(WriteOp op) {
   {
     absl::MutexLock lock(&queue_mu_);
-    if (!stopping_) {
+    // While the writer runs (also while the destructor waits for it, which
+    // drains the queue), every op is applied and its `done` runs on the
+    // writer thread: never inline here, where the caller may hold locks
+    // that `done` takes (the lock order in service/record_session.h).
+    if (!writer_exited_) {
       queue_.push_back(std::move(op));
       return;
     }
   }
-  // The server stops accepting writes before it destroys the store; this is
-  // a late straggler: fail it rather than drop it silently.
+  // Only a use of the Store during its destruction gets here.
   op.done(absl::UnavailableError("store is shutting down"));
 }
 
@@ -154,7 +161,10 @@ void Store::WriterLoop() {
             return !s->queue_.empty() || s->stopping_;
           },
           this));
-      if (queue_.empty() && stopping_) return;
+      if (queue_.empty() && stopping_) {
+        writer_exited_ = true;
+        return;
+      }
       while (!queue_.empty() && static_cast<int>(batch.size()) < options_.max_batch_ops) {
         batch.push_back(std::move(queue_.front()));
         queue_.pop_front();
@@ -319,7 +329,6 @@ void Store::InsertEpisode(EpisodeRow row, Done done) {
       std::move(done), 0});
 }
 
-void Store::InsertStep(StepRow row, Done done) { Enqueue(StepOp(std::move(row), std::move(done))); }
 
 void Store::InsertSteps(std::vector<StepRow> rows, Done done) {
   if (rows.empty()) return AfterQueuedWrites(std::move(done));
@@ -356,7 +365,7 @@ void Store::EnqueueAll(std::vector<WriteOp> ops) {
   if (ops.empty()) return;
   {
     absl::MutexLock lock(&queue_mu_);
-    if (!stopping_) {
+    if (!writer_exited_) {  // as in Enqueue
       for (WriteOp& op : ops) queue_.push_back(std::move(op));
       return;
     }
@@ -495,11 +504,7 @@ absl::StatusOr<std::optional<EpisodeSnapshot>> Store::LoadEpisode(absl::string_v
   ASSIGN_OR_RETURN(ReaderLease db, AcquireReader());
   // One read transaction, so that the episode, its steps and overrides are
   // seen at the same commit.
-  RETURN_IF_ERROR(db->Exec("BEGIN"));
-  struct EndRead {
-    Database& db;
-    ~EndRead() { (void)db.Exec("COMMIT"); }
-  } end_read{*db};
+  ASSIGN_OR_RETURN(ReadTransaction read, ReadTransaction::Begin(*db));
   EpisodeSnapshot snapshot;
   {
     ASSIGN_OR_RETURN(StatementLease q, db->Prepare(
@@ -704,6 +709,73 @@ absl::StatusOr<std::vector<v1::Step>> Store::ReadSteps(absl::string_view episode
     }
   }
   return steps;
+}
+
+absl::StatusOr<std::vector<ImageEpisode>> Store::ListImageEpisodes(const ImageEpisodeFilter& filter) {
+  ASSIGN_OR_RETURN(ReaderLease db, AcquireReader());
+  // ?1: episode ids (empty: by task and source), ?2: task ids, ?3: sources.
+  ASSIGN_OR_RETURN(StatementLease q, db->Prepare(
+      "SELECT e.id, e.episode_key, e.obs_width, e.obs_height, "
+      "(SELECT COUNT(*) FROM steps s WHERE s.episode_id = e.id) FROM episodes e WHERE "
+      "(CASE WHEN json_array_length(?1) > 0 THEN e.id IN (SELECT value FROM json_each(?1)) "
+      " ELSE e.task_id IN (SELECT value FROM json_each(?2)) "
+      "  AND e.source IN (SELECT value FROM json_each(?3)) END) "
+      "AND e.obs_kind IS NOT NULL AND e.obs_kind <> ?4 ORDER BY e.id"));
+  q->BindIntList(1, filter.episode_ids);
+  q->BindIntList(2, filter.task_ids);
+  q->BindIntList(3, filter.sources);
+  q->BindInt(4, static_cast<int>(ObsKind::kFeatures));
+  std::vector<ImageEpisode> episodes;
+  while (true) {
+    ASSIGN_OR_RETURN(bool row, q->Step());
+    if (!row) break;
+    if (q->ColumnInt(4) == 0) continue;
+    ImageEpisode& e = episodes.emplace_back();
+    e.id = q->ColumnInt(0);
+    e.key = std::string(q->ColumnText(1));
+    e.width = static_cast<int>(q->ColumnInt(2));
+    e.height = static_cast<int>(q->ColumnInt(3));
+    e.steps = q->ColumnInt(4);
+  }
+  return episodes;
+}
+
+absl::StatusOr<std::vector<int64_t>> Store::EpisodeIds(const std::vector<int64_t>* task_ids) {
+  ASSIGN_OR_RETURN(ReaderLease db, AcquireReader());
+  ASSIGN_OR_RETURN(StatementLease q, db->Prepare(
+      "SELECT id FROM episodes WHERE ?1 IS NULL OR task_id IN (SELECT value FROM json_each(?1)) "
+      "ORDER BY id"));
+  if (task_ids != nullptr) q->BindIntList(1, *task_ids);
+  std::vector<int64_t> ids;
+  while (true) {
+    ASSIGN_OR_RETURN(bool row, q->Step());
+    if (!row) break;
+    ids.push_back(q->ColumnInt(0));
+  }
+  return ids;
+}
+
+absl::StatusOr<absl::flat_hash_map<int64_t, EpisodeName>> Store::EpisodeNames(
+    const std::vector<int64_t>& ids) {
+  ASSIGN_OR_RETURN(ReaderLease db, AcquireReader());
+  ASSIGN_OR_RETURN(StatementLease q, db->Prepare(
+      "SELECT e.id, e.episode_key, t.name FROM episodes e JOIN tasks t ON e.task_id = t.id "
+      "WHERE e.id IN (SELECT value FROM json_each(?1))"));
+  q->BindIntList(1, ids);
+  absl::flat_hash_map<int64_t, EpisodeName> names;
+  while (true) {
+    ASSIGN_OR_RETURN(bool row, q->Step());
+    if (!row) break;
+    names[q->ColumnInt(0)] = {std::string(q->ColumnText(1)), std::string(q->ColumnText(2))};
+  }
+  return names;
+}
+
+int64_t Store::MaxCachedStatements() {
+  absl::MutexLock lock(&readers_mu_);
+  int64_t most = 0;
+  for (const std::unique_ptr<Database>& db : idle_readers_) most = std::max(most, db->cached_statements());
+  return most;
 }
 
 absl::StatusOr<v1::GetStatsResponse> Store::Stats() {

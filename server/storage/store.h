@@ -33,15 +33,20 @@
 #include "absl/status/statusor.h"
 #include "absl/synchronization/mutex.h"
 #include "metaadapt/v1/demonstration.pb.h"
-#include "server/storage/schema.h"
 #include "server/storage/file_lock.h"
-#include "server/storage/sqlite.h"
+#include "server/storage/types.h"
 
 namespace metaadapt::storage {
 
+class Database;
+class Statement;
+
+// The database file of a server started without --db.
+inline constexpr char kDefaultDatabasePath[] = "./var/metaadapt.db";
+
 struct StoreOptions {
   // The SQLite file; created with its schema if absent.
-  std::string path = "./var/metaadapt.db";
+  std::string path = kDefaultDatabasePath;
   Synchronous synchronous = Synchronous::kNormal;
   // Upper bound on write ops per transaction.
   int max_batch_ops = 512;
@@ -99,6 +104,29 @@ struct EpisodeRow {
   int64_t start_time_ns = 0;
 };
 
+// An episode of image steps, as the world model's training lists them.
+struct ImageEpisode {
+  int64_t id = 0;
+  std::string key;
+  int width = 0;
+  int height = 0;
+  int64_t steps = 0;
+};
+
+// Which image episodes to list: by id (if any are given), else those of
+// the tasks (tasks.id) whose source is one of `sources` (v1::Source).
+struct ImageEpisodeFilter {
+  std::vector<int64_t> episode_ids;
+  std::vector<int64_t> task_ids;
+  std::vector<int64_t> sources;
+};
+
+// The client's episode id and the task name of a stored episode.
+struct EpisodeName {
+  std::string key;
+  std::string task;
+};
+
 struct WriterStats {
   int64_t committed_steps = 0;
   int64_t transactions = 0;
@@ -125,7 +153,6 @@ class Store {
   // ---- writes (queued; `done` runs on the writer thread after commit) ----
   void CreateTask(v1::Task task, std::function<void(absl::StatusOr<v1::Task>)> done);
   void InsertEpisode(EpisodeRow row, Done done);
-  void InsertStep(StepRow row, Done done);
   // Queues several steps at once (one queue operation, one writer wake-up),
   // so that they usually commit in one transaction. `done` runs once, after
   // the last of them commits, with the first error among them if any.
@@ -138,12 +165,6 @@ class Store {
   // Calls done once every write queued before it has committed (a barrier;
   // writes commit in queue order).
   void AfterQueuedWrites(Done done);
-  // A write of another component (jobs, policies): `apply` runs on the
-  // writer thread inside a batch's transaction; `done` after the commit.
-  void Write(std::function<absl::Status(Database&)> apply, Done done);
-  // A read on a pooled reader connection, on the calling thread.
-  absl::Status Read(const std::function<absl::Status(Database&)>& read);
-
   // Blocks until every write queued before the call is committed. Returns the
   // first error of those writes, if any (the first write that failed since the
   // Store was opened; each write's own callback also reports its error).
@@ -169,13 +190,34 @@ class Store {
   absl::StatusOr<std::vector<v1::Step>> ReadSteps(absl::string_view episode_key, int64_t from,
                                                   int64_t max_steps, bool skip_observations,
                                                   int64_t max_bytes = INT64_MAX);
+  // Image episodes with at least one committed step, in id order.
+  absl::StatusOr<std::vector<ImageEpisode>> ListImageEpisodes(const ImageEpisodeFilter& filter);
+  // The ids (episodes.id) of the tasks' episodes (tasks.id), or of every
+  // episode if task_ids is null; in id order.
+  absl::StatusOr<std::vector<int64_t>> EpisodeIds(const std::vector<int64_t>* task_ids);
+  // Keys and task names of the episodes that exist among `ids`; ids of
+  // deleted episodes are absent from the map.
+  absl::StatusOr<absl::flat_hash_map<int64_t, EpisodeName>> EpisodeNames(
+      const std::vector<int64_t>& ids);
   absl::StatusOr<v1::GetStatsResponse> Stats();
+  // The largest prepared-statement cache among the idle reader
+  // connections (tests: statement texts do not grow with the data).
+  int64_t MaxCachedStatements();
   WriterStats writer_stats() const;
   const std::string& path() const { return options_.path; }
   // When this Store was opened (the server's start), ns since the epoch.
   int64_t start_time_ns() const { return start_time_ns_; }
 
  private:
+  // The tables of storage/ (table.h) reach the connections through these;
+  // nothing outside storage/ writes SQL.
+  friend class Table;
+  // A write of another table: `apply` runs on the writer thread inside a
+  // batch's transaction; `done` after the commit.
+  void Write(std::function<absl::Status(Database&)> apply, Done done);
+  // A read on a pooled reader connection, on the calling thread.
+  absl::Status Read(const std::function<absl::Status(Database&)>& read);
+
   struct WriteOp {
     std::function<absl::Status(Database&)> apply;
     Done done;
@@ -187,7 +229,7 @@ class Store {
   absl::StatusOr<ReaderLease> AcquireReader();
   void ReleaseReader(std::unique_ptr<Database> db);
 
-  explicit Store(StoreOptions options) : options_(std::move(options)) {}
+  explicit Store(StoreOptions options);
   absl::Status Init();
   void Enqueue(WriteOp op);
   void EnqueueAll(std::vector<WriteOp> ops);
@@ -207,6 +249,8 @@ class Store {
   mutable absl::Mutex queue_mu_;  // guards the write queue and the stop flag
   std::deque<WriteOp> queue_ ABSL_GUARDED_BY(queue_mu_);
   bool stopping_ ABSL_GUARDED_BY(queue_mu_) = false;
+  // Set by the writer thread as it returns; until then, ops are queued.
+  bool writer_exited_ ABSL_GUARDED_BY(queue_mu_) = false;
 
   mutable absl::Mutex tasks_mu_;  // guards the task cache (name -> record)
   absl::flat_hash_map<std::string, TaskRecord> tasks_ ABSL_GUARDED_BY(tasks_mu_);

@@ -16,3 +16,18 @@ target_link_libraries(vae_bench PRIVATE metaadapt::world_model metaadapt::client
 target_compile_definitions(vae_bench PRIVATE METAADAPT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 add_test(NAME vae_bench_smoke COMMAND vae_bench --smoke)
 set_tests_properties(vae_bench_smoke PROPERTIES TIMEOUT 120)
+
+# The adaptation engine against the PyTorch reference (adapt_torch_bench.py).
+add_executable(adapt_bench adapt_bench.cc)
+target_link_libraries(adapt_bench PRIVATE metaadapt::learning metaadapt::warnings)
+# Where it finds its PyTorch baseline script (tests/bench/adapt_torch_bench.py).
+target_compile_definitions(adapt_bench PRIVATE METAADAPT_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+add_test(NAME adapt_bench_smoke COMMAND adapt_bench --smoke)
+set_tests_properties(adapt_bench_smoke PROPERTIES TIMEOUT 60)
+
+if(METAADAPT_BUILD_SIM)
+  # The simulator's steps per second with rendering and observations, on
+  # one core.
+  add_executable(sim_bench sim_bench.cc)
+  target_link_libraries(sim_bench PRIVATE metaadapt::sim metaadapt::warnings)
+endif()

@@ -21,3 +21,13 @@ if(METAADAPT_BUILD_SIM)
   target_compile_definitions(server_lifecycle_test PRIVATE
     METAADAPT_SIM_BINARY="$<TARGET_FILE:metaadapt-sim>")
 endif()
+
+# A Python client generated from proto/ with Debian's protoc and
+# grpc_python_plugin, run by Debian's Python (python3-protobuf,
+# python3-grpcio), against the real server.
+find_program(METAADAPT_GRPC_PYTHON_PLUGIN grpc_python_plugin REQUIRED)
+add_test(NAME python_stubs_test
+  COMMAND /usr/bin/python3 ${CMAKE_CURRENT_SOURCE_DIR}/python_stubs_test.py
+          ${Protobuf_PROTOC_EXECUTABLE} ${METAADAPT_GRPC_PYTHON_PLUGIN}
+          ${PROJECT_SOURCE_DIR}/proto $<TARGET_FILE:metaadapt-server>)
+set_tests_properties(python_stubs_test PROPERTIES TIMEOUT 120)

@@ -2,14 +2,19 @@
 #ifndef METAADAPT_TESTS_INTEGRATION_INTEGRATION_UTIL_H_
 #define METAADAPT_TESTS_INTEGRATION_INTEGRATION_UTIL_H_
 
+#include <filesystem>
 #include <memory>
 #include <string>
 #include <vector>
 
+#include <gtest/gtest.h>
 #include <grpcpp/grpcpp.h>
 
 #include "metaadapt/v1/demonstration.grpc.pb.h"
-#include "metaadapt/v1/training.pb.h"
+#include "metaadapt/v1/model.grpc.pb.h"
+#include "metaadapt/v1/training.grpc.pb.h"
+#include "tests/testing/server_process.h"
+#include "tests/testing/status_matchers.h"
 
 namespace metaadapt::testing {
 
@@ -130,6 +135,60 @@ JobStream Drain(Reader& reader) {
   r.status = reader->Finish();
   return r;
 }
+
+// A real metaadapt-server process on 127.0.0.1 (port 0) with a SQLite file
+// in a fresh temporary folder, and one channel with a stub per service; the
+// server is stopped and the folder removed after each test. Subclasses
+// pass the folder's prefix and extra server flags to the constructor.
+class LiveServerTest : public ::testing::Test {
+ protected:
+  explicit LiveServerTest(std::string prefix, std::vector<std::string> flags = {})
+      : prefix_(std::move(prefix)), flags_(std::move(flags)) {}
+
+  void SetUp() override {
+    dir_ = MakeTempDir(prefix_);
+    ASSERT_FALSE(dir_.empty());
+    StartServer();
+  }
+  void TearDown() override {
+    server_.reset();
+    std::filesystem::remove_all(dir_);
+  }
+
+  // A new server process on the same file (the old one, if any, is killed
+  // first if still running).
+  void StartServer() {
+    server_ = std::make_unique<ServerProcess>(METAADAPT_SERVER_BINARY, db_path(), flags_);
+    ASSERT_OK(server_->Start());
+    Connect();
+  }
+  // Stops the server gracefully (expecting exit code 0), starts it again on
+  // the same file and reconnects.
+  void Restart() {
+    ASSERT_OK_AND_ASSIGN(int code, server_->Stop());
+    ASSERT_EQ(code, 0) << server_->ReadLog();
+    ASSERT_OK(server_->Start());
+    Connect();
+  }
+  void Connect() {
+    channel_ = grpc::CreateChannel(server_->address(), grpc::InsecureChannelCredentials());
+    demos_ = v1::DemonstrationService::NewStub(channel_);
+    training_ = v1::TrainingService::NewStub(channel_);
+    models_ = v1::ModelService::NewStub(channel_);
+  }
+  std::string db_path() const { return dir_ + "/db.sqlite"; }
+
+  std::string dir_;
+  std::unique_ptr<ServerProcess> server_;
+  std::shared_ptr<grpc::Channel> channel_;
+  std::unique_ptr<v1::DemonstrationService::Stub> demos_;
+  std::unique_ptr<v1::TrainingService::Stub> training_;
+  std::unique_ptr<v1::ModelService::Stub> models_;
+
+ private:
+  const std::string prefix_;
+  const std::vector<std::string> flags_;
+};
 
 }  // namespace metaadapt::testing
 

@@ -27,26 +27,13 @@ namespace {
 using ::google::protobuf::util::MessageDifferencer;
 using ::testing::HasSubstr;
 
-class RecordTest : public ::testing::Test {
+class RecordTest : public LiveServerTest {
  protected:
+  RecordTest() : LiveServerTest("metaadapt-record") {}
   void SetUp() override {
-    dir_ = MakeTempDir("metaadapt-record");
-    server_ = std::make_unique<ServerProcess>(METAADAPT_SERVER_BINARY, dir_ + "/db.sqlite");
-    ASSERT_OK(server_->Start());
-    stub_ = MakeStub(server_->address());
-    ASSERT_TRUE(CreateTask(*stub_, "train", v1::SPLIT_TRAIN).ok());
-    ASSERT_TRUE(CreateTask(*stub_, "test", v1::SPLIT_TEST).ok());
-  }
-  void TearDown() override {
-    server_.reset();
-    std::filesystem::remove_all(dir_);
-  }
-
-  void Restart() {
-    ASSERT_OK_AND_ASSIGN(int code, server_->Stop());
-    ASSERT_EQ(code, 0) << server_->ReadLog();
-    ASSERT_OK(server_->Start());
-    stub_ = MakeStub(server_->address());
+    LiveServerTest::SetUp();
+    ASSERT_TRUE(CreateTask(*demos_, "train", v1::SPLIT_TRAIN).ok());
+    ASSERT_TRUE(CreateTask(*demos_, "test", v1::SPLIT_TEST).ok());
   }
 
   static v1::EpisodeStart Start(const std::string& id, const std::string& task, int trial = 0) {
@@ -55,7 +42,7 @@ class RecordTest : public ::testing::Test {
 
   void ExpectStored(const std::string& id, const std::vector<v1::Step>& sent) {
     grpc::Status status;
-    std::vector<v1::Step> got = ReadAll(*stub_, id, &status);
+    std::vector<v1::Step> got = ReadAll(*demos_, id, &status);
     ASSERT_TRUE(status.ok()) << status.error_message();
     ASSERT_EQ(got.size(), sent.size()) << "episode " << id;
     for (size_t i = 0; i < got.size(); ++i) {
@@ -70,15 +57,12 @@ class RecordTest : public ::testing::Test {
     request.set_episode_id(id);
     request.set_include_overrides(true);
     v1::GetEpisodeResponse response;
-    grpc::Status status = stub_->GetEpisode(&context, request, &response);
+    grpc::Status status = demos_->GetEpisode(&context, request, &response);
     EXPECT_TRUE(status.ok()) << status.error_message();
     if (overrides != nullptr) overrides->assign(response.overrides().begin(), response.overrides().end());
     return response.episode();
   }
 
-  std::string dir_;
-  std::unique_ptr<ServerProcess> server_;
-  std::unique_ptr<v1::DemonstrationService::Stub> stub_;
 };
 
 // Every observation kind, with and without labels, read back identical.
@@ -167,7 +151,7 @@ TEST_F(RecordTest, RecorderEpisodesReadBackByteIdenticalAfterRestart) {
 
   grpc::ClientContext context;
   v1::GetStatsResponse stats;
-  ASSERT_TRUE(stub_->GetStats(&context, v1::GetStatsRequest(), &stats).ok());
+  ASSERT_TRUE(demos_->GetStats(&context, v1::GetStatsRequest(), &stats).ok());
   EXPECT_EQ(stats.train_steps(), 80);
   EXPECT_EQ(stats.test_steps(), 40);
   EXPECT_GT(stats.database_bytes(), 0);
@@ -176,7 +160,7 @@ TEST_F(RecordTest, RecorderEpisodesReadBackByteIdenticalAfterRestart) {
 TEST_F(RecordTest, ResentStepsAreAcceptedAndNotStoredTwice) {
   std::vector<v1::RecordRequest> first = {StartRequest("e", "train")};
   for (int i = 0; i < 10; ++i) first.push_back(AsRequest(FeatureStep("e", i)));
-  StreamResult r1 = RunStream(*stub_, first);
+  StreamResult r1 = RunStream(*demos_, first);
   ASSERT_TRUE(r1.status.ok()) << r1.status.error_message();
   ASSERT_EQ(CommittedSteps(r1.acks, "e"), 10);
 
@@ -185,7 +169,7 @@ TEST_F(RecordTest, ResentStepsAreAcceptedAndNotStoredTwice) {
   std::vector<v1::RecordRequest> second = {StartRequest("e", "train")};
   for (int i = 5; i < 15; ++i) second.push_back(AsRequest(FeatureStep("e", i)));
   second.push_back(EndRequest("e", 15));
-  StreamResult r2 = RunStream(*stub_, second);
+  StreamResult r2 = RunStream(*demos_, second);
   ASSERT_TRUE(r2.status.ok()) << r2.status.error_message();
   ASSERT_FALSE(r2.acks.empty());
   EXPECT_EQ(r2.acks.front().committed_steps(), 10);  // the resume point
@@ -197,13 +181,13 @@ TEST_F(RecordTest, ResentStepsAreAcceptedAndNotStoredTwice) {
 }
 
 TEST_F(RecordTest, ResumeQueryReportsProgressAndUnknownEpisodes) {
-  StreamResult r1 = RunStream(*stub_, {StartRequest("q", "train"), AsRequest(FeatureStep("q", 0)),
+  StreamResult r1 = RunStream(*demos_, {StartRequest("q", "train"), AsRequest(FeatureStep("q", 0)),
                                        AsRequest(FeatureStep("q", 1))});
   ASSERT_TRUE(r1.status.ok());
   v1::RecordRequest known, unknown;
   known.mutable_query()->set_episode_id("q");
   unknown.mutable_query()->set_episode_id("never-seen");
-  StreamResult r2 = RunStream(*stub_, {known, unknown});
+  StreamResult r2 = RunStream(*demos_, {known, unknown});
   ASSERT_TRUE(r2.status.ok()) << r2.status.error_message();
   ASSERT_EQ(r2.acks.size(), 2u);
   EXPECT_TRUE(r2.acks[0].known());
@@ -261,7 +245,7 @@ TEST_F(RecordTest, RecorderRidesThroughAServerRestart) {
 
 TEST_F(RecordTest, GracefulShutdownEndsOpenStreamsWithUnavailableAndKeepsAckedSteps) {
   grpc::ClientContext context;
-  auto stream = stub_->Record(&context);
+  auto stream = demos_->Record(&context);
   ASSERT_TRUE(stream->Write(StartRequest("open", "train")));
   for (int i = 0; i < 5; ++i) ASSERT_TRUE(stream->Write(AsRequest(FeatureStep("open", i))));
   v1::RecordAck ack;
@@ -280,13 +264,13 @@ TEST_F(RecordTest, GracefulShutdownEndsOpenStreamsWithUnavailableAndKeepsAckedSt
   EXPECT_THAT(status.error_message(), HasSubstr("shutting down"));
   EXPECT_THAT(server_->ReadLog(), HasSubstr("stopped cleanly"));
   ASSERT_OK(server_->Start());
-  stub_ = MakeStub(server_->address());
-  EXPECT_EQ(ReadAll(*stub_, "open").size(), 5u);
+  demos_ = MakeStub(server_->address());
+  EXPECT_EQ(ReadAll(*demos_, "open").size(), 5u);
 }
 
 TEST_F(RecordTest, AcknowledgedStepsSurviveACrash) {
   grpc::ClientContext context;
-  auto stream = stub_->Record(&context);
+  auto stream = demos_->Record(&context);
   ASSERT_TRUE(stream->Write(StartRequest("crash", "train")));
   std::vector<v1::Step> sent;
   for (int i = 0; i < 200; ++i) {
@@ -301,26 +285,26 @@ TEST_F(RecordTest, AcknowledgedStepsSurviveACrash) {
   context.TryCancel();
   (void)stream->Finish();
   ASSERT_OK(server_->Start());
-  stub_ = MakeStub(server_->address());
-  std::vector<v1::Step> stored = ReadAll(*stub_, "crash");
+  demos_ = MakeStub(server_->address());
+  std::vector<v1::Step> stored = ReadAll(*demos_, "crash");
   ASSERT_GE(static_cast<int64_t>(stored.size()), acked);
   for (size_t i = 0; i < stored.size(); ++i) ASSERT_TRUE(MessageDifferencer::Equals(stored[i], sent[i]));
   // The client resumes from what the server says it has.
   v1::RecordRequest query;
   query.mutable_query()->set_episode_id("crash");
-  StreamResult resumed = RunStream(*stub_, {query});
+  StreamResult resumed = RunStream(*demos_, {query});
   ASSERT_EQ(resumed.acks.size(), 1u);
   EXPECT_EQ(resumed.acks[0].committed_steps(), static_cast<int64_t>(stored.size()));
   std::vector<v1::RecordRequest> rest = {StartRequest("crash", "train")};
   for (size_t i = stored.size(); i < sent.size(); ++i) rest.push_back(AsRequest(sent[i]));
   rest.push_back(EndRequest("crash", 200));
-  ASSERT_TRUE(RunStream(*stub_, rest).status.ok());
+  ASSERT_TRUE(RunStream(*demos_, rest).status.ok());
   ExpectStored("crash", sent);
 }
 
 TEST_F(RecordTest, DeleteEpisodeWaitsForItsEndAndRemovesEverything) {
   grpc::ClientContext record_context;
-  auto stream = stub_->Record(&record_context);
+  auto stream = demos_->Record(&record_context);
   ASSERT_TRUE(stream->Write(StartRequest("del", "train")));
   ASSERT_TRUE(stream->Write(AsRequest(FeatureStep("del", 0))));
   v1::RecordAck ack;
@@ -331,7 +315,7 @@ TEST_F(RecordTest, DeleteEpisodeWaitsForItsEndAndRemovesEverything) {
     v1::DeleteEpisodeRequest request;
     request.set_episode_id("del");
     v1::DeleteEpisodeResponse response;
-    EXPECT_THAT(stub_->DeleteEpisode(&context, request, &response),
+    EXPECT_THAT(demos_->DeleteEpisode(&context, request, &response),
                 StatusIs(absl::StatusCode::kFailedPrecondition, HasSubstr("open Record stream")));
   }
   stream->WritesDone();
@@ -342,15 +326,15 @@ TEST_F(RecordTest, DeleteEpisodeWaitsForItsEndAndRemovesEverything) {
   v1::DeleteEpisodeRequest request;
   request.set_episode_id("del");
   v1::DeleteEpisodeResponse response;
-  ASSERT_TRUE(stub_->DeleteEpisode(&context, request, &response).ok());
+  ASSERT_TRUE(demos_->DeleteEpisode(&context, request, &response).ok());
   EXPECT_EQ(response.deleted_steps(), 1);
   grpc::ClientContext get_context;
   v1::GetEpisodeRequest get;
   get.set_episode_id("del");
   v1::GetEpisodeResponse got;
-  EXPECT_THAT(stub_->GetEpisode(&get_context, get, &got), StatusIs(absl::StatusCode::kNotFound, HasSubstr("del")));
+  EXPECT_THAT(demos_->GetEpisode(&get_context, get, &got), StatusIs(absl::StatusCode::kNotFound, HasSubstr("del")));
   // The id is free again.
-  ASSERT_TRUE(RunStream(*stub_, {StartRequest("del", "test")}).status.ok());
+  ASSERT_TRUE(RunStream(*demos_, {StartRequest("del", "test")}).status.ok());
 }
 
 TEST_F(RecordTest, HealthServesAndReflectionDescribesEveryService) {
@@ -389,22 +373,22 @@ TEST_F(RecordTest, HealthServesAndReflectionDescribesEveryService) {
 }
 
 TEST_F(RecordTest, ListEpisodesFiltersByTaskAndCounts) {
-  ASSERT_TRUE(RunStream(*stub_, {StartRequest("a1", "train"), AsRequest(FeatureStep("a1", 0)),
+  ASSERT_TRUE(RunStream(*demos_, {StartRequest("a1", "train"), AsRequest(FeatureStep("a1", 0)),
                                  AsRequest(FeatureStep("a1", 1)), EndRequest("a1", 2)})
                   .status.ok());
-  ASSERT_TRUE(RunStream(*stub_, {StartRequest("b1", "test"), AsRequest(FeatureStep("b1", 0))}).status.ok());
+  ASSERT_TRUE(RunStream(*demos_, {StartRequest("b1", "test"), AsRequest(FeatureStep("b1", 0))}).status.ok());
   grpc::ClientContext context;
   v1::ListEpisodesRequest request;
   request.set_task("train");
   v1::ListEpisodesResponse response;
-  ASSERT_TRUE(stub_->ListEpisodes(&context, request, &response).ok());
+  ASSERT_TRUE(demos_->ListEpisodes(&context, request, &response).ok());
   ASSERT_EQ(response.episodes_size(), 1);
   EXPECT_EQ(response.episodes(0).episode_id(), "a1");
   EXPECT_EQ(response.episodes(0).step_count(), 2);
   EXPECT_TRUE(response.episodes(0).ended());
   grpc::ClientContext unknown_context;
   request.set_task("nope");
-  EXPECT_THAT(stub_->ListEpisodes(&unknown_context, request, &response),
+  EXPECT_THAT(demos_->ListEpisodes(&unknown_context, request, &response),
               StatusIs(absl::StatusCode::kNotFound, HasSubstr("nope")));
 }
 

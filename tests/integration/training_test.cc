@@ -34,25 +34,9 @@ constexpr int kActions = 5;
 int Label(int rule, const std::vector<float>& x) { return client::SyntheticRuleLabel(rule, x, kActions); }
 
 
-class TrainingTest : public ::testing::Test {
+class TrainingTest : public LiveServerTest {
  protected:
-  void SetUp() override {
-    dir_ = MakeTempDir("metaadapt-training");
-    server_ = std::make_unique<ServerProcess>(METAADAPT_SERVER_BINARY, dir_ + "/db.sqlite",
-                                              std::vector<std::string>{"--job_threads=1"});
-    ASSERT_OK(server_->Start());
-    Connect();
-  }
-  void TearDown() override {
-    server_.reset();
-    std::filesystem::remove_all(dir_);
-  }
-  void Connect() {
-    channel_ = grpc::CreateChannel(server_->address(), grpc::InsecureChannelCredentials());
-    demos_ = v1::DemonstrationService::NewStub(channel_);
-    training_ = v1::TrainingService::NewStub(channel_);
-    models_ = v1::ModelService::NewStub(channel_);
-  }
+  TrainingTest() : LiveServerTest("metaadapt-training", {"--job_threads=1"}) {}
 
   // Episodes of `rule` on `task`, `dim`-dimensional features.
   void Record(const std::string& task, int rule, int episodes, int steps, uint64_t seed, int dim = kDim) {
@@ -133,12 +117,6 @@ class TrainingTest : public ::testing::Test {
     return policy;
   }
 
-  std::string dir_;
-  std::unique_ptr<ServerProcess> server_;
-  std::shared_ptr<grpc::Channel> channel_;
-  std::unique_ptr<v1::DemonstrationService::Stub> demos_;
-  std::unique_ptr<v1::TrainingService::Stub> training_;
-  std::unique_ptr<v1::ModelService::Stub> models_;
 };
 
 TEST_F(TrainingTest, TrainAdaptFetchWatchAndAuditTheWeights) {
@@ -238,6 +216,92 @@ TEST_F(TrainingTest, TrainAdaptFetchWatchAndAuditTheWeights) {
   EXPECT_EQ(phi16.version(), 4);
   EXPECT_EQ(phi16.provenance().adapt_parameters().state_precision(), v1::STATE_PRECISION_BFLOAT16);
   EXPECT_NEAR(rounded.last().test_accuracy(), accuracy["weighted"], 0.05);
+}
+
+// Defect: the weights audit broke ties towards the higher row, while
+// importance_weights.h (and now the proto) promise the lower; and the rows
+// of a deleted episode are documented now: empty ids, no task's mass.
+TEST_F(TrainingTest, TheAuditBreaksTiesTowardsTheEarlierRowAndDeletedEpisodesKeepTheirRows) {
+  SetUpTaskShift();
+  ASSERT_TRUE(Train().status.ok());
+  // One logit per task: every row of a task has the same weight.
+  v1::AdaptRequest request = AdaptRequest(v1::ADAPT_METHOD_WEIGHTED, 50);
+  request.mutable_parameters()->set_sharing(v1::WEIGHT_SHARING_PER_TASK);
+  JobStream adapted = Adapt(request);
+  ASSERT_TRUE(adapted.status.ok()) << adapted.status.error_message();
+
+  auto read = [&](std::vector<v1::ImportanceWeight>* rows, v1::WeightsSummary* summary) {
+    grpc::ClientContext context;
+    v1::GetImportanceWeightsRequest wr;
+    wr.set_test_task("test-a");
+    wr.set_audit_size(5);
+    auto reader = models_->GetImportanceWeights(&context, wr);
+    v1::ImportanceWeightsChunk chunk;
+    while (reader->Read(&chunk)) {
+      if (chunk.has_weight()) rows->push_back(chunk.weight());
+      if (chunk.has_summary()) *summary = chunk.summary();
+    }
+    return reader->Finish();
+  };
+  std::vector<v1::ImportanceWeight> rows;
+  v1::WeightsSummary summary;
+  ASSERT_TRUE(read(&rows, &summary).ok());
+  ASSERT_EQ(rows.size(), 1200u);
+  auto row_of = [&](const v1::ImportanceWeight& w) {
+    for (size_t i = 0; i < rows.size(); ++i) {
+      if (rows[i].episode_id() == w.episode_id() && rows[i].step_index() == w.step_index()) {
+        return static_cast<int64_t>(i);
+      }
+    }
+    return int64_t{-1};
+  };
+  // 400 rows share the top weight: the audit names the first five of them,
+  // in row order; likewise for the bottom.
+  for (const auto* list : {&summary.highest(), &summary.lowest()}) {
+    ASSERT_EQ(list->size(), 5);
+    for (int i = 1; i < list->size(); ++i) {
+      ASSERT_EQ((*list)[i].weight(), (*list)[0].weight());
+      EXPECT_LT(row_of((*list)[i - 1]), row_of((*list)[i])) << "ties in row order";
+    }
+    int64_t first = -1;
+    for (size_t i = 0; i < rows.size() && first < 0; ++i) {
+      if (rows[i].weight() == (*list)[0].weight()) first = static_cast<int64_t>(i);
+    }
+    EXPECT_EQ(row_of((*list)[0]), first) << "the earliest row of the tied weight";
+  }
+  EXPECT_NE(summary.highest(0).task(), summary.lowest(0).task());
+
+  // Delete one episode of a training task: its rows stay, nameless.
+  const std::string gone = rows.front().episode_id();
+  const std::string gone_task = rows.front().task();
+  {
+    grpc::ClientContext context;
+    v1::DeleteEpisodeRequest del;
+    del.set_episode_id(gone);
+    v1::DeleteEpisodeResponse response;
+    ASSERT_TRUE(demos_->DeleteEpisode(&context, del, &response).ok());
+  }
+  std::vector<v1::ImportanceWeight> after;
+  v1::WeightsSummary after_summary;
+  ASSERT_TRUE(read(&after, &after_summary).ok());
+  ASSERT_EQ(after.size(), rows.size());
+  double gone_mass = 0;
+  int64_t nameless = 0;
+  for (size_t i = 0; i < rows.size(); ++i) {
+    EXPECT_EQ(after[i].step_index(), rows[i].step_index());
+    EXPECT_EQ(after[i].weight(), rows[i].weight());
+    if (rows[i].episode_id() == gone) {
+      ++nameless;
+      gone_mass += rows[i].weight();
+      EXPECT_EQ(after[i].episode_id(), "");
+      EXPECT_EQ(after[i].task(), "");
+    } else {
+      EXPECT_EQ(after[i].episode_id(), rows[i].episode_id());
+    }
+  }
+  EXPECT_EQ(nameless, 200);
+  EXPECT_NEAR(after_summary.mass_per_task().at(gone_task),
+              summary.mass_per_task().at(gone_task) - gone_mass, 1e-5);
 }
 
 // Standardised states (issue 11): D_train's statistics are published with

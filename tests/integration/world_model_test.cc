@@ -48,28 +48,9 @@ v1::WorldModelParameters TinyParameters() {
   return p;
 }
 
-class WorldModelTest : public ::testing::Test {
+class WorldModelTest : public LiveServerTest {
  protected:
-  void SetUp() override {
-    dir_ = MakeTempDir("metaadapt-world-model");
-    StartServer();
-  }
-  void TearDown() override {
-    server_.reset();
-    std::filesystem::remove_all(dir_);
-  }
-  void StartServer() {
-    server_ = std::make_unique<ServerProcess>(METAADAPT_SERVER_BINARY, dir_ + "/db.sqlite",
-                                              std::vector<std::string>{"--job_threads=1"});
-    ASSERT_OK(server_->Start());
-    Connect();
-  }
-  void Connect() {
-    channel_ = grpc::CreateChannel(server_->address(), grpc::InsecureChannelCredentials());
-    demos_ = v1::DemonstrationService::NewStub(channel_);
-    training_ = v1::TrainingService::NewStub(channel_);
-    models_ = v1::ModelService::NewStub(channel_);
-  }
+  WorldModelTest() : LiveServerTest("metaadapt-world-model", {"--job_threads=1"}) {}
 
   // Synthetic image episodes (size x size PNG); the agent "drives" on odd
   // steps (agent_action set, the expert in control on the others), so the
@@ -139,12 +120,6 @@ class WorldModelTest : public ::testing::Test {
     Record("night", 1, 30, 3, 64, v1::SOURCE_AGENT);
   }
 
-  std::string dir_;
-  std::unique_ptr<ServerProcess> server_;
-  std::shared_ptr<grpc::Channel> channel_;
-  std::unique_ptr<v1::DemonstrationService::Stub> demos_;
-  std::unique_ptr<v1::TrainingService::Stub> training_;
-  std::unique_ptr<v1::ModelService::Stub> models_;
 };
 
 TEST_F(WorldModelTest, TrainsPublishesAndServesTheWorldModel) {
@@ -152,7 +127,20 @@ TEST_F(WorldModelTest, TrainsPublishesAndServesTheWorldModel) {
   const JobStream job = TrainWorldModel();
   ASSERT_TRUE(job.status.ok()) << job.status.error_message();
   std::set<std::string> phases;
-  for (const v1::JobProgress& p : job.progress) phases.insert(p.world_model().phase());
+  int64_t states_reports = 0;
+  for (const v1::JobProgress& p : job.progress) {
+    phases.insert(p.world_model().phase());
+    // World-model figures travel in world_model, never in the adaptation's fields.
+    EXPECT_EQ(p.weighted_train_loss(), 0.0) << p.world_model().phase();
+    if (p.world_model().phase() == "vae") EXPECT_GT(p.world_model().loss(), 0.0);
+    if (p.world_model().phase() == "states") {
+      ++states_reports;
+      EXPECT_GE(p.world_model().episodes(), p.world_model().episodes_done());
+      EXPECT_GT(p.world_model().episodes_done(), 0);
+      EXPECT_EQ(p.world_model().epoch(), 0);
+    }
+  }
+  EXPECT_GT(states_reports, 0);
   EXPECT_TRUE(phases.count("vae") && phases.count("mdn_rnn") && phases.count("states"))
       << "phases seen: " << phases.size();
   EXPECT_EQ(job.last().state(), v1::JOB_STATE_SUCCEEDED);
@@ -269,7 +257,7 @@ TEST_F(WorldModelTest, StepsRecordedLaterAndAfterARestartGetTheirStates) {
   storage::OpenOptions read_only;
   read_only.read_only = true;
   ASSERT_OK_AND_ASSIGN(std::unique_ptr<storage::Database> db,
-                       storage::Database::Open(dir_ + "/db.sqlite", read_only));
+                       storage::Database::Open(db_path(), read_only));
   int64_t cached = 0;
   for (int i = 0; i < 100 && cached < 25; ++i) {
     ASSERT_OK_AND_ASSIGN(cached, db->QueryInt(

@@ -702,8 +702,10 @@ AdaptOptions TaskShiftOptions() {
   return options;
 }
 
-double MatchingTaskMass(const AdaptResult& result) {
-  return result.summary.mass_per_task.at(kMatching);
+// The audit GetImportanceWeights gives of a run's P (SummarizeWeights over
+// D_train's tasks, 10 rows each way).
+WeightsSummary Audit(const AdaptResult& result, const Demonstrations& train) {
+  return SummarizeWeights(result.P, train.task_ids, train.episode_ids, 10);
 }
 
 TEST(BehaviourTest, TaskShiftPutsTheMassOnTheMatchingTask) {
@@ -712,20 +714,21 @@ TEST(BehaviourTest, TaskShiftPutsTheMassOnTheMatchingTask) {
   ASSERT_OK_AND_ASSIGN(AdaptResult result,
                        Adapt(shift.theta_star, shift.train.View(), shift.test.View(),
                              TaskShiftOptions(), &weights, RunContext()));
-  const double mass = MatchingTaskMass(result);
+  const WeightsSummary summary = Audit(result, shift.train.View());
+  const double mass = summary.mass_per_task.at(kMatching);
   std::printf("task shift: P mass on the matching task %.3f (uniform share %.3f), ESS %.0f of %d\n",
               mass, 1.0 / kTasks, result.final_progress.effective_sample_size, kTasks * kPerTask);
   EXPECT_GT(mass, 0.7);  // uniform: 0.25
   for (int t = 0; t < kTasks; ++t) {
     if (t != kMatching) {
-      EXPECT_LT(result.summary.mass_per_task[t], 0.15) << "task " << t;
+      EXPECT_LT(summary.mass_per_task[t], 0.15) << "task " << t;
     }
   }
   // The audit list: the highest-weighted rows are mostly the matching task's.
   int matching_in_top = 0;
-  for (int64_t n : result.summary.highest) matching_in_top += shift.train.task[n] == kMatching;
+  for (int64_t n : summary.highest) matching_in_top += shift.train.task[n] == kMatching;
   std::printf("  of the 10 highest-weighted rows, %d are the matching task's\n", matching_in_top);
-  EXPECT_EQ(shift.train.task[result.summary.highest[0]], kMatching);
+  EXPECT_EQ(shift.train.task[summary.highest[0]], kMatching);
   EXPECT_GE(matching_in_top, 7);
 
   // The three methods, on held-out states of the test task (recorded for
@@ -757,7 +760,7 @@ TEST(BehaviourTest, TaskShiftWithShuffledTestLabelsFindsNoTask) {
   ASSERT_OK_AND_ASSIGN(AdaptResult result,
                        Adapt(shift.theta_star, shift.train.View(), shift.test.View(),
                              TaskShiftOptions(), &weights, RunContext()));
-  const std::vector<double>& mass = result.summary.mass_per_task;
+  const std::vector<double> mass = Audit(result, shift.train.View()).mass_per_task;
   std::printf("shuffled labels: P mass per task %.3f %.3f %.3f %.3f\n", mass[0], mass[1], mass[2],
               mass[3]);
   EXPECT_LT(*std::max_element(mass.begin(), mass.end()), 0.5);
@@ -820,7 +823,8 @@ TEST(BehaviourTest, PenaltyAndSharingRaiseTheEffectiveSampleSize) {
     absl::StatusOr<AdaptResult> result = Adapt(shift.theta_star, shift.train.View(),
                                                shift.test.View(), options, &weights, RunContext());
     EXPECT_OK(result);
-    return std::make_pair(result->final_progress.effective_sample_size, MatchingTaskMass(*result));
+    return std::make_pair(result->final_progress.effective_sample_size,
+                          Audit(*result, shift.train.View()).mass_per_task.at(kMatching));
   };
   const auto plain = ess(0.0f, WeightSharing::kPerSample);
   const auto penalised = ess(0.01f, WeightSharing::kPerSample);

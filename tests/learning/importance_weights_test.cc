@@ -608,14 +608,18 @@ TEST(WeightLayoutTest, SharedLayoutNeedsIdsAndRejectsNegativeOnes) {
               StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("row 1")));
 }
 
-TEST(WeightLayoutTest, SampleWeightsAreTheGroupSoftmaxOverGroupSizes) {
+TEST(WeightLayoutTest, TheLayoutsLogitsGiveTheGroupSoftmaxOverGroupSizes) {
   const std::vector<int32_t> ids = {2, 0, 0, 2, 2, 2};  // group 1 is empty
   ASSERT_OK_AND_ASSIGN(WeightLayout layout,
                        WeightLayout::Make(WeightSharing::kPerTask, ids.data(), 6));
   EXPECT_EQ(layout.num_logits(), 3);
   EXPECT_THAT(layout.group_sizes(), ElementsAre(2, 0, 4));
   const VectorF p = (VectorF(3) << 1.0f, 5.0f, 0.0f).finished();
-  const VectorF P = SampleWeights(layout, p);
+  // P_n = softmax_n(p[index(n)] + offset(n)), written out plainly.
+  VectorF P(6);
+  double Z = 0;
+  for (int64_t n = 0; n < 6; ++n) Z += std::exp(double{p[layout.index(n)]} + layout.offset(n));
+  for (int64_t n = 0; n < 6; ++n) P[n] = static_cast<float>(std::exp(double{p[layout.index(n)]} + layout.offset(n)) / Z);
   const double q0 = std::exp(1.0) / (std::exp(1.0) + 1.0);  // the empty group takes no mass
   EXPECT_NEAR(P[1], q0 / 2, 1e-6);
   EXPECT_NEAR(P[0], (1 - q0) / 4, 1e-6);

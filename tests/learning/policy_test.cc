@@ -166,20 +166,15 @@ TEST(WeightedGradientTest, AcceptsStridedBlocks) {
   EXPECT_EQ(g_block, g_copy);
 }
 
-TEST(OptimTest, SgdAndAdamMinimiseAQuadratic) {
+TEST(OptimTest, AdamMinimisesAQuadratic) {
   // f(x) = 1/2 ||x - c||^2, gradient x - c.
   const VectorF c = (VectorF(3) << 1.0f, -2.0f, 3.0f).finished();
-  VectorF x_sgd = VectorF::Zero(3), x_adam = VectorF::Zero(3);
-  const Sgd sgd(0.1f);
+  VectorF x_adam = VectorF::Zero(3);
   AdamOptions adam_options;
   adam_options.learning_rate = 0.05f;
   ASSERT_OK(adam_options.Validate());
   Adam adam(3, adam_options);
-  for (int t = 0; t < 2000; ++t) {
-    sgd.Step(x_sgd, x_sgd - c);
-    adam.Step(x_adam, x_adam - c);
-  }
-  EXPECT_LT((x_sgd - c).norm(), 1e-4);
+  for (int t = 0; t < 2000; ++t) adam.Step(x_adam, x_adam - c);
   EXPECT_LT((x_adam - c).norm(), 1e-2);
   EXPECT_EQ(adam.steps(), 2000);
 }

@@ -4,11 +4,14 @@
 
 #include <filesystem>
 #include <future>
+#include <chrono>
 #include <limits>
+#include <thread>
 
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
 
+#include "common/thread_pool.h"
 #include "tests/testing/server_process.h"
 #include "tests/testing/status_matchers.h"
 
@@ -36,6 +39,10 @@ class CollectingSink : public RecordSession::Sink {
   std::vector<v1::RecordAck> acks() {
     absl::MutexLock lock(&mu_);
     return acks_;
+  }
+  absl::Status failure() {
+    absl::MutexLock lock(&mu_);
+    return failure_;
   }
   v1::RecordAck last() {
     absl::MutexLock lock(&mu_);
@@ -72,8 +79,8 @@ class RecordSessionTest : public ::testing::Test {
     std::filesystem::remove_all(dir_);
   }
 
-  std::shared_ptr<RecordSession> NewSession(CollectingSink* sink) {
-    auto session = std::make_shared<RecordSession>(store_.get(), registry_.get(), nullptr, RecordLimits{});
+  std::shared_ptr<RecordSession> NewSession(CollectingSink* sink, ThreadPool* pool = nullptr) {
+    auto session = std::make_shared<RecordSession>(store_.get(), registry_.get(), pool, RecordLimits{});
     session->SetSink(sink);
     sessions_.push_back(session);
     return session;
@@ -121,6 +128,16 @@ class RecordSessionTest : public ::testing::Test {
     return r;
   }
   void Drain() { ASSERT_OK(store_->Flush()); }
+
+  // Waits (bounded) until a session has applied every submitted request
+  // and every write it queued has completed.
+  static bool Settled(const RecordSession& session) {
+    for (int i = 0; i < 3000; ++i) {
+      if (session.in_flight() == 0 && session.pending() == 0) return true;
+      std::this_thread::sleep_for(std::chrono::milliseconds(10));
+    }
+    return false;
+  }
 
   // A sink for a second session. The fixture owns it: acks of writes still
   // committing when a test body returns reach it until TearDown detaches
@@ -202,6 +219,16 @@ TEST_F(RecordSessionTest, GapsAreRefusedWithExpectedAndReceived) {
               StatusIs(absl::StatusCode::kInvalidArgument, AllOf(HasSubstr("expected step 1"), HasSubstr("received 2"))));
   EXPECT_THAT(session_->Handle(Step("e", -1)),
               StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("negative")));
+}
+
+// Defect: step keys hold the index in 24 bits, and nothing checked it at
+// ingest (an index past it was refused only as a gap, without the limit).
+TEST_F(RecordSessionTest, AStepIndexAboveTheKeysLimitIsRefusedNamingTheLimit) {
+  ASSERT_OK(session_->Handle(Start("e", "t")));
+  EXPECT_THAT(session_->Handle(Step("e", int64_t{1} << 24)),
+              StatusIs(absl::StatusCode::kInvalidArgument,
+                       AllOf(HasSubstr("step.index"), HasSubstr("limit of 16777215"))));
+  ASSERT_OK(session_->Handle(Step("e", 0)));  // the episode is unharmed
 }
 
 TEST_F(RecordSessionTest, ActionsAreCheckedAgainstTheirTasksActionCount) {
@@ -317,6 +344,53 @@ TEST_F(RecordSessionTest, DeleteWaitsUntilNoStreamWritesTheEpisode) {
   ASSERT_OK(result);
   EXPECT_EQ(result->deleted_steps(), 1);
   EXPECT_THAT(store_->GetEpisode("e"), StatusIs(absl::StatusCode::kNotFound, HasSubstr("'e'")));
+}
+
+// The asynchronous sequencer on a real pool: requests prevalidate on four
+// threads in any order and are applied, written and acknowledged in the
+// order submitted.
+TEST_F(RecordSessionTest, SubmittedRequestsApplyInOrderWhateverThePoolFinishesFirst) {
+  ThreadPool pool(4, "session-test");
+  CollectingSink& sink = AnotherSink();
+  auto session = NewSession(&sink, &pool);
+  constexpr int kSteps = 300;
+  session->Submit(std::make_unique<v1::RecordRequest>(Start("async", "t")));
+  for (int i = 0; i < kSteps; ++i) session->Submit(std::make_unique<v1::RecordRequest>(Step("async", i)));
+  session->Submit(std::make_unique<v1::RecordRequest>(End("async", kSteps)));
+  session->SubmitClose();
+  ASSERT_TRUE(Settled(*session));
+  EXPECT_OK(sink.failure());
+  const std::vector<v1::RecordAck> acks = sink.acks();
+  ASSERT_FALSE(acks.empty());
+  int64_t last = -1;
+  for (const v1::RecordAck& ack : acks) {
+    EXPECT_GE(ack.committed_steps(), last) << "acks in order";
+    last = ack.committed_steps();
+  }
+  EXPECT_EQ(acks.back().committed_steps(), kSteps);
+  EXPECT_TRUE(acks.back().ended());
+  ASSERT_OK_AND_ASSIGN(std::vector<v1::Step> stored, store_->ReadSteps("async", 0, kSteps + 1, false));
+  ASSERT_EQ(stored.size(), static_cast<size_t>(kSteps));
+  for (int i = 0; i < kSteps; ++i) {
+    ASSERT_EQ(stored[i].index(), i);
+    EXPECT_EQ(stored[i].observation().features().values(0), static_cast<float>(i));
+  }
+}
+
+TEST_F(RecordSessionTest, ASubmittedBadRequestEndsTheSessionAndKeepsWhatCameBefore) {
+  ThreadPool pool(4, "session-test");
+  CollectingSink& sink = AnotherSink();
+  auto session = NewSession(&sink, &pool);
+  session->Submit(std::make_unique<v1::RecordRequest>(Start("cut", "t")));
+  for (int i = 0; i < 50; ++i) session->Submit(std::make_unique<v1::RecordRequest>(Step("cut", i)));
+  session->Submit(std::make_unique<v1::RecordRequest>(Step("cut", 50, 4, 9)));  // action 9 of 5
+  for (int i = 51; i < 80; ++i) session->Submit(std::make_unique<v1::RecordRequest>(Step("cut", i)));
+  session->SubmitClose();
+  ASSERT_TRUE(Settled(*session));
+  EXPECT_THAT(sink.failure(), StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("step 50")));
+  ASSERT_OK(store_->Flush());
+  ASSERT_OK_AND_ASSIGN(std::vector<v1::Step> stored, store_->ReadSteps("cut", 0, 100, true));
+  EXPECT_EQ(stored.size(), 50u) << "the steps before the bad one, none after";
 }
 
 }  // namespace

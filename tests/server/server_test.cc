@@ -1,6 +1,12 @@
-// The server library's own helpers: --listen parsing and what counts as a
-// loopback address (which decides whether a plaintext listener warns).
+// The server library's own helpers: --listen parsing, what counts as a
+// loopback address (which decides whether a plaintext listener warns), and
+// the options' checks that main.cc relies on.
 #include "server/server.h"
+
+#include <functional>
+#include <string>
+#include <utility>
+#include <vector>
 
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
@@ -50,6 +56,32 @@ TEST(ServiceWiringTest, EveryDemonstrationMethodRunsOnTheCallbackApi) {
   EXPECT_FALSE(complete.has_synchronous_methods());
   v1::DemonstrationService::WithCallbackMethod_CreateTask<v1::DemonstrationService::Service> partial;
   EXPECT_TRUE(partial.has_synchronous_methods());
+}
+
+TEST(ServerOptionsTest, DefaultsAreValidAndEachBadValueNamesItsFlag) {
+  EXPECT_OK(ServerOptions().Validate());
+  EXPECT_EQ(ServerOptions().db_path, storage::StoreOptions().path);
+  const std::vector<std::pair<std::function<void(ServerOptions&)>, std::string>> cases = {
+      {[](ServerOptions& o) { o.listen = "no-port"; }, "listen"},
+      {[](ServerOptions& o) { o.demonstrations.read_ahead_bytes_per_stream = 0; }, "--read_ahead_bytes"},
+      {[](ServerOptions& o) { o.jobs.workers = 0; }, "--job_workers"},
+      {[](ServerOptions& o) { o.jobs.compute_threads = -1; }, "--job_threads"},
+      {[](ServerOptions& o) { o.max_message_bytes = 100; }, "--max_message_bytes"},
+      {[](ServerOptions& o) { o.db_path = ""; }, "--db"},
+  };
+  for (const auto& [change, flag] : cases) {
+    ServerOptions options;
+    change(options);
+    EXPECT_THAT(options.Validate(), StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr(flag))) << flag;
+    EXPECT_THAT(Server::Start(options).status(), StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr(flag)));
+  }
+}
+
+TEST(ServerOptionsTest, SyncLevelsParseAndOthersAreRefused) {
+  EXPECT_EQ(ParseSynchronous("normal").value(), storage::Synchronous::kNormal);
+  EXPECT_EQ(ParseSynchronous("full").value(), storage::Synchronous::kFull);
+  EXPECT_THAT(ParseSynchronous("off").status(),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("--sync: 'off'")));
 }
 
 }  // namespace

@@ -36,7 +36,7 @@ TEST(AdaptToOptionsTest, EveryFieldBeyondThePaperReachesItsOption) {
   p.set_gamma(0.25f);
   p.set_inner_steps_zero(true);
   p.set_scale_free_gamma(true);
-  p.set_lambda(0.75f);
+  p.set_test_gradient_weight(0.75f);
   p.set_kl_weight(0.125f);
   p.set_min_effective_sample_size(40.0f);
   p.set_objective(v1::MATCH_OBJECTIVE_DIRECTION);
@@ -81,6 +81,10 @@ TEST(AdaptToOptionsTest, RefusesBadValuesNamingTheField) {
   p.set_state_precision(v1::STATE_PRECISION_BFLOAT16);
   EXPECT_THAT(ToOptions(p, v1::ADAPT_METHOD_WEIGHTED),
               StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("min_effective_sample_size")));
+  p = v1::AdaptParameters();
+  p.set_test_gradient_weight(-0.5f);
+  EXPECT_THAT(ToOptions(p, v1::ADAPT_METHOD_WEIGHTED),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("parameters.test_gradient_weight")));
   EXPECT_THAT(ToOptions(v1::AdaptParameters(), static_cast<v1::AdaptMethod>(42)),
               StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("method")));
 }

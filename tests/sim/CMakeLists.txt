@@ -16,11 +16,6 @@ add_dependencies(sim_record_test metaadapt-server)
 metaadapt_test(sim_trial_test SOURCES trial_test.cc LIBS metaadapt::sim_cli metaadapt::client_lib)
 add_dependencies(sim_trial_test metaadapt-server)
 
-# Steps per second with rendering and observations, on one core: a plain
-# executable, not a ctest test (it prints figures, it does not assert).
-add_executable(sim_bench ${CMAKE_SOURCE_DIR}/tests/bench/sim_bench.cc)
-target_link_libraries(sim_bench PRIVATE metaadapt::sim metaadapt::warnings)
-
 # The experiment runner: config validation, and the tiny scale end to end
 # (the metaadapt-sim binary against the real server).
 metaadapt_test(experiment_test SOURCES experiment_test.cc LIBS metaadapt::experiment)

@@ -29,10 +29,16 @@ MATCHER_P2(StatusIs, code, message_matcher, "") {
          ::testing::Matches(message_matcher)(std::string(status.message()));
 }
 
+// EXPECT_OK's check: the status is evaluated once (the argument may have
+// effects, such as a future's get()), and printed on failure.
+inline ::testing::AssertionResult IsOk(const char* expr, const absl::Status& status) {
+  if (status.ok()) return ::testing::AssertionSuccess();
+  return ::testing::AssertionFailure() << expr << " is " << status;
+}
+
 }  // namespace metaadapt::testing
 
-#define EXPECT_OK(expr) EXPECT_TRUE(::metaadapt::testing::ToAbsl(expr).ok()) \
-  << ::metaadapt::testing::ToAbsl(expr)
+#define EXPECT_OK(expr) EXPECT_PRED_FORMAT1(::metaadapt::testing::IsOk, ::metaadapt::testing::ToAbsl(expr))
 #define ASSERT_OK(expr)                                          \
   do {                                                           \
     const ::absl::Status _s = ::metaadapt::testing::ToAbsl(expr); \

@@ -1,1 +1,0 @@
-# populated below
