@@ -34,6 +34,9 @@ find_package(absl CONFIG REQUIRED)
 find_package(Eigen3 3.4 CONFIG REQUIRED)
 find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs)
 find_package(SQLite3 REQUIRED)
+# OpenSSL (Debian: libssl-dev): checking TLS certificates and keys, and
+# hashing tokens.
+find_package(OpenSSL REQUIRED)
 # libspng (Debian: libspng-dev) ships a pkg-config file, no CMake package.
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(SPNG REQUIRED IMPORTED_TARGET spng)

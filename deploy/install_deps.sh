@@ -6,7 +6,7 @@ set -euo pipefail
 packages=(
   build-essential cmake pkg-config
   libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler grpc-proto
-  libeigen3-dev libopencv-dev libabsl-dev libsqlite3-dev sqlite3 libspng-dev
+  libeigen3-dev libopencv-dev libabsl-dev libsqlite3-dev sqlite3 libspng-dev libssl-dev openssl
   libgtest-dev libgmock-dev libbenchmark-dev
   python3-matplotlib
   python3-protobuf python3-grpcio

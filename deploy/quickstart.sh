@@ -22,7 +22,7 @@ db=${METAADAPT_DB:-var/metaadapt.db}
 port_file=var/server.port
 rm -f "$port_file"
 
-"$bin/server/metaadapt-server" --listen=127.0.0.1:0 --db="$db" --port_file="$port_file" &
+"$bin/server/metaadapt-server" --listen=127.0.0.1:0 --insecure --db="$db" --port_file="$port_file" &
 server_pid=$!
 trap 'kill -TERM $server_pid 2>/dev/null || true' EXIT
 

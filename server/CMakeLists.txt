@@ -8,6 +8,7 @@ add_library(metaadapt_server_lib STATIC
   jobs/weights_report.cc
   jobs/world_model_jobs.cc
   jobs/world_model_store.cc
+  security/tls.cc
   service/demonstration_service.cc
   service/episode_registry.cc
   service/record_session.cc
@@ -27,7 +28,7 @@ add_library(metaadapt::server_lib ALIAS metaadapt_server_lib)
 target_include_directories(metaadapt_server_lib PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(metaadapt_server_lib
   PUBLIC metaadapt::common metaadapt::learning metaadapt::world_model metaadapt::proto metaadapt::health_proto gRPC::grpc++
-         gRPC::grpc++_reflection SQLite::SQLite3 absl::synchronization absl::flat_hash_map
+         gRPC::grpc++_reflection SQLite::SQLite3 OpenSSL::SSL OpenSSL::Crypto absl::synchronization absl::flat_hash_map
          absl::flat_hash_set absl::time Threads::Threads
   PRIVATE metaadapt::warnings)
 

@@ -110,7 +110,37 @@ absl::Status ServerOptions::Validate() const {
         absl::StrCat("--max_message_bytes: ", max_message_bytes, " is below the minimum of 1024"));
   }
   if (db_path.empty()) return absl::InvalidArgumentError("--db: empty");
+  const bool has_tls = !tls.cert_path.empty() || !tls.key_path.empty();
+  if (tls.cert_path.empty() != tls.key_path.empty()) {
+    return absl::InvalidArgumentError(absl::StrCat(tls.cert_path.empty() ? "--tls_cert" : "--tls_key",
+                                                   ": --tls_cert and --tls_key go together"));
+  }
+  if (!tls.client_ca_path.empty() && !has_tls) {
+    return absl::InvalidArgumentError("--tls_client_ca: mutual TLS needs --tls_cert and --tls_key");
+  }
+  if (has_tls && (insecure || insecure_remote)) {
+    return absl::InvalidArgumentError("--insecure: contradicts --tls_cert and --tls_key");
+  }
+  if (!has_tls && !insecure && !insecure_remote) {
+    return absl::InvalidArgumentError(
+        "--tls_cert: no TLS certificate given; give --tls_cert and --tls_key, or --insecure for "
+        "plaintext on a loopback address");
+  }
+  if (!has_tls && !insecure_remote) {
+    ASSIGN_OR_RETURN(const ListenAddress address, ParseListenAddress(listen));
+    if (!IsLoopbackHost(address.host)) {
+      return absl::InvalidArgumentError(absl::StrCat(
+          "--insecure: plaintext only on a loopback address, not '", address.host,
+          "' (anyone who reaches it could read and delete demonstrations); use TLS, or "
+          "--insecure_allow_remote to force it"));
+    }
+  }
   return absl::OkStatus();
+}
+
+absl::Status Server::ReloadTls() {
+  if (tls_ == nullptr) return absl::FailedPreconditionError("the server runs without TLS");
+  return tls_->Reload();
 }
 
 absl::StatusOr<storage::Synchronous> ParseSynchronous(absl::string_view sync) {
@@ -166,7 +196,12 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
     }
   }
   grpc::ServerBuilder builder;
-  builder.AddListeningPort(options.listen, grpc::InsecureServerCredentials(), &server->port_);
+  std::shared_ptr<grpc::ServerCredentials> credentials = grpc::InsecureServerCredentials();
+  if (!options.tls.cert_path.empty()) {
+    ASSIGN_OR_RETURN(server->tls_, security::TlsServer::Create(options.tls, options.db_path + ".tls"));
+    credentials = server->tls_->credentials();
+  }
+  builder.AddListeningPort(options.listen, credentials, &server->port_);
   // gRPC sets SO_REUSEPORT by default, which lets a second server bind the
   // same port and take half of the new connections to another database.
   builder.AddChannelArgument(GRPC_ARG_ALLOW_REUSEPORT, 0);

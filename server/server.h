@@ -17,6 +17,7 @@
 #include "server/jobs/policy_store.h"
 #include "server/jobs/state_cache.h"
 #include "server/jobs/world_model_store.h"
+#include "server/security/tls.h"
 #include "server/service/demonstration_service.h"
 #include "server/service/model_service.h"
 #include "server/service/training_service.h"
@@ -43,9 +44,17 @@ struct ServerOptions {
   // Training and adaptation jobs running at once, and the helper threads
   // each job's kernels use besides its own.
   jobs::JobManagerOptions jobs;
+  // TLS on the port (security/tls.h): cert and key, and a client CA for
+  // mutual TLS. Without them the server needs `insecure`, and plaintext is
+  // then refused on an address other machines can reach unless
+  // `insecure_remote` forces it too.
+  security::TlsFiles tls;
+  bool insecure = false;
+  bool insecure_remote = false;
 
   // INVALID_ARGUMENT naming the flag (--listen, --read_ahead_bytes,
-  // --job_workers, --job_threads, --max_message_bytes) and the reason.
+  // --job_workers, --job_threads, --max_message_bytes, --db, the TLS
+  // flags, --insecure) and the reason.
   absl::Status Validate() const;
 };
 
@@ -78,6 +87,12 @@ class Server {
   // UNAVAILABLE after their queued writes commit, stop gRPC, close the store.
   // Idempotent; thread safe.
   void Shutdown();
+  // SIGHUP: reads the TLS certificate and key (and client CA) again; new
+  // connections use them within about a second, open streams keep theirs.
+  // On a bad file the pair in use stays and the status says why.
+  // FAILED_PRECONDITION if the server runs in plaintext.
+  absl::Status ReloadTls();
+  bool tls() const { return tls_ != nullptr; }
 
  private:
   Server() = default;
@@ -93,6 +108,7 @@ class Server {
   std::unique_ptr<jobs::StateCache> state_cache_;  // uses world_models_
   std::unique_ptr<service::TrainingServiceImpl> training_;
   std::unique_ptr<service::ModelServiceImpl> models_;
+  std::unique_ptr<security::TlsServer> tls_;  // null: plaintext
   std::unique_ptr<grpc::Server> grpc_server_;
   absl::Mutex mu_;
   bool shut_down_ ABSL_GUARDED_BY(mu_) = false;

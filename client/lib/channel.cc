@@ -1,6 +1,8 @@
 #include "client/lib/channel.h"
 
 #include <algorithm>
+#include <fstream>
+#include <sstream>
 #include <limits>
 
 #include "absl/strings/str_cat.h"
@@ -18,7 +20,33 @@ std::shared_ptr<grpc::ChannelCredentials> CredentialsOf(const ChannelOptions& op
   return options.credentials ? options.credentials : grpc::InsecureChannelCredentials();
 }
 
+absl::StatusOr<std::string> ReadPem(const std::string& path, const char* flag) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) return absl::InvalidArgumentError(absl::StrCat(flag, ": cannot read '", path, "'"));
+  std::stringstream bytes;
+  bytes << in.rdbuf();
+  return bytes.str();
+}
+
 }  // namespace
+
+absl::StatusOr<std::shared_ptr<grpc::ChannelCredentials>> ClientCredentials(const TlsClientFiles& files) {
+  if (files.ca_path.empty() && files.cert_path.empty() && files.key_path.empty()) return nullptr;
+  if (files.cert_path.empty() != files.key_path.empty()) {
+    return absl::InvalidArgumentError(absl::StrCat(files.cert_path.empty() ? "--tls_cert" : "--tls_key",
+                                                   ": --tls_cert and --tls_key go together"));
+  }
+  grpc::SslCredentialsOptions ssl;
+  // Without --tls_ca the system's roots verify the server.
+  if (!files.ca_path.empty()) {
+    ASSIGN_OR_RETURN(ssl.pem_root_certs, ReadPem(files.ca_path, "--tls_ca"));
+  }
+  if (!files.cert_path.empty()) {
+    ASSIGN_OR_RETURN(ssl.pem_cert_chain, ReadPem(files.cert_path, "--tls_cert"));
+    ASSIGN_OR_RETURN(ssl.pem_private_key, ReadPem(files.key_path, "--tls_key"));
+  }
+  return grpc::SslCredentials(ssl);
+}
 
 absl::StatusOr<v1::ServerInfo> GetServerInfo(const std::string& target,
                                              const ChannelOptions& options) {

@@ -33,6 +33,20 @@ struct ChannelOptions {
   absl::Duration timeout = absl::Seconds(10);
 };
 
+// A client's TLS files: the CA bundle that signed the server's certificate,
+// and for mutual TLS the client's own certificate chain and key. All empty:
+// plaintext.
+struct TlsClientFiles {
+  std::string ca_path;
+  std::string cert_path;
+  std::string key_path;
+};
+
+// Credentials from the files (nullptr when all are empty: plaintext).
+// INVALID_ARGUMENT naming --tls_ca, --tls_cert or --tls_key when a file
+// cannot be read, or a certificate comes without its key.
+absl::StatusOr<std::shared_ptr<grpc::ChannelCredentials>> ClientCredentials(const TlsClientFiles& files);
+
 // The server's ServerInfo, over a short-lived channel.
 absl::StatusOr<v1::ServerInfo> GetServerInfo(const std::string& target,
                                              const ChannelOptions& options = {});

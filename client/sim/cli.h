@@ -20,6 +20,7 @@
 
 #include <opencv2/core.hpp>
 
+#include "client/lib/channel.h"
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "client/sim/rollout.h"
@@ -51,6 +52,7 @@ struct CliOptions {
   // record-expert: metaadapt-server address; the split to record when no
   // --task is given ("train" or "test"); a prefix for episode ids.
   std::string server;
+  client::ChannelOptions channel;  // TLS credentials (default plaintext)
   std::string split;
   std::string episode_prefix;
   // record, trial: the trial index of agent-driven episodes.

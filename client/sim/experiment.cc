@@ -399,7 +399,7 @@ class Runner {
       // The run id line lets --resume find the run's server tasks.
       std::ofstream(out_.Path("config.textproto")) << kRunIdPrefix << options_.run_id << "\n" << text;
     }
-    ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> channel, client::ConnectToServer(options_.server));
+    ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> channel, client::ConnectToServer(options_.server, options_.channel));
     training_ = v1::TrainingService::NewStub(channel);
     models_ = v1::ModelService::NewStub(channel);
     demos_ = v1::DemonstrationService::NewStub(channel);

@@ -47,6 +47,7 @@
 #include <string>
 #include <vector>
 
+#include "client/lib/channel.h"
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "client/sim/simulator.h"
@@ -72,8 +73,10 @@ absl::Status RestrictExperiment(const std::string& seeds, const std::string& tes
                                 ExperimentConfig* config);
 
 struct ExperimentOptions {
-  // metaadapt-server host:port.
+  // metaadapt-server host:port, and the channel's credentials (default
+  // plaintext).
   std::string server;
+  client::ChannelOptions channel;
   // Where the outputs go (created if missing; existing files are replaced).
   std::string out_dir;
   // The plotting interpreter (needs matplotlib) and script; empty script:

@@ -14,6 +14,7 @@
 
 #include <opencv2/core.hpp>
 
+#include "client/lib/channel.h"
 #include "absl/flags/flag.h"
 #include "common/flags.h"
 #include "absl/flags/parse.h"
@@ -34,6 +35,9 @@ ABSL_FLAG(std::string, driver, "expert",
 ABSL_FLAG(bool, supervise, true, "rollout: let the expert take over in vulnerable states");
 ABSL_FLAG(std::string, out, "contact_sheet.png", "render: output PNG");
 ABSL_FLAG(int, frames, 4, "render: sample frames per task");
+ABSL_FLAG(std::string, tls_ca, "", "record, trial, experiment: PEM CA bundle that signed the server's certificate (TLS)");
+ABSL_FLAG(std::string, tls_cert, "", "record, trial, experiment: PEM client certificate chain (mutual TLS)");
+ABSL_FLAG(std::string, tls_key, "", "record, trial, experiment: PEM private key of --tls_cert (mutual TLS)");
 ABSL_FLAG(std::string, server, "", "record, record-expert, trial: metaadapt-server host:port");
 ABSL_FLAG(std::string, split, "", "record-expert: record every task of this split (train, test)");
 ABSL_FLAG(int, trial, 0, "record, trial: trial index of agent-driven episodes");
@@ -109,6 +113,13 @@ int main(int argc, char** argv) {
   options.frames_per_task = absl::GetFlag(FLAGS_frames);
   options.progress_seconds = absl::GetFlag(FLAGS_progress_seconds);
   options.server = absl::GetFlag(FLAGS_server);
+  absl::StatusOr<std::shared_ptr<grpc::ChannelCredentials>> credentials = metaadapt::client::ClientCredentials(
+      {absl::GetFlag(FLAGS_tls_ca), absl::GetFlag(FLAGS_tls_cert), absl::GetFlag(FLAGS_tls_key)});
+  if (!credentials.ok()) {
+    std::cerr << "metaadapt-sim: " << credentials.status().message() << "\n";
+    return 2;
+  }
+  options.channel.credentials = *credentials;
   options.split = absl::GetFlag(FLAGS_split);
   options.episode_prefix = absl::GetFlag(FLAGS_episode_prefix);
   options.trial = absl::GetFlag(FLAGS_trial);
@@ -140,12 +151,14 @@ int main(int argc, char** argv) {
          sim.name = config->simulator();
          sim.tasks_file = config->tasks_file().empty() ? options.tasks_path : config->tasks_file();
          sim.server = options.server;
+         sim.channel = options.channel;
          sim.max_steps = config->max_steps();
          absl::StatusOr<std::unique_ptr<metaadapt::sim::Simulator>> simulator =
              metaadapt::sim::MakeSimulator(sim);
          if (!simulator.ok()) return simulator.status();
          metaadapt::sim::ExperimentOptions run;
          run.server = options.server;
+         run.channel = options.channel;
          run.out_dir = absl::GetFlag(FLAGS_results);
          if (run.out_dir.empty()) run.out_dir = "results/" + config->name();
          run.python = absl::GetFlag(FLAGS_python);

@@ -101,11 +101,12 @@ absl::StatusOr<std::vector<RecordedEpisode>> RecordEpisodes(const CliOptions& op
   if (plan.driver == nullptr) return absl::InvalidArgumentError("RecordEpisodes: no driver");
   if (plan.tasks.empty()) return absl::InvalidArgumentError("RecordEpisodes: no tasks");
   if (options.episodes < 1) return absl::InvalidArgumentError("--episodes must be >= 1");
-  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> stub_channel, client::ConnectToServer(options.server));
+  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> stub_channel, client::ConnectToServer(options.server, options.channel));
   auto stub = v1::DemonstrationService::NewStub(stub_channel);
   for (const TaskSpec& t : plan.tasks) RETURN_IF_ERROR(EnsureServerTask(*stub, t));
   client::RecorderOptions recorder_options;
   recorder_options.target = options.server;
+  recorder_options.credentials = options.channel.credentials;
   ASSIGN_OR_RETURN(std::unique_ptr<client::Recorder> recorder,
                    client::Recorder::Create(recorder_options));
   ServerSink server_sink(recorder.get(), plan.sink);
@@ -242,7 +243,7 @@ absl::StatusOr<TrialResult> RunTrialEpisodes(const CliOptions& options, std::ost
   ASSIGN_OR_RETURN(std::vector<TaskSpec> all, LoadTasks(options));
   ASSIGN_OR_RETURN(TaskSpec task, FindTask(all, options.task));
 
-  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> models_channel, client::ConnectToServer(options.server));
+  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> models_channel, client::ConnectToServer(options.server, options.channel));
 
   auto models = v1::ModelService::NewStub(models_channel);
   ASSIGN_OR_RETURN(v1::Policy policy, FetchTrialPolicy(*models, options));

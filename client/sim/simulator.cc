@@ -77,6 +77,7 @@ class CarRacingSimulator : public Simulator {
   CliOptions Cli(int episodes) const {
     CliOptions cli;
     cli.server = options_.server;
+    cli.channel = options_.channel;
     cli.episodes = episodes;
     cli.max_steps = options_.max_steps;
     cli.progress_seconds = 0;

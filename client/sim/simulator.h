@@ -24,6 +24,7 @@
 #include <string>
 #include <vector>
 
+#include "client/lib/channel.h"
 #include "absl/status/statusor.h"
 #include "metaadapt/v1/demonstration.pb.h"
 #include "metaadapt/v1/model.pb.h"
@@ -114,8 +115,10 @@ struct SimulatorOptions {
   std::string name = "car-racing";
   // The simulator's task file (empty: its default).
   std::string tasks_file;
-  // metaadapt-server host:port, for recording.
+  // metaadapt-server host:port, for recording, and the channel's
+  // credentials (default plaintext).
   std::string server;
+  client::ChannelOptions channel;
   // Episode length limit (0: the simulator's).
   int max_steps = 0;
   // Episodes that are not recorded run on up to this many threads.

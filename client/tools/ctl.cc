@@ -99,24 +99,26 @@ absl::StatusOr<v1::PolicyOptimizer> ParseOptimizer(absl::string_view optimizer) 
   return absl::InvalidArgumentError(absl::StrCat("--optimizer: '", optimizer, "' is not sgd or adam"));
 }
 
-absl::Status Wait(const std::string& target, absl::Duration timeout) {
-  auto channel = grpc::CreateChannel(target, grpc::InsecureChannelCredentials());
+absl::Status Wait(const Target& target, absl::Duration timeout) {
+  auto channel = grpc::CreateChannel(
+      target.address, target.channel.credentials ? target.channel.credentials : grpc::InsecureChannelCredentials());
   if (!channel->WaitForConnected(absl::ToChronoTime(absl::Now() + timeout))) {
-    return absl::UnavailableError(absl::StrCat("no server at ", target, " after ",
+    return absl::UnavailableError(absl::StrCat("no server at ", target.address, " after ",
                                                absl::FormatDuration(timeout)));
   }
   return absl::OkStatus();
 }
 
-absl::Status Demo(const std::string& target, int episodes, int steps) {
-  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> stub_channel, client::ConnectToServer(target));
+absl::Status Demo(const Target& target, int episodes, int steps) {
+  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> stub_channel, client::ConnectToServer(target.address, target.channel));
   auto stub = v1::DemonstrationService::NewStub(stub_channel);
   const std::vector<std::pair<std::string, v1::Split>> tasks = {
       {"demo-train-a", v1::SPLIT_TRAIN}, {"demo-train-b", v1::SPLIT_TRAIN}, {"demo-test", v1::SPLIT_TEST}};
   for (const auto& [name, split] : tasks) RETURN_IF_ERROR(EnsureTask(*stub, name, split));
 
   client::RecorderOptions options;
-  options.target = target;
+  options.target = target.address;
+  options.credentials = target.channel.credentials;
   ASSIGN_OR_RETURN(std::unique_ptr<client::Recorder> recorder, client::Recorder::Create(options));
   const absl::Time start = absl::Now();
   const std::string run = absl::StrCat(absl::ToUnixMillis(start));
@@ -157,8 +159,8 @@ absl::Status Demo(const std::string& target, int episodes, int steps) {
   return absl::OkStatus();
 }
 
-absl::Status Stats(const std::string& target) {
-  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> stub_channel, client::ConnectToServer(target));
+absl::Status Stats(const Target& target) {
+  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> stub_channel, client::ConnectToServer(target.address, target.channel));
   auto stub = v1::DemonstrationService::NewStub(stub_channel);
   grpc::ClientContext context;
   v1::GetStatsResponse stats;
@@ -170,8 +172,8 @@ absl::Status Stats(const std::string& target) {
 // Three TRAIN tasks whose inputs overlap but whose labelling rules differ,
 // and a TEST task that follows the first rule (PAPER.md section 6, claim 1's
 // setting without the noise): the weights should find the first task.
-absl::Status AdaptDemo(const std::string& target) {
-  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> channel, client::ConnectToServer(target));
+absl::Status AdaptDemo(const Target& target) {
+  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> channel, client::ConnectToServer(target.address, target.channel));
   auto demos = v1::DemonstrationService::NewStub(channel);
   auto training = v1::TrainingService::NewStub(channel);
   auto models = v1::ModelService::NewStub(channel);
@@ -181,7 +183,8 @@ absl::Status AdaptDemo(const std::string& target) {
   for (const std::string& name : train) RETURN_IF_ERROR(EnsureTask(*demos, name, v1::SPLIT_TRAIN));
   RETURN_IF_ERROR(EnsureTask(*demos, test, v1::SPLIT_TEST));
   client::RecorderOptions options;
-  options.target = target;
+  options.target = target.address;
+  options.credentials = target.channel.credentials;
   ASSIGN_OR_RETURN(std::unique_ptr<client::Recorder> recorder, client::Recorder::Create(options));
   std::mt19937 rng(42);
   std::normal_distribution<float> n(0, 1);
@@ -266,8 +269,8 @@ absl::Status AdaptDemo(const std::string& target) {
   return PrintWeights(*models, test);
 }
 
-absl::Status Tasks(const std::string& target) {
-  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> stub_channel, client::ConnectToServer(target));
+absl::Status Tasks(const Target& target) {
+  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> stub_channel, client::ConnectToServer(target.address, target.channel));
   auto stub = v1::DemonstrationService::NewStub(stub_channel);
   grpc::ClientContext context;
   v1::ListTasksResponse tasks;
@@ -276,8 +279,8 @@ absl::Status Tasks(const std::string& target) {
   return absl::OkStatus();
 }
 
-absl::Status TrainWorldModel(const std::string& target, const v1::TrainWorldModelRequest& request) {
-  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> training_channel, client::ConnectToServer(target));
+absl::Status TrainWorldModel(const Target& target, const v1::TrainWorldModelRequest& request) {
+  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> training_channel, client::ConnectToServer(target.address, target.channel));
   auto training = v1::TrainingService::NewStub(training_channel);
   grpc::ClientContext context;
   auto reader = training->TrainWorldModel(&context, request);
@@ -309,8 +312,8 @@ absl::Status TrainWorldModel(const std::string& target, const v1::TrainWorldMode
   return absl::OkStatus();
 }
 
-absl::Status WorldModel(const std::string& target, int64_t version, const std::string& sheet_path) {
-  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> models_channel, client::ConnectToServer(target));
+absl::Status WorldModel(const Target& target, int64_t version, const std::string& sheet_path) {
+  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> models_channel, client::ConnectToServer(target.address, target.channel));
   auto models = v1::ModelService::NewStub(models_channel);
   std::string sheet;
   ASSIGN_OR_RETURN(v1::WorldModel model, client::FetchWorldModel(*models, version,
@@ -328,8 +331,8 @@ absl::Status WorldModel(const std::string& target, int64_t version, const std::s
   return absl::OkStatus();
 }
 
-absl::Status TrainPolicy(const std::string& target, const v1::TrainPolicyRequest& request) {
-  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> channel, client::ConnectToServer(target));
+absl::Status TrainPolicy(const Target& target, const v1::TrainPolicyRequest& request) {
+  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> channel, client::ConnectToServer(target.address, target.channel));
   auto training = v1::TrainingService::NewStub(channel);
   grpc::ClientContext context;
   auto reader = training->TrainPolicy(&context, request);
@@ -353,8 +356,8 @@ absl::Status TrainPolicy(const std::string& target, const v1::TrainPolicyRequest
   return absl::OkStatus();
 }
 
-absl::Status Adapt(const std::string& target, const v1::AdaptRequest& request) {
-  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> channel, client::ConnectToServer(target));
+absl::Status Adapt(const Target& target, const v1::AdaptRequest& request) {
+  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> channel, client::ConnectToServer(target.address, target.channel));
   auto training = v1::TrainingService::NewStub(channel);
   auto models = v1::ModelService::NewStub(channel);
   const std::string& test = request.test_task();

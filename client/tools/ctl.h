@@ -1,6 +1,6 @@
 // metaadapt-ctl's commands as a library: small operator commands over the
 // real API, for scripts (deploy/quickstart.sh) and for people without
-// grpcurl. Each connects to `target` (host:port), prints its result to
+// grpcurl. Each connects to `target`, prints its result to
 // stdout and returns the first error (an RPC's status, converted). The
 // binary (ctl_main.cc) only turns flags into these arguments.
 //
@@ -15,30 +15,38 @@
 #include "absl/status/statusor.h"
 #include "absl/strings/string_view.h"
 #include "absl/time/time.h"
+#include "client/lib/channel.h"
 #include "metaadapt/v1/demonstration.grpc.pb.h"
 #include "metaadapt/v1/model.grpc.pb.h"
 #include "metaadapt/v1/training.grpc.pb.h"
 
 namespace metaadapt::ctl {
 
+// The server to talk to: host:port, and the channel's credentials (TLS or
+// plaintext) and timeout.
+struct Target {
+  std::string address;
+  client::ChannelOptions channel;
+};
+
 // Waits until the server accepts connections (UNAVAILABLE after timeout).
-absl::Status Wait(const std::string& target, absl::Duration timeout);
+absl::Status Wait(const Target& target, absl::Duration timeout);
 // Records `episodes` synthetic PNG episodes of `steps` steps on three demo
 // tasks, with one takeover each, and prints the committed rate.
-absl::Status Demo(const std::string& target, int episodes, int steps);
+absl::Status Demo(const Target& target, int episodes, int steps);
 // GetStats and ListTasks, as JSON.
-absl::Status Stats(const std::string& target);
-absl::Status Tasks(const std::string& target);
+absl::Status Stats(const Target& target);
+absl::Status Tasks(const Target& target);
 // theta* and an adaptation on synthetic feature vectors (task shift),
 // printing the progress and where the importance weights went.
-absl::Status AdaptDemo(const std::string& target);
+absl::Status AdaptDemo(const Target& target);
 // The jobs, following their progress; each prints what it published.
-absl::Status TrainWorldModel(const std::string& target, const v1::TrainWorldModelRequest& request);
-absl::Status TrainPolicy(const std::string& target, const v1::TrainPolicyRequest& request);
-absl::Status Adapt(const std::string& target, const v1::AdaptRequest& request);
+absl::Status TrainWorldModel(const Target& target, const v1::TrainWorldModelRequest& request);
+absl::Status TrainPolicy(const Target& target, const v1::TrainPolicyRequest& request);
+absl::Status Adapt(const Target& target, const v1::AdaptRequest& request);
 // A world model's header as JSON (version 0: the latest), and its
 // reconstruction sheet written to sheet_path if not empty.
-absl::Status WorldModel(const std::string& target, int64_t version, const std::string& sheet_path);
+absl::Status WorldModel(const Target& target, int64_t version, const std::string& sheet_path);
 
 // Flag values -> enums; INVALID_ARGUMENT naming the flag.
 absl::StatusOr<v1::AdaptMethod> ParseMethod(absl::string_view method);

@@ -25,11 +25,15 @@
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
 #include "absl/strings/str_split.h"
+#include "client/lib/channel.h"
 #include "client/tools/ctl.h"
 #include "common/flags.h"
 #include "common/status.h"
 
 ABSL_FLAG(std::string, server, "127.0.0.1:50051", "metaadapt-server address");
+ABSL_FLAG(std::string, tls_ca, "", "PEM CA bundle that signed the server's certificate (TLS)");
+ABSL_FLAG(std::string, tls_cert, "", "PEM client certificate chain (mutual TLS)");
+ABSL_FLAG(std::string, tls_key, "", "PEM private key of --tls_cert (mutual TLS)");
 ABSL_FLAG(int, timeout_s, 30, "wait: seconds to wait for the server");
 ABSL_FLAG(int, episodes, 3, "demo: episodes to record per task");
 ABSL_FLAG(int, steps, 200, "demo: steps per episode");
@@ -121,7 +125,7 @@ absl::StatusOr<v1::AdaptRequest> AdaptRequest() {
 }
 
 // nullopt for an unknown command.
-std::optional<absl::Status> Run(const std::string& command, const std::string& server) {
+std::optional<absl::Status> Run(const std::string& command, const ctl::Target& server) {
   if (command == "wait") return ctl::Wait(server, absl::Seconds(absl::GetFlag(FLAGS_timeout_s)));
   if (command == "demo") return ctl::Demo(server, absl::GetFlag(FLAGS_episodes), absl::GetFlag(FLAGS_steps));
   if (command == "stats") return ctl::Stats(server);
@@ -156,7 +160,15 @@ int main(int argc, char** argv) {
     return 2;
   }
   const std::string command = args[1];
-  const std::string server = absl::GetFlag(FLAGS_server);
+  metaadapt::ctl::Target server;
+  server.address = absl::GetFlag(FLAGS_server);
+  absl::StatusOr<std::shared_ptr<grpc::ChannelCredentials>> credentials = metaadapt::client::ClientCredentials(
+      {absl::GetFlag(FLAGS_tls_ca), absl::GetFlag(FLAGS_tls_cert), absl::GetFlag(FLAGS_tls_key)});
+  if (!credentials.ok()) {
+    std::fprintf(stderr, "metaadapt-ctl: %s\n", std::string(credentials.status().message()).c_str());
+    return 2;
+  }
+  server.channel.credentials = *credentials;
   const std::optional<absl::Status> ran = metaadapt::Run(command, server);
   if (!ran.has_value()) {
     std::fprintf(stderr, "metaadapt-ctl: unknown command '%s'\n", command.c_str());

@@ -31,3 +31,9 @@ add_test(NAME python_stubs_test
           ${Protobuf_PROTOC_EXECUTABLE} ${METAADAPT_GRPC_PYTHON_PLUGIN}
           ${PROJECT_SOURCE_DIR}/proto $<TARGET_FILE:metaadapt-server>)
 set_tests_properties(python_stubs_test PROPERTIES TIMEOUT 120)
+
+# TLS and mutual TLS on the real server, with certificates made by openssl
+# at test time, and the certificate swapped on SIGHUP.
+metaadapt_test(tls_test SOURCES tls_test.cc LIBS metaadapt::client_lib metaadapt::proto)
+add_dependencies(tls_test metaadapt-server metaadapt-ctl)
+target_compile_definitions(tls_test PRIVATE METAADAPT_CTL_BINARY="$<TARGET_FILE:metaadapt-ctl>")

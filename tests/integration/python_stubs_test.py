@@ -79,7 +79,7 @@ class StubsTest(unittest.TestCase):
         import grpc
         with tempfile.TemporaryDirectory(prefix="metaadapt-pyserver-") as d:
             port_file = os.path.join(d, "port")
-            server = subprocess.Popen([SERVER, "--listen=127.0.0.1:0", f"--db={d}/db.sqlite",
+            server = subprocess.Popen([SERVER, "--listen=127.0.0.1:0", "--insecure", f"--db={d}/db.sqlite",
                                        f"--port_file={port_file}"],
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             try:

@@ -232,17 +232,43 @@ TEST_F(ServerLifecycleTest, HealthAnswersForEachServiceAndTurnsNotServingAtShutd
 }
 
 TEST_F(ServerLifecycleTest, TheStartupLineNamesTheHostAndAPlaintextListenerOffLoopbackWarns) {
-  ServerProcess loopback(METAADAPT_SERVER_BINARY, Db("a.sqlite"));
+  ServerProcess loopback(METAADAPT_SERVER_BINARY, Db("a.sqlite"));  // --insecure
   ASSERT_OK(loopback.Start());
   EXPECT_THAT(loopback.ReadLog(),
-              AllOf(HasSubstr(absl::StrCat("listening on 127.0.0.1:", loopback.port())),
-                    Not(HasSubstr("plaintext"))));
-  // All interfaces: bound, never connected to from anywhere but loopback.
-  ServerProcess everywhere(METAADAPT_SERVER_BINARY, Db("b.sqlite"), {"--listen=0.0.0.0:0"});
+              AllOf(HasSubstr(absl::StrCat("listening on 127.0.0.1:", loopback.port(), " (port ",
+                                           loopback.port(), ", plaintext")),
+                    Not(HasSubstr("listening in plaintext"))));
+  // All interfaces, forced: bound, never connected to from anywhere but
+  // loopback.
+  ServerProcess everywhere(METAADAPT_SERVER_BINARY, Db("b.sqlite"),
+                           {"--listen=0.0.0.0:0", "--insecure_allow_remote"});
   ASSERT_OK(everywhere.Start());
   EXPECT_THAT(everywhere.ReadLog(),
               AllOf(HasSubstr(absl::StrCat("listening on 0.0.0.0:", everywhere.port())),
                     HasSubstr("listening in plaintext on 0.0.0.0:")));
+}
+
+// Plaintext only when asked for, and off loopback only when forced: flag
+// errors exit with status 2 and one line naming the flag.
+TEST_F(ServerLifecycleTest, PlaintextNeedsInsecureAndOffLoopbackAlsoItsForcingFlag) {
+  const std::vector<std::pair<std::vector<std::string>, std::string>> cases = {
+      {{"--tls_key=/nonexistent"}, "--tls_cert: --tls_cert and --tls_key go together"},
+      {{"--insecure", "--listen=0.0.0.0:0"}, "--insecure: plaintext only on a loopback address"},
+      {{"--insecure", "--tls_client_ca=/x"}, "--tls_client_ca: mutual TLS needs"},
+  };
+  for (size_t i = 0; i < cases.size(); ++i) {
+    ServerProcess server(METAADAPT_SERVER_BINARY, Db(absl::StrCat("flags-", i)), cases[i].first);
+    ASSERT_FALSE(server.Start().ok()) << server.ReadLog();
+    EXPECT_EQ(server.exit_status(), 2) << server.ReadLog();
+    const std::vector<std::string> lines = RefusalLines(server.ReadLog());
+    ASSERT_EQ(lines.size(), 1u) << server.ReadLog();
+    EXPECT_THAT(lines[0], HasSubstr(cases[i].second));
+  }
+  // Neither TLS nor --insecure: the binary itself, without the test's default.
+  const std::string out = Output(absl::StrCat("{ ", METAADAPT_SERVER_BINARY, " --listen=127.0.0.1:0 --db=",
+                                              Db("none"), " 2>&1; echo exit=$?; }"));
+  EXPECT_THAT(out, AllOf(HasSubstr("metaadapt-server: --tls_cert: no TLS certificate given"),
+                         HasSubstr("exit=2")));
 }
 
 TEST_F(ServerLifecycleTest, StepsPerTransactionCountsOnlyTransactionsThatWroteSteps) {

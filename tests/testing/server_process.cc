@@ -49,6 +49,12 @@ absl::Status ServerProcess::Start() {
   std::vector<std::string> args = {binary_, "--listen=127.0.0.1:0", "--db=" + db_path_,
                                    "--port_file=" + port_file_};
   args.insert(args.end(), extra_args_.begin(), extra_args_.end());
+  // Plaintext on loopback unless the test serves TLS (or sets the mode).
+  bool mode_given = false;
+  for (const std::string& a : extra_args_) {
+    mode_given |= a.rfind("--tls_", 0) == 0 || a.rfind("--insecure", 0) == 0;
+  }
+  if (!mode_given) args.push_back("--insecure");
   std::vector<char*> argv;
   for (std::string& a : args) argv.push_back(a.data());
   argv.push_back(nullptr);
@@ -81,7 +87,7 @@ absl::Status ServerProcess::Start() {
     int port = 0;
     if (in >> port && port > 0) {
       port_ = port;
-      auto channel = grpc::CreateChannel(address(), grpc::InsecureChannelCredentials());
+      auto channel = grpc::CreateChannel(address(), credentials_ ? credentials_ : grpc::InsecureChannelCredentials());
       if (channel->WaitForConnected(std::chrono::system_clock::now() + std::chrono::seconds(10))) {
         return absl::OkStatus();
       }
@@ -107,6 +113,10 @@ absl::StatusOr<int> ServerProcess::Stop() {
   }
   Kill();
   return absl::DeadlineExceededError("metaadapt-server did not stop within 30 s of SIGTERM");
+}
+
+void ServerProcess::Signal(int signal_number) {
+  if (pid_ > 0) ::kill(pid_, signal_number);
 }
 
 void ServerProcess::Kill() {

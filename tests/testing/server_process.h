@@ -8,8 +8,11 @@
 
 #include <sys/types.h>
 
+#include <memory>
 #include <string>
 #include <vector>
+
+#include <grpcpp/security/credentials.h>
 
 #include "absl/status/statusor.h"
 
@@ -29,8 +32,16 @@ class ServerProcess {
   ~ServerProcess();  // kills the process if still running
 
   // Starts and waits (up to 20 s) until the port is known and the server
-  // answers.
+  // answers. Without TLS flags in extra_args the server runs with
+  // --insecure (plaintext on loopback).
   absl::Status Start();
+  // What Start connects with to see the server answer (default plaintext;
+  // a TLS server needs credentials that trust it).
+  void set_credentials(std::shared_ptr<grpc::ChannelCredentials> credentials) {
+    credentials_ = std::move(credentials);
+  }
+  // Sends a signal (SIGHUP: reload TLS).
+  void Signal(int signal_number);
   // SIGTERM and wait; returns the exit code (0 for a clean shutdown).
   absl::StatusOr<int> Stop();
   // SIGKILL and wait: a crash.
@@ -53,6 +64,7 @@ class ServerProcess {
   pid_t pid_ = -1;
   int port_ = 0;
   int exit_status_ = -1;
+  std::shared_ptr<grpc::ChannelCredentials> credentials_;
 };
 
 }  // namespace metaadapt::testing

@@ -1,0 +1,223 @@
+// TLS on the real server: certificates made at test time with Debian's
+// openssl (a test CA, another CA, server and client certificates), then the
+// binary served with --tls_cert/--tls_key (and --tls_client_ca), clients
+// that trust it or not, with and without their own certificates, and a
+// certificate swapped on SIGHUP while a stream stays open.
+#include <csignal>
+#include <cstdio>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <sstream>
+#include <thread>
+
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+#include <grpcpp/grpcpp.h>
+
+#include "absl/strings/str_cat.h"
+#include "client/lib/channel.h"
+#include "metaadapt/v1/demonstration.grpc.pb.h"
+#include "metaadapt/v1/model.grpc.pb.h"
+#include "tests/integration/integration_util.h"
+#include "tests/testing/server_process.h"
+#include "tests/testing/status_matchers.h"
+
+namespace metaadapt::testing {
+namespace {
+
+using ::testing::HasSubstr;
+
+std::string ReadText(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  std::stringstream s;
+  s << in.rdbuf();
+  return s.str();
+}
+
+// Runs a shell command; true on exit status 0.
+bool Shell(const std::string& command) { return std::system((command + " >/dev/null 2>&1").c_str()) == 0; }
+
+class TlsTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    dir_ = MakeTempDir("metaadapt-tls");
+    ASSERT_FALSE(dir_.empty());
+    ASSERT_TRUE(MakeCa("ca")) << "openssl (Debian: openssl) is needed";
+    ASSERT_TRUE(MakeCa("other-ca"));
+    ASSERT_TRUE(MakeLeaf("server", "ca", true));
+    ASSERT_TRUE(MakeLeaf("server2", "other-ca", true));
+    ASSERT_TRUE(MakeLeaf("client", "ca", false));
+    ASSERT_TRUE(MakeLeaf("stranger", "other-ca", false));
+  }
+  void TearDown() override {
+    server_.reset();
+    std::filesystem::remove_all(dir_);
+  }
+
+  std::string Path(const std::string& name) const { return dir_ + "/" + name; }
+
+  // A self-signed CA: <name>.pem, <name>.key (EC P-256, quick to make).
+  bool MakeCa(const std::string& name) {
+    return Shell(absl::StrCat("openssl req -x509 -newkey ec -pkeyopt ec_paramgen_curve:prime256v1 -nodes -days 2",
+                            " -subj /CN=metaadapt-test-", name, " -keyout ", Path(name + ".key"), " -out ",
+                            Path(name + ".pem")));
+  }
+  // A certificate signed by `ca`: for the server (127.0.0.1, localhost) or
+  // a client.
+  bool MakeLeaf(const std::string& name, const std::string& ca, bool server) {
+    std::ofstream(Path(name + ".ext"))
+        << (server ? "subjectAltName=IP:127.0.0.1,DNS:localhost\nextendedKeyUsage=serverAuth\n"
+                   : "extendedKeyUsage=clientAuth\n");
+    return Shell(absl::StrCat("openssl req -newkey ec -pkeyopt ec_paramgen_curve:prime256v1 -nodes -subj /CN=",
+                            server ? "localhost" : name, " -keyout ", Path(name + ".key"), " -out ",
+                            Path(name + ".csr"))) &&
+           Shell(absl::StrCat("openssl x509 -req -days 2 -in ", Path(name + ".csr"), " -CA ", Path(ca + ".pem"),
+                            " -CAkey ", Path(ca + ".key"), " -CAcreateserial -extfile ", Path(name + ".ext"),
+                            " -out ", Path(name + ".pem")));
+  }
+
+  // Client credentials trusting `ca`, with the client certificate `cert`
+  // (empty: none).
+  std::shared_ptr<grpc::ChannelCredentials> Trusting(const std::string& ca, const std::string& cert = "") {
+    client::TlsClientFiles files;
+    files.ca_path = Path(ca + ".pem");
+    if (!cert.empty()) {
+      files.cert_path = Path(cert + ".pem");
+      files.key_path = Path(cert + ".key");
+    }
+    return client::ClientCredentials(files).value();
+  }
+
+  void StartServer(std::vector<std::string> flags, std::shared_ptr<grpc::ChannelCredentials> ready) {
+    server_ = std::make_unique<ServerProcess>(METAADAPT_SERVER_BINARY, Path("db.sqlite"), std::move(flags));
+    server_->set_credentials(std::move(ready));
+    ASSERT_OK(server_->Start());
+  }
+
+  // One GetServerInfo on a fresh connection (no subchannel shared with an
+  // earlier channel).
+  grpc::Status Call(std::shared_ptr<grpc::ChannelCredentials> credentials) {
+    grpc::ChannelArguments args;
+    args.SetInt(GRPC_ARG_USE_LOCAL_SUBCHANNEL_POOL, 1);
+    auto stub = v1::DemonstrationService::NewStub(grpc::CreateCustomChannel(server_->address(), credentials, args));
+    grpc::ClientContext context;
+    context.set_deadline(In(5));
+    v1::ServerInfo info;
+    return stub->GetServerInfo(&context, v1::GetServerInfoRequest(), &info);
+  }
+
+  std::string dir_;
+  std::unique_ptr<ServerProcess> server_;
+};
+
+TEST_F(TlsTest, TlsServesOnlyClientsThatTrustItsCertificate) {
+  StartServer({"--tls_cert=" + Path("server.pem"), "--tls_key=" + Path("server.key")}, Trusting("ca"));
+  EXPECT_THAT(server_->ReadLog(), HasSubstr(", TLS, db"));
+  EXPECT_OK(Call(Trusting("ca")));
+  EXPECT_EQ(Call(grpc::InsecureChannelCredentials()).error_code(), grpc::StatusCode::UNAVAILABLE)
+      << "plaintext to a TLS port";
+  EXPECT_EQ(Call(Trusting("other-ca")).error_code(), grpc::StatusCode::UNAVAILABLE)
+      << "a client that does not trust the server's CA";
+}
+
+TEST_F(TlsTest, MutualTlsRefusesClientsWithoutACertificateFromItsCa) {
+  StartServer({"--tls_cert=" + Path("server.pem"), "--tls_key=" + Path("server.key"),
+               "--tls_client_ca=" + Path("ca.pem")},
+              Trusting("ca", "client"));
+  EXPECT_THAT(server_->ReadLog(), HasSubstr(", mutual TLS, db"));
+  EXPECT_OK(Call(Trusting("ca", "client")));
+  EXPECT_EQ(Call(Trusting("ca")).error_code(), grpc::StatusCode::UNAVAILABLE) << "no client certificate";
+  EXPECT_EQ(Call(Trusting("ca", "stranger")).error_code(), grpc::StatusCode::UNAVAILABLE)
+      << "a client certificate from another CA";
+}
+
+TEST_F(TlsTest, AKeyThatIsNotTheCertificatesIsRefusedAtStartNamingTheFlag) {
+  ServerProcess server(METAADAPT_SERVER_BINARY, Path("db.sqlite"),
+                       {"--tls_cert=" + Path("server.pem"), "--tls_key=" + Path("client.key")});
+  ASSERT_FALSE(server.Start().ok());
+  EXPECT_EQ(server.exit_status(), 1);
+  EXPECT_THAT(server.ReadLog(), HasSubstr("metaadapt-server: --tls_key: is not the key of the first certificate"));
+  ServerProcess missing(METAADAPT_SERVER_BINARY, Path("db2.sqlite"),
+                        {"--tls_cert=" + Path("nope.pem"), "--tls_key=" + Path("server.key")});
+  ASSERT_FALSE(missing.Start().ok());
+  EXPECT_THAT(missing.ReadLog(), HasSubstr("--tls_cert: cannot read"));
+}
+
+// The operator replaces the certificate and key and sends SIGHUP: new
+// connections get the new certificate, the open stream stays, and a bad
+// file on a later SIGHUP keeps the certificate in use.
+TEST_F(TlsTest, SighupSwapsTheCertificateWithoutDroppingAnOpenStream) {
+  std::filesystem::copy_file(Path("server.pem"), Path("live.pem"));
+  std::filesystem::copy_file(Path("server.key"), Path("live.key"));
+  StartServer({"--tls_cert=" + Path("live.pem"), "--tls_key=" + Path("live.key")}, Trusting("ca"));
+
+  // An open stream on the old certificate: WatchPolicy waits for a version.
+  auto channel = grpc::CreateChannel(server_->address(), Trusting("ca"));
+  auto models = v1::ModelService::NewStub(channel);
+  grpc::ClientContext watch_context;
+  v1::WatchPolicyRequest watch;
+  auto watcher = models->WatchPolicy(&watch_context, watch);
+  ASSERT_TRUE(channel->WaitForConnected(In(10)));
+
+  std::filesystem::copy_file(Path("server2.pem"), Path("live.pem"), std::filesystem::copy_options::overwrite_existing);
+  std::filesystem::copy_file(Path("server2.key"), Path("live.key"), std::filesystem::copy_options::overwrite_existing);
+  server_->Signal(SIGHUP);
+  bool swapped = false;
+  for (int i = 0; i < 100 && !swapped; ++i) {  // bounded: 20 s
+    swapped = Call(Trusting("other-ca")).ok();
+    if (!swapped) std::this_thread::sleep_for(std::chrono::milliseconds(200));
+  }
+  ASSERT_TRUE(swapped) << server_->ReadLog();
+  EXPECT_EQ(Call(Trusting("ca")).error_code(), grpc::StatusCode::UNAVAILABLE) << "the old certificate is gone";
+  EXPECT_THAT(server_->ReadLog(), HasSubstr("SIGHUP: TLS certificate and key reloaded"));
+
+  // A half-written certificate: refused, the new pair stays in use.
+  std::ofstream(Path("live.pem"), std::ios::trunc) << "-----BEGIN CERTIFICATE-----\nnot base64\n";
+  server_->Signal(SIGHUP);
+  for (int i = 0; i < 100 && server_->ReadLog().find("TLS not reloaded") == std::string::npos; ++i) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(50));
+  }
+  EXPECT_THAT(server_->ReadLog(), HasSubstr("SIGHUP: TLS not reloaded, the certificate in use stays: "));
+  std::this_thread::sleep_for(std::chrono::milliseconds(1500));  // past a watcher refresh
+  EXPECT_OK(Call(Trusting("other-ca")));
+
+  // The stream opened before both reloads is still open: only our cancel
+  // ends it.
+  std::thread cancel([&] {
+    std::this_thread::sleep_for(std::chrono::milliseconds(300));
+    watch_context.TryCancel();
+  });
+  v1::Policy policy;
+  EXPECT_FALSE(watcher->Read(&policy));
+  cancel.join();
+  EXPECT_EQ(watcher->Finish().error_code(), grpc::StatusCode::CANCELLED);
+}
+
+// metaadapt-ctl takes --tls_ca (and --tls_cert, --tls_key) and talks TLS;
+// without them it cannot reach a TLS port.
+TEST_F(TlsTest, TheCtlToolSpeaksTlsWithItsFlags) {
+  StartServer({"--tls_cert=" + Path("server.pem"), "--tls_key=" + Path("server.key"),
+               "--tls_client_ca=" + Path("ca.pem")},
+              Trusting("ca", "client"));
+  auto run = [&](const std::string& flags) {
+    const std::string command = absl::StrCat("{ ", METAADAPT_CTL_BINARY, " tasks --server=", server_->address(), " ",
+                                             flags, " 2>&1; echo exit=$?; }");
+    std::string out;
+    FILE* pipe = ::popen(command.c_str(), "r");
+    char buffer[4096];
+    size_t n = 0;
+    while (pipe != nullptr && (n = std::fread(buffer, 1, sizeof(buffer), pipe)) > 0) out.append(buffer, n);
+    if (pipe != nullptr) ::pclose(pipe);
+    return out;
+  };
+  EXPECT_THAT(run(absl::StrCat("--tls_ca=", Path("ca.pem"), " --tls_cert=", Path("client.pem"),
+                               " --tls_key=", Path("client.key"))),
+              HasSubstr("exit=0"));
+  EXPECT_THAT(run(""), HasSubstr("exit=1"));
+  EXPECT_THAT(run(absl::StrCat("--tls_ca=", Path("ca.pem"), " --tls_cert=", Path("client.pem"))),
+              ::testing::AllOf(HasSubstr("--tls_key: --tls_cert and --tls_key go together"), HasSubstr("exit=2")));
+}
+
+}  // namespace
+}  // namespace metaadapt::testing
