@@ -6,6 +6,7 @@ set(METAADAPT_PROTOS
   metaadapt/v1/demonstration.proto
   metaadapt/v1/training.proto
   metaadapt/v1/model.proto
+  metaadapt/v1/auth.proto
   metaadapt/v1/world_model.proto
 )
 

@@ -9,9 +9,11 @@ add_library(metaadapt_server_lib STATIC
   jobs/world_model_jobs.cc
   jobs/world_model_store.cc
   security/tls.cc
+  security/tokens.cc
   service/demonstration_service.cc
   service/episode_registry.cc
   service/record_session.cc
+  service/auth_service.cc
   service/model_service.cc
   service/training_service.cc
   storage/file_lock.cc
@@ -22,6 +24,7 @@ add_library(metaadapt_server_lib STATIC
   storage/sqlite.cc
   storage/step_state_table.cc
   storage/store.cc
+  storage/token_table.cc
   storage/world_model_table.cc
 )
 add_library(metaadapt::server_lib ALIAS metaadapt_server_lib)

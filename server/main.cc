@@ -4,13 +4,16 @@
 #include <csignal>
 #include <cstdio>
 #include <thread>
+#include <vector>
 
 #include "absl/flags/flag.h"
 #include "common/flags.h"
 #include "absl/flags/parse.h"
 #include "absl/strings/str_cat.h"
+#include "absl/strings/str_split.h"
 #include "absl/synchronization/mutex.h"
 #include "common/log.h"
+#include "server/security/tokens.h"
 #include "server/server.h"
 
 ABSL_FLAG(std::string, listen, "127.0.0.1:50051", "host:port to serve on (port 0: any free port)");
@@ -28,13 +31,91 @@ ABSL_FLAG(std::string, tls_cert, "", "PEM certificate chain to serve TLS with (r
 ABSL_FLAG(std::string, tls_key, "", "PEM private key of --tls_cert (reloaded on SIGHUP)");
 ABSL_FLAG(std::string, tls_client_ca, "",
           "PEM CA bundle: require client certificates it signed (mutual TLS)");
+ABSL_FLAG(bool, require_tokens, false,
+          "require bearer tokens in plaintext too (always required with TLS)");
+ABSL_FLAG(std::string, role, "", "token create: robot, operator or admin");
+ABSL_FLAG(std::string, name, "", "token create: the token's label");
+ABSL_FLAG(std::string, tasks, "", "token create: comma-separated tasks to bind it to (empty: every task)");
+ABSL_FLAG(std::string, token_id, "", "token revoke: the token's id");
 ABSL_FLAG(bool, insecure, false, "serve plaintext, without TLS (loopback addresses only)");
 ABSL_FLAG(bool, insecure_allow_remote, false,
           "serve plaintext even on an address other machines can reach (implies --insecure)");
 
+namespace {
+
+// metaadapt-server token create|list|revoke --db=...: tokens on a database
+// no server has open (the first admin token; a running server has
+// AuthService). The bearer string is printed once, on stdout.
+int TokenCommand(const std::string& verb) {
+  metaadapt::storage::StoreOptions store_options;
+  store_options.path = absl::GetFlag(FLAGS_db);
+  absl::StatusOr<std::unique_ptr<metaadapt::storage::Store>> store = metaadapt::storage::Store::Open(store_options);
+  if (!store.ok()) {
+    std::fprintf(stderr, "metaadapt-server token: %s (a running server creates tokens with AuthService)\n",
+                 std::string(store.status().message()).c_str());
+    return 1;
+  }
+  absl::StatusOr<std::unique_ptr<metaadapt::security::TokenRegistry>> tokens =
+      metaadapt::security::TokenRegistry::Load(store->get(), true);
+  if (!tokens.ok()) {
+    std::fprintf(stderr, "metaadapt-server token: %s\n", std::string(tokens.status().message()).c_str());
+    return 1;
+  }
+  auto fail = [](const absl::Status& status) {
+    std::fprintf(stderr, "metaadapt-server token: %s\n", std::string(status.message()).c_str());
+    return absl::IsInvalidArgument(status) ? 2 : 1;
+  };
+  if (verb == "create") {
+    const std::string role = absl::GetFlag(FLAGS_role);
+    const metaadapt::v1::Role parsed = role == "robot"      ? metaadapt::v1::ROLE_ROBOT
+                                       : role == "operator" ? metaadapt::v1::ROLE_OPERATOR
+                                       : role == "admin"    ? metaadapt::v1::ROLE_ADMIN
+                                                            : metaadapt::v1::ROLE_UNSPECIFIED;
+    if (parsed == metaadapt::v1::ROLE_UNSPECIFIED) {
+      return fail(absl::InvalidArgumentError(absl::StrCat("--role: '", role, "' is not robot, operator or admin")));
+    }
+    std::vector<std::string> tasks = absl::StrSplit(absl::GetFlag(FLAGS_tasks), ',', absl::SkipEmpty());
+    for (const std::string& t : tasks) {
+      if (!(*store)->FindTask(t).ok()) return fail(absl::NotFoundError(absl::StrCat("--tasks: no task '", t, "'")));
+    }
+    absl::StatusOr<metaadapt::v1::CreateTokenResponse> created = (*tokens)->Create(absl::GetFlag(FLAGS_name), parsed, tasks);
+    if (!created.ok()) return fail(created.status());
+    std::fprintf(stderr, "token %s (%s, %s): shown once, keep it safe\n", created->token().token_id().c_str(),
+                 created->token().name().c_str(), role.c_str());
+    std::printf("%s\n", created->bearer().c_str());
+    return 0;
+  }
+  if (verb == "list") {
+    for (const metaadapt::v1::Token& t : (*tokens)->List()) {
+      std::printf("%s %s %s%s\n", t.token_id().c_str(), t.name().c_str(),
+                  metaadapt::v1::Role_Name(t.role()).c_str(), t.has_revoke_time() ? " revoked" : "");
+    }
+    return 0;
+  }
+  if (verb == "revoke") {
+    absl::StatusOr<metaadapt::v1::Token> revoked = (*tokens)->Revoke(absl::GetFlag(FLAGS_token_id));
+    if (!revoked.ok()) return fail(revoked.status());
+    std::printf("revoked %s\n", revoked->token_id().c_str());
+    return 0;
+  }
+  return fail(absl::InvalidArgumentError(absl::StrCat("token: '", verb, "' is not create, list or revoke")));
+}
+
+}  // namespace
+
 int main(int argc, char** argv) {
-  metaadapt::InitFlagsUsage("metaadapt training service: stores demonstrations and serves them");
-  absl::ParseCommandLine(argc, argv);
+  metaadapt::InitFlagsUsage(
+      "metaadapt training service: stores demonstrations and serves them\n"
+      "  metaadapt-server [--tls_cert=... --tls_key=... | --insecure] [--db=...]\n"
+      "  metaadapt-server token create --role=admin --name=NAME --db=...   (list, revoke --token_id=ID)");
+  const std::vector<char*> positional = absl::ParseCommandLine(argc, argv);
+  if (positional.size() >= 2) {
+    if (std::string(positional[1]) != "token" || positional.size() != 3) {
+      std::fprintf(stderr, "metaadapt-server: unexpected arguments; see --help\n");
+      return 2;
+    }
+    return TokenCommand(positional[2]);
+  }
   // Abseil's lock-cycle detection (on by default in debug builds) costs a
   // graph update per lock on every ingested step: the server runs without
   // it, in every build and test. The lock order it would check is written
@@ -54,6 +135,7 @@ int main(int argc, char** argv) {
   options.tls.client_ca_path = absl::GetFlag(FLAGS_tls_client_ca);
   options.insecure = absl::GetFlag(FLAGS_insecure);
   options.insecure_remote = absl::GetFlag(FLAGS_insecure_allow_remote);
+  options.require_tokens = absl::GetFlag(FLAGS_require_tokens);
   absl::StatusOr<metaadapt::storage::Synchronous> sync = metaadapt::ParseSynchronous(absl::GetFlag(FLAGS_sync));
   absl::StatusOr<metaadapt::LogLevel> level = metaadapt::ParseLogLevel(absl::GetFlag(FLAGS_log_level));
   absl::Status valid = options.Validate();

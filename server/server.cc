@@ -159,6 +159,10 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
   store_options.synchronous = options.sync;
   store_options.max_batch_ops = options.max_batch_ops;
   ASSIGN_OR_RETURN(server->store_, storage::Store::Open(store_options));
+  // Tokens are required with TLS (robots on untrusted networks) and on
+  // request in plaintext on loopback (tests, local try-outs).
+  ASSIGN_OR_RETURN(server->tokens_, security::TokenRegistry::Load(
+                                        server->store_.get(), !options.tls.cert_path.empty() || options.require_tokens));
   server->states_ = std::make_unique<jobs::FeatureStateSource>(server->store_.get());
   server->policies_ = std::make_unique<jobs::PolicyStore>(server->store_.get());
   server->jobs_ = std::make_unique<jobs::JobManager>(server->store_.get(), options.jobs);
@@ -173,12 +177,15 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
   demonstrations.max_message_bytes = options.max_message_bytes;
   jobs::StateCache* cache = server->state_cache_.get();
   demonstrations.on_episode_ended = [cache](int64_t episode_id) { cache->OnEpisodeEnded(episode_id); };
+  demonstrations.tokens = server->tokens_.get();
   server->demonstrations_ =
       std::make_unique<service::DemonstrationServiceImpl>(server->store_.get(), demonstrations);
-  jobs::TrainingDeps deps{server->store_.get(), server->states_.get(), server->policies_.get(),
-                          server->world_models_.get(), server->state_cache_.get()};
+  jobs::TrainingDeps deps{server->store_.get(),        server->states_.get(),
+                          server->policies_.get(),     server->world_models_.get(),
+                          server->state_cache_.get(),  server->tokens_.get()};
   server->training_ = std::make_unique<service::TrainingServiceImpl>(deps, server->jobs_.get());
   server->models_ = std::make_unique<service::ModelServiceImpl>(deps);
+  server->auth_ = std::make_unique<service::AuthServiceImpl>(server->store_.get(), server->tokens_.get());
 
   // Referencing the generated health descriptor links it in, so reflection
   // can describe grpc.health.v1.Health to grpcurl.
@@ -189,7 +196,8 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
   // Every method runs on the callback API; one missing from
   // DemonstrationCallbackBase would silently answer UNIMPLEMENTED.
   for (grpc::Service* service : std::initializer_list<grpc::Service*>{
-           server->demonstrations_.get(), server->training_.get(), server->models_.get()}) {
+           server->demonstrations_.get(), server->training_.get(), server->models_.get(),
+           server->auth_.get()}) {
     if (service->has_synchronous_methods()) {
       return absl::InternalError(
           "a service method is not wired to the callback API (see DemonstrationCallbackBase)");
@@ -219,6 +227,7 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
   builder.RegisterService(server->demonstrations_.get());
   builder.RegisterService(server->training_.get());
   builder.RegisterService(server->models_.get());
+  builder.RegisterService(server->auth_.get());
   server->grpc_server_ = builder.BuildAndStart();
   if (server->grpc_server_ == nullptr || server->port_ == 0) {
     return absl::UnavailableError(absl::StrCat("listen: cannot serve on '", options.listen,
@@ -230,6 +239,7 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
   if (grpc::HealthCheckServiceInterface* health = server->grpc_server_->GetHealthCheckService()) {
     for (const char* name : {v1::DemonstrationService::service_full_name(),
                              v1::TrainingService::service_full_name(),
+                             v1::AuthService::service_full_name(),
                              v1::ModelService::service_full_name()}) {
       health->SetServingStatus(name, true);
     }

@@ -18,6 +18,8 @@
 #include "server/jobs/state_cache.h"
 #include "server/jobs/world_model_store.h"
 #include "server/security/tls.h"
+#include "server/security/tokens.h"
+#include "server/service/auth_service.h"
 #include "server/service/demonstration_service.h"
 #include "server/service/model_service.h"
 #include "server/service/training_service.h"
@@ -51,6 +53,9 @@ struct ServerOptions {
   security::TlsFiles tls;
   bool insecure = false;
   bool insecure_remote = false;
+  // Bearer tokens (auth.proto) on every RPC but health and reflection:
+  // always with TLS; in plaintext only when set.
+  bool require_tokens = false;
 
   // INVALID_ARGUMENT naming the flag (--listen, --read_ahead_bytes,
   // --job_workers, --job_threads, --max_message_bytes, --db, the TLS
@@ -108,6 +113,8 @@ class Server {
   std::unique_ptr<jobs::StateCache> state_cache_;  // uses world_models_
   std::unique_ptr<service::TrainingServiceImpl> training_;
   std::unique_ptr<service::ModelServiceImpl> models_;
+  std::unique_ptr<security::TokenRegistry> tokens_;
+  std::unique_ptr<service::AuthServiceImpl> auth_;
   std::unique_ptr<security::TlsServer> tls_;  // null: plaintext
   std::unique_ptr<grpc::Server> grpc_server_;
   absl::Mutex mu_;

@@ -1,11 +1,14 @@
 #include "client/lib/channel.h"
 
 #include <algorithm>
+#include <cstdlib>
 #include <fstream>
 #include <sstream>
 #include <limits>
 
+#include "absl/strings/ascii.h"
 #include "absl/strings/str_cat.h"
+#include <grpcpp/support/client_interceptor.h>
 #include "common/grpc_status.h"
 #include "common/status.h"
 #include "metaadapt/v1/demonstration.grpc.pb.h"
@@ -19,6 +22,34 @@ constexpr int64_t kFramingHeadroomBytes = 64 << 10;
 std::shared_ptr<grpc::ChannelCredentials> CredentialsOf(const ChannelOptions& options) {
   return options.credentials ? options.credentials : grpc::InsecureChannelCredentials();
 }
+
+// Adds the bearer token to every call's initial metadata. An interceptor,
+// not call credentials: gRPC sends call credentials only over TLS, and a
+// loopback server with --require_tokens wants them in plaintext too.
+class BearerInterceptor : public grpc::experimental::Interceptor {
+ public:
+  explicit BearerInterceptor(const std::string* value) : value_(value) {}
+  void Intercept(grpc::experimental::InterceptorBatchMethods* methods) override {
+    if (methods->QueryInterceptionHookPoint(grpc::experimental::InterceptionHookPoints::PRE_SEND_INITIAL_METADATA)) {
+      methods->GetSendInitialMetadata()->insert({"authorization", *value_});
+    }
+    methods->Proceed();
+  }
+
+ private:
+  const std::string* value_;
+};
+
+class BearerInterceptorFactory : public grpc::experimental::ClientInterceptorFactoryInterface {
+ public:
+  explicit BearerInterceptorFactory(const std::string& token) : value_(absl::StrCat("Bearer ", token)) {}
+  grpc::experimental::Interceptor* CreateClientInterceptor(grpc::experimental::ClientRpcInfo* info) override {
+    return new BearerInterceptor(&value_);
+  }
+
+ private:
+  const std::string value_;  // outlives the channel's interceptors (owned by the channel)
+};
 
 absl::StatusOr<std::string> ReadPem(const std::string& path, const char* flag) {
   std::ifstream in(path, std::ios::binary);
@@ -48,9 +79,28 @@ absl::StatusOr<std::shared_ptr<grpc::ChannelCredentials>> ClientCredentials(cons
   return grpc::SslCredentials(ssl);
 }
 
+std::shared_ptr<grpc::Channel> MakeChannel(const std::string& target, const ChannelOptions& options,
+                                           const grpc::ChannelArguments& args) {
+  if (options.token.empty()) return grpc::CreateCustomChannel(target, CredentialsOf(options), args);
+  std::vector<std::unique_ptr<grpc::experimental::ClientInterceptorFactoryInterface>> factories;
+  factories.push_back(std::make_unique<BearerInterceptorFactory>(options.token));
+  return grpc::experimental::CreateCustomChannelWithInterceptors(target, CredentialsOf(options), args,
+                                                                 std::move(factories));
+}
+
+absl::StatusOr<std::string> TokenFromFlags(const std::string& token, const std::string& token_file) {
+  if (!token.empty()) return token;
+  if (!token_file.empty()) {
+    ASSIGN_OR_RETURN(std::string text, ReadPem(token_file, "--token_file"));
+    return std::string(absl::StripAsciiWhitespace(text));
+  }
+  const char* env = std::getenv("METAADAPT_TOKEN");
+  return env != nullptr ? std::string(absl::StripAsciiWhitespace(env)) : std::string();
+}
+
 absl::StatusOr<v1::ServerInfo> GetServerInfo(const std::string& target,
                                              const ChannelOptions& options) {
-  auto stub = v1::DemonstrationService::NewStub(grpc::CreateChannel(target, CredentialsOf(options)));
+  auto stub = v1::DemonstrationService::NewStub(MakeChannel(target, options));
   grpc::ClientContext context;
   context.set_deadline(absl::ToChronoTime(absl::Now() + options.timeout));
   context.set_wait_for_ready(true);  // a server still starting is waited for
@@ -79,8 +129,7 @@ grpc::ChannelArguments ServerChannelArguments(int64_t max_message_bytes) {
 absl::StatusOr<std::shared_ptr<grpc::Channel>> ConnectToServer(const std::string& target,
                                                                const ChannelOptions& options) {
   ASSIGN_OR_RETURN(const v1::ServerInfo info, GetServerInfo(target, options));
-  return grpc::CreateCustomChannel(target, CredentialsOf(options),
-                                   ServerChannelArguments(info.max_message_bytes()));
+  return MakeChannel(target, options, ServerChannelArguments(info.max_message_bytes()));
 }
 
 }  // namespace metaadapt::client

@@ -29,6 +29,9 @@ namespace metaadapt::client {
 struct ChannelOptions {
   // nullptr: plaintext (InsecureChannelCredentials).
   std::shared_ptr<grpc::ChannelCredentials> credentials;
+  // A bearer token ("mta_..."), sent as "authorization: Bearer <token>" on
+  // every call (empty: none).
+  std::string token;
   // How long the GetServerInfo call may take, connecting included.
   absl::Duration timeout = absl::Seconds(10);
 };
@@ -46,6 +49,16 @@ struct TlsClientFiles {
 // INVALID_ARGUMENT naming --tls_ca, --tls_cert or --tls_key when a file
 // cannot be read, or a certificate comes without its key.
 absl::StatusOr<std::shared_ptr<grpc::ChannelCredentials>> ClientCredentials(const TlsClientFiles& files);
+
+// The bearer token of a client tool: --token, else the file --token_file
+// names (trimmed), else $METAADAPT_TOKEN; empty if none is given.
+// INVALID_ARGUMENT naming --token_file if it cannot be read. The token is
+// never logged.
+absl::StatusOr<std::string> TokenFromFlags(const std::string& token, const std::string& token_file);
+
+// A channel with the options' credentials and token, and `args`.
+std::shared_ptr<grpc::Channel> MakeChannel(const std::string& target, const ChannelOptions& options,
+                                           const grpc::ChannelArguments& args = grpc::ChannelArguments());
 
 // The server's ServerInfo, over a short-lived channel.
 absl::StatusOr<v1::ServerInfo> GetServerInfo(const std::string& target,

@@ -3,6 +3,7 @@
 #include <random>
 
 #include "absl/strings/str_cat.h"
+#include "client/lib/channel.h"
 #include "common/grpc_status.h"
 #include "common/status.h"
 
@@ -34,9 +35,10 @@ Recorder::Recorder(RecorderOptions options) : options_(std::move(options)) {
   args.SetInt(GRPC_ARG_INITIAL_RECONNECT_BACKOFF_MS, 100);
   args.SetInt(GRPC_ARG_MAX_RECONNECT_BACKOFF_MS, 2000);
   args.SetInt(GRPC_ARG_HTTP2_STREAM_LOOKAHEAD_BYTES, 8 << 20);
-  channel_ = grpc::CreateCustomChannel(
-      options_.target,
-      options_.credentials ? options_.credentials : grpc::InsecureChannelCredentials(), args);
+  ChannelOptions channel;
+  channel.credentials = options_.credentials;
+  channel.token = options_.token;
+  channel_ = MakeChannel(options_.target, channel, args);
   stub_ = v1::DemonstrationService::NewStub(channel_);
 }
 

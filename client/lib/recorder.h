@@ -44,6 +44,8 @@ struct RecorderOptions {
   std::string target = "127.0.0.1:50051";
   // Default: insecure (loopback). Remote robots pass TLS credentials.
   std::shared_ptr<grpc::ChannelCredentials> credentials;
+  // The bearer token sent with every stream (empty: none).
+  std::string token;
   // Messages held until acked; AddStep blocks beyond this.
   int max_unacked = 4096;
   // Consecutive queued steps are sent as one StepBatch of at most this many

@@ -37,6 +37,8 @@ ABSL_FLAG(std::string, out, "contact_sheet.png", "render: output PNG");
 ABSL_FLAG(int, frames, 4, "render: sample frames per task");
 ABSL_FLAG(std::string, tls_ca, "", "record, trial, experiment: PEM CA bundle that signed the server's certificate (TLS)");
 ABSL_FLAG(std::string, tls_cert, "", "record, trial, experiment: PEM client certificate chain (mutual TLS)");
+ABSL_FLAG(std::string, token, "", "bearer token (mta_...); never logged. Default: --token_file, then $METAADAPT_TOKEN");
+ABSL_FLAG(std::string, token_file, "", "a file holding the bearer token");
 ABSL_FLAG(std::string, tls_key, "", "record, trial, experiment: PEM private key of --tls_cert (mutual TLS)");
 ABSL_FLAG(std::string, server, "", "record, record-expert, trial: metaadapt-server host:port");
 ABSL_FLAG(std::string, split, "", "record-expert: record every task of this split (train, test)");
@@ -120,6 +122,13 @@ int main(int argc, char** argv) {
     return 2;
   }
   options.channel.credentials = *credentials;
+  absl::StatusOr<std::string> token =
+      metaadapt::client::TokenFromFlags(absl::GetFlag(FLAGS_token), absl::GetFlag(FLAGS_token_file));
+  if (!token.ok()) {
+    std::cerr << "metaadapt-sim: " << token.status().message() << "\n";
+    return 2;
+  }
+  options.channel.token = *token;
   options.split = absl::GetFlag(FLAGS_split);
   options.episode_prefix = absl::GetFlag(FLAGS_episode_prefix);
   options.trial = absl::GetFlag(FLAGS_trial);

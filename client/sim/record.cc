@@ -107,6 +107,7 @@ absl::StatusOr<std::vector<RecordedEpisode>> RecordEpisodes(const CliOptions& op
   client::RecorderOptions recorder_options;
   recorder_options.target = options.server;
   recorder_options.credentials = options.channel.credentials;
+  recorder_options.token = options.channel.token;
   ASSIGN_OR_RETURN(std::unique_ptr<client::Recorder> recorder,
                    client::Recorder::Create(recorder_options));
   ServerSink server_sink(recorder.get(), plan.sink);

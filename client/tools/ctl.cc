@@ -100,8 +100,7 @@ absl::StatusOr<v1::PolicyOptimizer> ParseOptimizer(absl::string_view optimizer) 
 }
 
 absl::Status Wait(const Target& target, absl::Duration timeout) {
-  auto channel = grpc::CreateChannel(
-      target.address, target.channel.credentials ? target.channel.credentials : grpc::InsecureChannelCredentials());
+  auto channel = client::MakeChannel(target.address, target.channel);
   if (!channel->WaitForConnected(absl::ToChronoTime(absl::Now() + timeout))) {
     return absl::UnavailableError(absl::StrCat("no server at ", target.address, " after ",
                                                absl::FormatDuration(timeout)));
@@ -119,6 +118,7 @@ absl::Status Demo(const Target& target, int episodes, int steps) {
   client::RecorderOptions options;
   options.target = target.address;
   options.credentials = target.channel.credentials;
+  options.token = target.channel.token;
   ASSIGN_OR_RETURN(std::unique_ptr<client::Recorder> recorder, client::Recorder::Create(options));
   const absl::Time start = absl::Now();
   const std::string run = absl::StrCat(absl::ToUnixMillis(start));
@@ -185,6 +185,7 @@ absl::Status AdaptDemo(const Target& target) {
   client::RecorderOptions options;
   options.target = target.address;
   options.credentials = target.channel.credentials;
+  options.token = target.channel.token;
   ASSIGN_OR_RETURN(std::unique_ptr<client::Recorder> recorder, client::Recorder::Create(options));
   std::mt19937 rng(42);
   std::normal_distribution<float> n(0, 1);

@@ -33,6 +33,8 @@
 ABSL_FLAG(std::string, server, "127.0.0.1:50051", "metaadapt-server address");
 ABSL_FLAG(std::string, tls_ca, "", "PEM CA bundle that signed the server's certificate (TLS)");
 ABSL_FLAG(std::string, tls_cert, "", "PEM client certificate chain (mutual TLS)");
+ABSL_FLAG(std::string, token, "", "bearer token (mta_...); never logged. Default: --token_file, then $METAADAPT_TOKEN");
+ABSL_FLAG(std::string, token_file, "", "a file holding the bearer token");
 ABSL_FLAG(std::string, tls_key, "", "PEM private key of --tls_cert (mutual TLS)");
 ABSL_FLAG(int, timeout_s, 30, "wait: seconds to wait for the server");
 ABSL_FLAG(int, episodes, 3, "demo: episodes to record per task");
@@ -169,6 +171,13 @@ int main(int argc, char** argv) {
     return 2;
   }
   server.channel.credentials = *credentials;
+  absl::StatusOr<std::string> token =
+      metaadapt::client::TokenFromFlags(absl::GetFlag(FLAGS_token), absl::GetFlag(FLAGS_token_file));
+  if (!token.ok()) {
+    std::fprintf(stderr, "metaadapt-ctl: %s\n", std::string(token.status().message()).c_str());
+    return 2;
+  }
+  server.channel.token = *token;
   const std::optional<absl::Status> ran = metaadapt::Run(command, server);
   if (!ran.has_value()) {
     std::fprintf(stderr, "metaadapt-ctl: unknown command '%s'\n", command.c_str());

@@ -20,6 +20,10 @@
 #include "server/jobs/policy_store.h"
 #include "server/storage/store.h"
 
+namespace metaadapt::security {
+class TokenRegistry;
+}  // namespace metaadapt::security
+
 namespace metaadapt::jobs {
 
 class StateCache;
@@ -32,6 +36,8 @@ struct TrainingDeps {
   PolicyStore* policies = nullptr;
   WorldModelStore* world_models = nullptr;
   StateCache* state_cache = nullptr;  // world-model states of image steps
+  // Bearer tokens of the services (null: no authorization).
+  const security::TokenRegistry* tokens = nullptr;
 };
 
 // The paper's defaults where a field is zero; INVALID_ARGUMENT naming

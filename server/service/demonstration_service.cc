@@ -9,6 +9,7 @@
 #include "common/grpc_status.h"
 #include "common/status.h"
 #include "common/time.h"
+#include "server/service/auth.h"
 #include "server/service/reactors.h"
 
 namespace metaadapt::service {
@@ -30,6 +31,7 @@ class RecordReactor final : public grpc::ServerBidiReactor<grpc::ByteBuffer, grp
   RecordReactor(DemonstrationServiceImpl* service, grpc::CallbackServerContext* context)
       : service_(service),
         peer_(context->peer()),
+        caller_(Authorize(context, service->options_.tokens, v1::ROLE_ROBOT, "Record")),
         session_(std::make_shared<RecordSession>(service->store_, &service->registry_,
                                                  service->ingest_pool_.get(),
                                                  service->options_.limits)) {
@@ -39,6 +41,7 @@ class RecordReactor final : public grpc::ServerBidiReactor<grpc::ByteBuffer, grp
 
   void Begin(bool refuse) {
     absl::MutexLock lock(&mu_);
+    if (!caller_.ok()) return RefuseLocked(caller_.status());
     if (refuse) {
       finish_status_ = absl::UnavailableError("server is shutting down; reconnect and resume");
       stop_reading_ = true;
@@ -82,6 +85,19 @@ class RecordReactor final : public grpc::ServerBidiReactor<grpc::ByteBuffer, grp
           "request ", requests_read_, " on this stream does not parse as metaadapt.v1.RecordRequest",
           parsed.error_message().empty() ? "" : absl::StrCat(" (", parsed.error_message(), ")"),
           "; the stream ends here")));
+    }
+    // A token revoked while the stream is open stops it at this message;
+    // a token bound to tasks records only those.
+    if (absl::Status s = service_->options_.tokens != nullptr ? service_->options_.tokens->StillValid(*caller_)
+                                                               : absl::OkStatus();
+        !s.ok()) {
+      return RefuseLocked(s);
+    }
+    if (request->has_start()) {
+      if (absl::Status s = security::RequireTask(*caller_, request->start().task(), "Record: start.task");
+          !s.ok()) {
+        return RefuseLocked(s);
+      }
     }
     session_->Submit(std::move(request));
     MaybeReadLocked();
@@ -208,6 +224,7 @@ class RecordReactor final : public grpc::ServerBidiReactor<grpc::ByteBuffer, grp
 
   DemonstrationServiceImpl* const service_;
   const std::string peer_;
+  const absl::StatusOr<security::Caller> caller_;  // the token the stream opened with
   const std::shared_ptr<RecordSession> session_;
 
   absl::Mutex mu_;  // guards everything below
@@ -323,6 +340,8 @@ DemonstrationServiceImpl::~DemonstrationServiceImpl() = default;
 grpc::ServerUnaryReactor* DemonstrationServiceImpl::CreateTask(grpc::CallbackServerContext* context,
                                                                const v1::CreateTaskRequest* request,
                                                                v1::Task* response) {
+  absl::StatusOr<security::Caller> caller = Authorize(context, options_.tokens, v1::ROLE_OPERATOR, "CreateTask");
+  if (!caller.ok()) return FinishNow(context, caller.status());
   if (absl::Status s = ValidateNewTask(request->task(), options_.limits); !s.ok()) {
     return FinishNow(context, s);
   }
@@ -342,6 +361,8 @@ grpc::ServerUnaryReactor* DemonstrationServiceImpl::CreateTask(grpc::CallbackSer
 grpc::ServerUnaryReactor* DemonstrationServiceImpl::GetTask(grpc::CallbackServerContext* context,
                                                             const v1::GetTaskRequest* request,
                                                             v1::Task* response) {
+  absl::StatusOr<security::Caller> caller = Authorize(context, options_.tokens, v1::ROLE_ROBOT, "GetTask");
+  if (!caller.ok()) return FinishNow(context, caller.status());
   if (absl::Status s = ValidateTaskName("name", request->name()); !s.ok()) return FinishNow(context, s);
   absl::StatusOr<storage::TaskRecord> record = store_->FindTask(request->name());
   if (record.ok()) *response = record->task;
@@ -351,6 +372,8 @@ grpc::ServerUnaryReactor* DemonstrationServiceImpl::GetTask(grpc::CallbackServer
 grpc::ServerUnaryReactor* DemonstrationServiceImpl::ListTasks(grpc::CallbackServerContext* context,
                                                               const v1::ListTasksRequest* request,
                                                               v1::ListTasksResponse* response) {
+  absl::StatusOr<security::Caller> caller = Authorize(context, options_.tokens, v1::ROLE_ROBOT, "ListTasks");
+  if (!caller.ok()) return FinishNow(context, caller.status());
   for (v1::Task& task : store_->ListTasks(request->split())) *response->add_tasks() = std::move(task);
   return FinishNow(context, absl::OkStatus());
 }
@@ -394,6 +417,17 @@ void DemonstrationServiceImpl::BeginShutdown(absl::Duration timeout) {
 grpc::ServerUnaryReactor* DemonstrationServiceImpl::ListEpisodes(
     grpc::CallbackServerContext* context, const v1::ListEpisodesRequest* request,
     v1::ListEpisodesResponse* response) {
+  absl::StatusOr<security::Caller> caller = Authorize(context, options_.tokens, v1::ROLE_ROBOT, "ListEpisodes");
+  if (!caller.ok()) return FinishNow(context, caller.status());
+  if (!caller->tasks.empty()) {
+    if (request->task().empty()) {
+      return FinishNow(context, absl::PermissionDeniedError(absl::StrCat(
+          "ListEpisodes: token '", caller->token_id, "' is bound to tasks: name one of them in task")));
+    }
+    if (absl::Status s = security::RequireTask(*caller, request->task(), "ListEpisodes"); !s.ok()) {
+      return FinishNow(context, s);
+    }
+  }
   if (!request->task().empty()) {
     if (absl::Status s = ValidateTaskName("task", request->task()); !s.ok()) {
       return FinishNow(context, s);
@@ -409,11 +443,16 @@ grpc::ServerUnaryReactor* DemonstrationServiceImpl::ListEpisodes(
 grpc::ServerUnaryReactor* DemonstrationServiceImpl::GetEpisode(grpc::CallbackServerContext* context,
                                                                const v1::GetEpisodeRequest* request,
                                                                v1::GetEpisodeResponse* response) {
+  absl::StatusOr<security::Caller> caller = Authorize(context, options_.tokens, v1::ROLE_ROBOT, "GetEpisode");
+  if (!caller.ok()) return FinishNow(context, caller.status());
   if (absl::Status s = ValidateEpisodeId("episode_id", request->episode_id()); !s.ok()) {
     return FinishNow(context, s);
   }
   absl::StatusOr<v1::Episode> episode = store_->GetEpisode(request->episode_id());
   if (!episode.ok()) return FinishNow(context, episode.status());
+  if (absl::Status s = security::RequireTask(*caller, episode->task(), "GetEpisode"); !s.ok()) {
+    return FinishNow(context, s);
+  }
   *response->mutable_episode() = *std::move(episode);
   if (request->include_overrides()) {
     absl::StatusOr<std::vector<v1::OverrideEvent>> events = store_->GetOverrides(request->episode_id());
@@ -425,8 +464,17 @@ grpc::ServerUnaryReactor* DemonstrationServiceImpl::GetEpisode(grpc::CallbackSer
 
 grpc::ServerWriteReactor<v1::Step>* DemonstrationServiceImpl::ReadSteps(
     grpc::CallbackServerContext* context, const v1::ReadStepsRequest* request) {
+  absl::StatusOr<security::Caller> caller = Authorize(context, options_.tokens, v1::ROLE_ROBOT, "ReadSteps");
+  if (!caller.ok()) return Refuse<v1::Step>(caller.status());
   if (absl::Status s = ValidateEpisodeId("episode_id", request->episode_id()); !s.ok()) {
     return new RefusedWriter<v1::Step>(s);
+  }
+  if (!caller->tasks.empty()) {
+    absl::StatusOr<v1::Episode> episode = store_->GetEpisode(request->episode_id());
+    if (!episode.ok()) return Refuse<v1::Step>(episode.status());
+    if (absl::Status s = security::RequireTask(*caller, episode->task(), "ReadSteps"); !s.ok()) {
+      return Refuse<v1::Step>(s);
+    }
   }
   return new ReadStepsReactor(store_, *request, options_.read_ahead_bytes_per_stream);
 }
@@ -434,6 +482,8 @@ grpc::ServerWriteReactor<v1::Step>* DemonstrationServiceImpl::ReadSteps(
 grpc::ServerUnaryReactor* DemonstrationServiceImpl::DeleteEpisode(
     grpc::CallbackServerContext* context, const v1::DeleteEpisodeRequest* request,
     v1::DeleteEpisodeResponse* response) {
+  absl::StatusOr<security::Caller> caller = Authorize(context, options_.tokens, v1::ROLE_OPERATOR, "DeleteEpisode");
+  if (!caller.ok()) return FinishNow(context, caller.status());
   if (absl::Status s = ValidateEpisodeId("episode_id", request->episode_id()); !s.ok()) {
     return FinishNow(context, s);
   }
@@ -449,6 +499,8 @@ grpc::ServerUnaryReactor* DemonstrationServiceImpl::DeleteEpisode(
 grpc::ServerUnaryReactor* DemonstrationServiceImpl::GetServerInfo(
     grpc::CallbackServerContext* context, const v1::GetServerInfoRequest* /*request*/,
     v1::ServerInfo* response) {
+  absl::StatusOr<security::Caller> caller = Authorize(context, options_.tokens, v1::ROLE_ROBOT, "GetServerInfo");
+  if (!caller.ok()) return FinishNow(context, caller.status());
   response->set_max_message_bytes(options_.max_message_bytes);
   response->set_read_ahead_bytes(options_.read_ahead_bytes_per_stream);
   *response->mutable_server_start_time() = ToTimestamp(store_->start_time_ns());
@@ -458,6 +510,8 @@ grpc::ServerUnaryReactor* DemonstrationServiceImpl::GetServerInfo(
 grpc::ServerUnaryReactor* DemonstrationServiceImpl::GetStats(grpc::CallbackServerContext* context,
                                                              const v1::GetStatsRequest* request,
                                                              v1::GetStatsResponse* response) {
+  absl::StatusOr<security::Caller> caller = Authorize(context, options_.tokens, v1::ROLE_OPERATOR, "GetStats");
+  if (!caller.ok()) return FinishNow(context, caller.status());
   absl::StatusOr<v1::GetStatsResponse> stats = store_->Stats();
   if (stats.ok()) *response = *std::move(stats);
   return FinishNow(context, stats.status());

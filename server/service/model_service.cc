@@ -8,6 +8,7 @@
 #include "server/jobs/state_cache.h"
 #include "server/jobs/weights_report.h"
 #include "server/jobs/world_model_store.h"
+#include "server/service/auth.h"
 #include "server/service/reactors.h"
 
 namespace metaadapt::service {
@@ -15,6 +16,11 @@ namespace metaadapt::service {
 grpc::ServerUnaryReactor* ModelServiceImpl::GetPolicy(grpc::CallbackServerContext* context,
                                                       const v1::GetPolicyRequest* request,
                                                       v1::Policy* response) {
+  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_ROBOT, "GetPolicy");
+  if (!caller.ok()) return FinishNow(context, caller.status());
+  if (!request->task().empty()) {
+    if (absl::Status s = security::RequireTask(*caller, request->task(), "GetPolicy"); !s.ok()) return FinishNow(context, s);
+  }
   if (request->version() < 0) return FinishNow(context, absl::InvalidArgumentError("version: negative"));
   if (!request->task().empty() && !deps_.store->FindTask(request->task()).ok()) {
     return FinishNow(context, absl::NotFoundError(absl::StrCat("task '", request->task(), "' not found")));
@@ -28,6 +34,15 @@ grpc::ServerUnaryReactor* ModelServiceImpl::GetPolicy(grpc::CallbackServerContex
 grpc::ServerUnaryReactor* ModelServiceImpl::ListPolicies(grpc::CallbackServerContext* context,
                                                          const v1::ListPoliciesRequest* request,
                                                          v1::ListPoliciesResponse* response) {
+  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_ROBOT, "ListPolicies");
+  if (!caller.ok()) return FinishNow(context, caller.status());
+  if (!caller->tasks.empty() && request->all_tasks()) {
+    return FinishNow(context, absl::PermissionDeniedError(absl::StrCat(
+        "ListPolicies: token '", caller->token_id, "' is bound to tasks; all_tasks needs an unbound token")));
+  }
+  if (!request->task().empty()) {
+    if (absl::Status s = security::RequireTask(*caller, request->task(), "ListPolicies"); !s.ok()) return FinishNow(context, s);
+  }
   absl::StatusOr<std::vector<v1::Policy>> policies =
       deps_.policies->List(request->task(), request->all_tasks());
   if (policies.ok()) {
@@ -38,6 +53,11 @@ grpc::ServerUnaryReactor* ModelServiceImpl::ListPolicies(grpc::CallbackServerCon
 
 grpc::ServerWriteReactor<v1::Policy>* ModelServiceImpl::WatchPolicy(grpc::CallbackServerContext* context,
                                                                     const v1::WatchPolicyRequest* request) {
+  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_ROBOT, "WatchPolicy");
+  if (!caller.ok()) return Refuse<v1::Policy>(caller.status());
+  if (!request->task().empty()) {
+    if (absl::Status s = security::RequireTask(*caller, request->task(), "WatchPolicy"); !s.ok()) return Refuse<v1::Policy>(s);
+  }
   if (!request->task().empty() && !deps_.store->FindTask(request->task()).ok()) {
     return Refuse<v1::Policy>(absl::NotFoundError(absl::StrCat("task '", request->task(), "' not found")));
   }
@@ -56,6 +76,8 @@ grpc::ServerWriteReactor<v1::Policy>* ModelServiceImpl::WatchPolicy(grpc::Callba
 
 grpc::ServerWriteReactor<v1::ImportanceWeightsChunk>* ModelServiceImpl::GetImportanceWeights(
     grpc::CallbackServerContext* context, const v1::GetImportanceWeightsRequest* request) {
+  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_OPERATOR, "GetImportanceWeights");
+  if (!caller.ok()) return Refuse<v1::ImportanceWeightsChunk>(caller.status());
   if (request->limit() < 0) {
     return Refuse<v1::ImportanceWeightsChunk>(absl::InvalidArgumentError("limit: negative"));
   }
@@ -103,6 +125,8 @@ constexpr int kStatesPerChunk = 256;
 
 grpc::ServerWriteReactor<v1::WorldModelChunk>* ModelServiceImpl::GetWorldModel(
     grpc::CallbackServerContext* context, const v1::GetWorldModelRequest* request) {
+  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_ROBOT, "GetWorldModel");
+  if (!caller.ok()) return Refuse<v1::WorldModelChunk>(caller.status());
   if (request->version() < 0) {
     return Refuse<v1::WorldModelChunk>(absl::InvalidArgumentError("version: negative"));
   }
@@ -134,6 +158,8 @@ grpc::ServerWriteReactor<v1::WorldModelChunk>* ModelServiceImpl::GetWorldModel(
 grpc::ServerUnaryReactor* ModelServiceImpl::ListWorldModels(grpc::CallbackServerContext* context,
                                                             const v1::ListWorldModelsRequest* request,
                                                             v1::ListWorldModelsResponse* response) {
+  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_ROBOT, "ListWorldModels");
+  if (!caller.ok()) return FinishNow(context, caller.status());
   absl::StatusOr<std::vector<v1::WorldModel>> models = deps_.world_models->List();
   if (models.ok()) {
     for (v1::WorldModel& m : *models) *response->add_world_models() = std::move(m);
@@ -143,6 +169,8 @@ grpc::ServerUnaryReactor* ModelServiceImpl::ListWorldModels(grpc::CallbackServer
 
 grpc::ServerWriteReactor<v1::StatesChunk>* ModelServiceImpl::ReadStates(
     grpc::CallbackServerContext* context, const v1::ReadStatesRequest* request) {
+  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_OPERATOR, "ReadStates");
+  if (!caller.ok()) return Refuse<v1::StatesChunk>(caller.status());
   if (request->world_model_version() < 0 || request->start_index() < 0 || request->limit() < 0) {
     return Refuse<v1::StatesChunk>(absl::InvalidArgumentError(
         request->world_model_version() < 0 ? "world_model_version: negative"

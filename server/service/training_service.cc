@@ -9,6 +9,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/synchronization/mutex.h"
 #include "common/status.h"
+#include "server/service/auth.h"
 #include "server/service/reactors.h"
 #include "server/jobs/dataset.h"
 #include "server/jobs/world_model_jobs.h"
@@ -48,6 +49,8 @@ grpc::ServerWriteReactor<v1::JobProgress>* TrainingServiceImpl::StartAndWatch(
 
 grpc::ServerWriteReactor<v1::JobProgress>* TrainingServiceImpl::TrainPolicy(
     grpc::CallbackServerContext* context, const v1::TrainPolicyRequest* request) {
+  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_OPERATOR, "TrainPolicy");
+  if (!caller.ok()) return Refuse<v1::JobProgress>(caller.status());
   v1::Job job;
   job.set_kind(v1::JOB_KIND_TRAIN_POLICY);
   job.set_task("");
@@ -57,6 +60,8 @@ grpc::ServerWriteReactor<v1::JobProgress>* TrainingServiceImpl::TrainPolicy(
 
 grpc::ServerWriteReactor<v1::JobProgress>* TrainingServiceImpl::Adapt(grpc::CallbackServerContext* context,
                                                                       const v1::AdaptRequest* request) {
+  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_OPERATOR, "Adapt");
+  if (!caller.ok()) return Refuse<v1::JobProgress>(caller.status());
   if (request->test_task().empty()) {
     return Refuse<v1::JobProgress>(absl::InvalidArgumentError("test_task: empty"));
   }
@@ -69,6 +74,8 @@ grpc::ServerWriteReactor<v1::JobProgress>* TrainingServiceImpl::Adapt(grpc::Call
 
 grpc::ServerWriteReactor<v1::JobProgress>* TrainingServiceImpl::TrainWorldModel(
     grpc::CallbackServerContext* context, const v1::TrainWorldModelRequest* request) {
+  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_OPERATOR, "TrainWorldModel");
+  if (!caller.ok()) return Refuse<v1::JobProgress>(caller.status());
   v1::Job job;
   job.set_kind(v1::JOB_KIND_TRAIN_WORLD_MODEL);
   job.set_task("");
@@ -78,6 +85,8 @@ grpc::ServerWriteReactor<v1::JobProgress>* TrainingServiceImpl::TrainWorldModel(
 
 grpc::ServerUnaryReactor* TrainingServiceImpl::GetJob(grpc::CallbackServerContext* context,
                                                       const v1::GetJobRequest* request, v1::Job* response) {
+  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_OPERATOR, "GetJob");
+  if (!caller.ok()) return FinishNow(context, caller.status());
   absl::StatusOr<v1::Job> job = jobs_->Get(request->job_id());
   if (job.ok()) *response = *std::move(job);
   return FinishNow(context, job.status());
@@ -86,18 +95,24 @@ grpc::ServerUnaryReactor* TrainingServiceImpl::GetJob(grpc::CallbackServerContex
 grpc::ServerUnaryReactor* TrainingServiceImpl::ListJobs(grpc::CallbackServerContext* context,
                                                         const v1::ListJobsRequest* request,
                                                         v1::ListJobsResponse* response) {
+  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_OPERATOR, "ListJobs");
+  if (!caller.ok()) return FinishNow(context, caller.status());
   for (v1::Job& job : jobs_->List(request->task())) *response->add_jobs() = std::move(job);
   return FinishNow(context, absl::OkStatus());
 }
 
 grpc::ServerWriteReactor<v1::JobProgress>* TrainingServiceImpl::WatchJob(
     grpc::CallbackServerContext* context, const v1::WatchJobRequest* request) {
+  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_OPERATOR, "WatchJob");
+  if (!caller.ok()) return Refuse<v1::JobProgress>(caller.status());
   return WatchUntilEnd(jobs_, request->job_id());
 }
 
 grpc::ServerUnaryReactor* TrainingServiceImpl::CancelJob(grpc::CallbackServerContext* context,
                                                          const v1::CancelJobRequest* request,
                                                          v1::Job* response) {
+  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_OPERATOR, "CancelJob");
+  if (!caller.ok()) return FinishNow(context, caller.status());
   absl::StatusOr<v1::Job> job = jobs_->Cancel(request->job_id());
   if (job.ok()) *response = *std::move(job);
   return FinishNow(context, job.status());

@@ -130,7 +130,22 @@ constexpr char kSchemaV4[] = R"sql(
 ALTER TABLE policies ADD COLUMN state_standardization BLOB;
 )sql";
 
-constexpr std::array<const char*, 4> kMigrations = {kSchemaV1, kSchemaV2, kSchemaV3, kSchemaV4};
+// Version 5: bearer tokens (metaadapt.v1.AuthService), the secret kept only
+// as a salted SHA-256.
+constexpr char kSchemaV5[] = R"sql(
+CREATE TABLE tokens(
+  id TEXT PRIMARY KEY,              -- public id, the bearer string's middle part
+  name TEXT NOT NULL,
+  role INTEGER NOT NULL,            -- metaadapt.v1.Role
+  tasks BLOB NOT NULL,              -- serialized metaadapt.v1.Token (its tasks only)
+  salt BLOB NOT NULL,               -- 16 random bytes
+  hash BLOB NOT NULL,               -- SHA-256(salt || secret)
+  create_time_ns INTEGER NOT NULL,
+  revoke_time_ns INTEGER            -- NULL: valid
+);
+)sql";
+
+constexpr std::array<const char*, 5> kMigrations = {kSchemaV1, kSchemaV2, kSchemaV3, kSchemaV4, kSchemaV5};
 
 }  // namespace
 

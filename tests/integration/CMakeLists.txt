@@ -37,3 +37,8 @@ set_tests_properties(python_stubs_test PROPERTIES TIMEOUT 120)
 metaadapt_test(tls_test SOURCES tls_test.cc LIBS metaadapt::client_lib metaadapt::proto)
 add_dependencies(tls_test metaadapt-server metaadapt-ctl)
 target_compile_definitions(tls_test PRIVATE METAADAPT_CTL_BINARY="$<TARGET_FILE:metaadapt-ctl>")
+
+# Bearer tokens and roles on a TLS server: every rule with its status.
+metaadapt_test(auth_test SOURCES auth_test.cc
+  LIBS metaadapt::client_lib metaadapt::proto metaadapt::health_proto)
+add_dependencies(auth_test metaadapt-server)

@@ -17,7 +17,7 @@ import time
 import unittest
 
 PROTOC, PLUGIN, PROTO_DIR, SERVER = sys.argv[1:5]
-PROTOS = ["metaadapt/v1/demonstration.proto", "metaadapt/v1/training.proto",
+PROTOS = ["metaadapt/v1/demonstration.proto", "metaadapt/v1/training.proto", "metaadapt/v1/auth.proto",
           "metaadapt/v1/model.proto", "metaadapt/v1/world_model.proto"]
 
 
@@ -37,9 +37,9 @@ class StubsTest(unittest.TestCase):
         cls.tmp = tempfile.TemporaryDirectory(prefix="metaadapt-pystubs-")
         generate(cls.tmp.name)
         sys.path.insert(0, cls.tmp.name)
-        global demonstration_pb2, demonstration_pb2_grpc, training_pb2, model_pb2, world_model_pb2
+        global demonstration_pb2, demonstration_pb2_grpc, training_pb2, model_pb2, world_model_pb2, auth_pb2
         from metaadapt.v1 import demonstration_pb2, demonstration_pb2_grpc, model_pb2, training_pb2
-        from metaadapt.v1 import world_model_pb2
+        from metaadapt.v1 import auth_pb2, world_model_pb2
 
     @classmethod
     def tearDownClass(cls):
@@ -55,7 +55,7 @@ class StubsTest(unittest.TestCase):
             for nested in message.nested_types:
                 visit(nested)
 
-        for module in (demonstration_pb2, training_pb2, model_pb2, world_model_pb2):
+        for module in (demonstration_pb2, training_pb2, model_pb2, world_model_pb2, auth_pb2):
             for message in module.DESCRIPTOR.message_types_by_name.values():
                 visit(message)
             for service in module.DESCRIPTOR.services_by_name.values():

@@ -15,11 +15,13 @@
 #include <gtest/gtest.h>
 #include <grpcpp/grpcpp.h>
 
+#include "absl/strings/match.h"
 #include "absl/strings/str_cat.h"
 #include "client/lib/channel.h"
 #include "metaadapt/v1/demonstration.grpc.pb.h"
 #include "metaadapt/v1/model.grpc.pb.h"
 #include "tests/integration/integration_util.h"
+#include "tests/integration/test_certs.h"
 #include "tests/testing/server_process.h"
 #include "tests/testing/status_matchers.h"
 
@@ -28,21 +30,12 @@ namespace {
 
 using ::testing::HasSubstr;
 
-std::string ReadText(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  std::stringstream s;
-  s << in.rdbuf();
-  return s.str();
-}
-
-// Runs a shell command; true on exit status 0.
-bool Shell(const std::string& command) { return std::system((command + " >/dev/null 2>&1").c_str()) == 0; }
-
 class TlsTest : public ::testing::Test {
  protected:
   void SetUp() override {
     dir_ = MakeTempDir("metaadapt-tls");
     ASSERT_FALSE(dir_.empty());
+    certs_ = std::make_unique<TestCerts>(dir_);
     ASSERT_TRUE(MakeCa("ca")) << "openssl (Debian: openssl) is needed";
     ASSERT_TRUE(MakeCa("other-ca"));
     ASSERT_TRUE(MakeLeaf("server", "ca", true));
@@ -55,41 +48,20 @@ class TlsTest : public ::testing::Test {
     std::filesystem::remove_all(dir_);
   }
 
-  std::string Path(const std::string& name) const { return dir_ + "/" + name; }
-
-  // A self-signed CA: <name>.pem, <name>.key (EC P-256, quick to make).
-  bool MakeCa(const std::string& name) {
-    return Shell(absl::StrCat("openssl req -x509 -newkey ec -pkeyopt ec_paramgen_curve:prime256v1 -nodes -days 2",
-                            " -subj /CN=metaadapt-test-", name, " -keyout ", Path(name + ".key"), " -out ",
-                            Path(name + ".pem")));
-  }
-  // A certificate signed by `ca`: for the server (127.0.0.1, localhost) or
-  // a client.
+  std::string Path(const std::string& name) const { return certs_->Path(name); }
+  bool MakeCa(const std::string& name) { return certs_->MakeCa(name); }
   bool MakeLeaf(const std::string& name, const std::string& ca, bool server) {
-    std::ofstream(Path(name + ".ext"))
-        << (server ? "subjectAltName=IP:127.0.0.1,DNS:localhost\nextendedKeyUsage=serverAuth\n"
-                   : "extendedKeyUsage=clientAuth\n");
-    return Shell(absl::StrCat("openssl req -newkey ec -pkeyopt ec_paramgen_curve:prime256v1 -nodes -subj /CN=",
-                            server ? "localhost" : name, " -keyout ", Path(name + ".key"), " -out ",
-                            Path(name + ".csr"))) &&
-           Shell(absl::StrCat("openssl x509 -req -days 2 -in ", Path(name + ".csr"), " -CA ", Path(ca + ".pem"),
-                            " -CAkey ", Path(ca + ".key"), " -CAcreateserial -extfile ", Path(name + ".ext"),
-                            " -out ", Path(name + ".pem")));
+    return certs_->MakeLeaf(name, ca, server);
   }
-
-  // Client credentials trusting `ca`, with the client certificate `cert`
-  // (empty: none).
   std::shared_ptr<grpc::ChannelCredentials> Trusting(const std::string& ca, const std::string& cert = "") {
-    client::TlsClientFiles files;
-    files.ca_path = Path(ca + ".pem");
-    if (!cert.empty()) {
-      files.cert_path = Path(cert + ".pem");
-      files.key_path = Path(cert + ".key");
-    }
-    return client::ClientCredentials(files).value();
+    return certs_->Trusting(ca, cert);
   }
 
   void StartServer(std::vector<std::string> flags, std::shared_ptr<grpc::ChannelCredentials> ready) {
+    // TLS servers require tokens (auth_test.cc covers them): one admin
+    // token, made on the database before the server starts.
+    token_ = MakeAdminToken(Path("db.sqlite"));
+    ASSERT_TRUE(absl::StartsWith(token_, "mta_")) << token_;
     server_ = std::make_unique<ServerProcess>(METAADAPT_SERVER_BINARY, Path("db.sqlite"), std::move(flags));
     server_->set_credentials(std::move(ready));
     ASSERT_OK(server_->Start());
@@ -100,7 +72,10 @@ class TlsTest : public ::testing::Test {
   grpc::Status Call(std::shared_ptr<grpc::ChannelCredentials> credentials) {
     grpc::ChannelArguments args;
     args.SetInt(GRPC_ARG_USE_LOCAL_SUBCHANNEL_POOL, 1);
-    auto stub = v1::DemonstrationService::NewStub(grpc::CreateCustomChannel(server_->address(), credentials, args));
+    client::ChannelOptions options;
+    options.credentials = credentials;
+    options.token = token_;
+    auto stub = v1::DemonstrationService::NewStub(client::MakeChannel(server_->address(), options, args));
     grpc::ClientContext context;
     context.set_deadline(In(5));
     v1::ServerInfo info;
@@ -108,7 +83,9 @@ class TlsTest : public ::testing::Test {
   }
 
   std::string dir_;
+  std::unique_ptr<TestCerts> certs_;
   std::unique_ptr<ServerProcess> server_;
+  std::string token_;
 };
 
 TEST_F(TlsTest, TlsServesOnlyClientsThatTrustItsCertificate) {
@@ -153,7 +130,10 @@ TEST_F(TlsTest, SighupSwapsTheCertificateWithoutDroppingAnOpenStream) {
   StartServer({"--tls_cert=" + Path("live.pem"), "--tls_key=" + Path("live.key")}, Trusting("ca"));
 
   // An open stream on the old certificate: WatchPolicy waits for a version.
-  auto channel = grpc::CreateChannel(server_->address(), Trusting("ca"));
+  client::ChannelOptions watch_options;
+  watch_options.credentials = Trusting("ca");
+  watch_options.token = token_;
+  auto channel = client::MakeChannel(server_->address(), watch_options);
   auto models = v1::ModelService::NewStub(channel);
   grpc::ClientContext watch_context;
   v1::WatchPolicyRequest watch;
@@ -201,8 +181,9 @@ TEST_F(TlsTest, TheCtlToolSpeaksTlsWithItsFlags) {
                "--tls_client_ca=" + Path("ca.pem")},
               Trusting("ca", "client"));
   auto run = [&](const std::string& flags) {
-    const std::string command = absl::StrCat("{ ", METAADAPT_CTL_BINARY, " tasks --server=", server_->address(), " ",
-                                             flags, " 2>&1; echo exit=$?; }");
+    const std::string command = absl::StrCat("{ METAADAPT_TOKEN=", token_, " ", METAADAPT_CTL_BINARY,
+                                             " tasks --server=", server_->address(), " ", flags,
+                                             " 2>&1; echo exit=$?; }");
     std::string out;
     FILE* pipe = ::popen(command.c_str(), "r");
     char buffer[4096];

@@ -271,6 +271,17 @@ const std::vector<Seed>& Seeds() {
                          "WHERE task = 'seed-test' AND version = 1"),
                    12);
        }},
+      // Version 5: a bearer token, revoked, with its salt and hash.
+      {[](Database& db) {
+         return db.Exec(
+             "INSERT INTO tokens(id, name, role, tasks, salt, hash, create_time_ns, revoke_time_ns) "
+             "VALUES('0123456789ab', 'seed-robot', 1, x'', x'00112233', x'44556677', 20, 21);");
+       },
+       [](Database& db) {
+         auto query = [&](const char* sql) { return db.QueryInt(sql).value_or(-1000); };
+         EXPECT_EQ(query("SELECT revoke_time_ns FROM tokens WHERE id = '0123456789ab'"), 21);
+         EXPECT_EQ(query("SELECT length(hash) FROM tokens WHERE name = 'seed-robot'"), 4);
+       }},
   };
   return *seeds;
 }

@@ -58,8 +58,12 @@ TEST(ServiceWiringTest, EveryDemonstrationMethodRunsOnTheCallbackApi) {
   EXPECT_TRUE(partial.has_synchronous_methods());
 }
 
-TEST(ServerOptionsTest, DefaultsAreValidAndEachBadValueNamesItsFlag) {
-  EXPECT_OK(ServerOptions().Validate());
+TEST(ServerOptionsTest, DefaultsWithInsecureAreValidAndEachBadValueNamesItsFlag) {
+  // Plaintext needs asking for; TLS needs both files.
+  EXPECT_THAT(ServerOptions().Validate(), StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("--tls_cert")));
+  ServerOptions plaintext;
+  plaintext.insecure = true;
+  EXPECT_OK(plaintext.Validate());
   EXPECT_EQ(ServerOptions().db_path, storage::StoreOptions().path);
   const std::vector<std::pair<std::function<void(ServerOptions&)>, std::string>> cases = {
       {[](ServerOptions& o) { o.listen = "no-port"; }, "listen"},
@@ -68,9 +72,13 @@ TEST(ServerOptionsTest, DefaultsAreValidAndEachBadValueNamesItsFlag) {
       {[](ServerOptions& o) { o.jobs.compute_threads = -1; }, "--job_threads"},
       {[](ServerOptions& o) { o.max_message_bytes = 100; }, "--max_message_bytes"},
       {[](ServerOptions& o) { o.db_path = ""; }, "--db"},
+      {[](ServerOptions& o) { o.listen = "0.0.0.0:0"; }, "--insecure: plaintext only on a loopback"},
+      {[](ServerOptions& o) { o.tls.cert_path = "c.pem"; }, "--tls_key: --tls_cert and --tls_key go together"},
+      {[](ServerOptions& o) { o.tls.client_ca_path = "ca.pem"; }, "--tls_client_ca"},
   };
   for (const auto& [change, flag] : cases) {
     ServerOptions options;
+    options.insecure = true;
     change(options);
     EXPECT_THAT(options.Validate(), StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr(flag))) << flag;
     EXPECT_THAT(Server::Start(options).status(), StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr(flag)));
