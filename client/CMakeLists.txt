@@ -1,5 +1,6 @@
 add_subdirectory(lib)
 add_subdirectory(tools)
+add_subdirectory(robot)
 if(METAADAPT_BUILD_SIM)
   add_subdirectory(sim)
 endif()

@@ -271,14 +271,18 @@ grpc::Status Recorder::RunStream() {
     }
     ok = stream->Write(*request, more ? grpc::WriteOptions().set_buffer_hint() : grpc::WriteOptions());
   }
-  bool clean_close;
+  bool clean_close, server_ended;
   {
     absl::MutexLock lock(&mu_);
     clean_close = closing_ && outbox_.empty() && !stream_broken_;
+    server_ended = stream_broken_;  // the reader saw the stream end
   }
   if (clean_close) {
     stream->WritesDone();
-  } else {
+  } else if (!server_ended) {
+    // Only to unblock the reader: a cancel after the server ended the
+    // stream would replace its status (a refusal such as PERMISSION_DENIED,
+    // which must not be retried) with CANCELLED, which is retried.
     context.TryCancel();
   }
   reader.join();

@@ -42,3 +42,9 @@ target_compile_definitions(tls_test PRIVATE METAADAPT_CTL_BINARY="$<TARGET_FILE:
 metaadapt_test(auth_test SOURCES auth_test.cc
   LIBS metaadapt::client_lib metaadapt::proto metaadapt::health_proto)
 add_dependencies(auth_test metaadapt-server)
+
+# The robot client: time sync, log parsing, and a synthetic run replayed
+# through metaadapt-robot to a TLS server with a robot token.
+metaadapt_test(robot_test SOURCES robot_test.cc LIBS metaadapt::robot metaadapt::proto)
+add_dependencies(robot_test metaadapt-server metaadapt-robot)
+target_compile_definitions(robot_test PRIVATE METAADAPT_ROBOT_BINARY="$<TARGET_FILE:metaadapt-robot>")

@@ -1,0 +1,132 @@
+// metaadapt-robot: a robot's run to the server.
+//
+//   metaadapt-robot record --server=HOST:PORT --task=T --episode_id=ID
+//       (--video=run.avi --video_start_ns=N | --images=DIR)
+//       --commands=commands.csv [--takeovers=takeovers.csv]
+//       [--source=agent|human --policy_version=V --trial=K --tolerance_ms=50]
+//       [--tls_ca=... --tls_cert=... --tls_key=... --token=... | --token_file=...]
+//
+// Pairs each frame with the command in force at its time (robot_log.h),
+// preprocesses it as the world model takes it and records the episode
+// through the Recorder (acks, reconnects, resends). Prints the pairing
+// statistics, progress, and what the server acknowledged.
+#include <cstdio>
+#include <iostream>
+#include <string>
+
+#include "absl/flags/flag.h"
+#include "absl/flags/parse.h"
+#include "absl/strings/str_cat.h"
+#include "absl/time/clock.h"
+#include "client/lib/channel.h"
+#include "client/lib/recorder.h"
+#include "client/robot/robot_log.h"
+#include "common/flags.h"
+#include "common/status.h"
+
+ABSL_FLAG(std::string, server, "127.0.0.1:50051", "metaadapt-server address");
+ABSL_FLAG(std::string, task, "", "the task the run belongs to");
+ABSL_FLAG(std::string, episode_id, "", "the episode's id (unique per run)");
+ABSL_FLAG(std::string, video, "", "frames: a video file");
+ABSL_FLAG(int64_t, video_start_ns, 0, "--video: the first frame's time, ns since the epoch");
+ABSL_FLAG(std::string, images, "", "frames: a folder of <timestamp_ns>.png|.jpg");
+ABSL_FLAG(std::string, commands, "", "CSV: timestamp_ns,action");
+ABSL_FLAG(std::string, takeovers, "", "CSV: timestamp_ns,START|END[,reason] (optional)");
+ABSL_FLAG(std::string, source, "agent", "agent (the policy drove; takeovers label) or human (a person drove)");
+ABSL_FLAG(int64_t, policy_version, 0, "the policy version that drove (agent runs)");
+ABSL_FLAG(int, trial, 0, "the trial index");
+ABSL_FLAG(double, tolerance_ms, 50, "a frame pairs with a command at most this much older");
+ABSL_FLAG(std::string, tls_ca, "", "PEM CA bundle that signed the server's certificate (TLS)");
+ABSL_FLAG(std::string, tls_cert, "", "PEM client certificate chain (mutual TLS)");
+ABSL_FLAG(std::string, tls_key, "", "PEM private key of --tls_cert (mutual TLS)");
+ABSL_FLAG(std::string, token, "", "bearer token (mta_...); never logged. Default: --token_file, then $METAADAPT_TOKEN");
+ABSL_FLAG(std::string, token_file, "", "a file holding the bearer token");
+
+namespace metaadapt::robot {
+namespace {
+
+absl::Status Record() {
+  EpisodeOptions options;
+  options.task = absl::GetFlag(FLAGS_task);
+  options.episode_id = absl::GetFlag(FLAGS_episode_id);
+  if (options.task.empty()) return absl::InvalidArgumentError("--task: required");
+  if (options.episode_id.empty()) return absl::InvalidArgumentError("--episode_id: required");
+  const std::string source = absl::GetFlag(FLAGS_source);
+  if (source != "agent" && source != "human") {
+    return absl::InvalidArgumentError(absl::StrCat("--source: '", source, "' is not agent or human"));
+  }
+  options.source = source == "human" ? v1::SOURCE_HUMAN : v1::SOURCE_AGENT;
+  options.policy_version = absl::GetFlag(FLAGS_policy_version);
+  options.trial = absl::GetFlag(FLAGS_trial);
+  const double tolerance_ms = absl::GetFlag(FLAGS_tolerance_ms);
+  if (!(tolerance_ms >= 0)) return absl::InvalidArgumentError("--tolerance_ms: must be >= 0");
+  options.tolerance_ns = static_cast<int64_t>(tolerance_ms * 1e6);
+  if (absl::GetFlag(FLAGS_video).empty() == absl::GetFlag(FLAGS_images).empty()) {
+    return absl::InvalidArgumentError("--video: give --video or --images, one of them");
+  }
+  if (absl::GetFlag(FLAGS_commands).empty()) return absl::InvalidArgumentError("--commands: required");
+  std::unique_ptr<FrameSource> frames;
+  if (!absl::GetFlag(FLAGS_video).empty()) {
+    ASSIGN_OR_RETURN(frames, OpenVideo(absl::GetFlag(FLAGS_video), absl::GetFlag(FLAGS_video_start_ns)));
+  } else {
+    ASSIGN_OR_RETURN(frames, OpenImageFolder(absl::GetFlag(FLAGS_images)));
+  }
+  ASSIGN_OR_RETURN(const std::vector<Command> commands, ReadCommands(absl::GetFlag(FLAGS_commands)));
+  std::vector<Takeover> takeovers;
+  if (!absl::GetFlag(FLAGS_takeovers).empty()) {
+    ASSIGN_OR_RETURN(takeovers, ReadTakeovers(absl::GetFlag(FLAGS_takeovers)));
+  }
+
+  client::RecorderOptions recorder_options;
+  recorder_options.target = absl::GetFlag(FLAGS_server);
+  client::TlsClientFiles tls;
+  tls.ca_path = absl::GetFlag(FLAGS_tls_ca);
+  tls.cert_path = absl::GetFlag(FLAGS_tls_cert);
+  tls.key_path = absl::GetFlag(FLAGS_tls_key);
+  ASSIGN_OR_RETURN(recorder_options.credentials, client::ClientCredentials(tls));
+  ASSIGN_OR_RETURN(recorder_options.token,
+                   client::TokenFromFlags(absl::GetFlag(FLAGS_token), absl::GetFlag(FLAGS_token_file)));
+  ASSIGN_OR_RETURN(std::unique_ptr<client::Recorder> recorder, client::Recorder::Create(recorder_options));
+  const absl::Time start = absl::Now();
+  int64_t steps = 0;
+  Pairing pairing;
+  RETURN_IF_ERROR(BuildEpisode(
+      *frames, commands, takeovers, options,
+      [&](v1::RecordRequest request) -> absl::Status {
+        if (request.has_start()) {
+          std::printf("%s\n", Describe(pairing, options.tolerance_ns).c_str());
+          return recorder->StartEpisode(request.start());
+        }
+        if (request.has_override_event()) return recorder->AddOverride(request.override_event());
+        if (request.has_end()) return recorder->EndEpisode(request.end().episode_id());
+        if (++steps % 500 == 0) {
+          std::printf("  %lld of %zu steps queued\n", static_cast<long long>(steps), pairing.frame.size());
+          std::fflush(stdout);
+        }
+        return recorder->AddStep(request.step());
+      },
+      &pairing));
+  RETURN_IF_ERROR(recorder->Close(absl::Seconds(120)));
+  std::printf("episode '%s' on task '%s': %lld steps acknowledged in %.1f s\n", options.episode_id.c_str(),
+              options.task.c_str(), static_cast<long long>(steps), absl::ToDoubleSeconds(absl::Now() - start));
+  return absl::OkStatus();
+}
+
+}  // namespace
+}  // namespace metaadapt::robot
+
+int main(int argc, char** argv) {
+  metaadapt::InitFlagsUsage("metaadapt-robot record --server=HOST:PORT --task=T --episode_id=ID "
+                            "(--video=F | --images=DIR) --commands=F [--takeovers=F]");
+  const std::vector<char*> args = absl::ParseCommandLine(argc, argv);
+  if (args.size() != 2 || std::string(args[1]) != "record") {
+    std::fprintf(stderr, "usage: metaadapt-robot record ... (see --help)\n");
+    return 2;
+  }
+  const absl::Status status = metaadapt::robot::Record();
+  if (!status.ok()) {
+    std::fprintf(stderr, "metaadapt-robot record: %s\n", status.ToString().c_str());
+    return absl::IsInvalidArgument(status) ? 2 : 1;
+  }
+  return 0;
+}

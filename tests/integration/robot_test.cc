@@ -1,0 +1,262 @@
+// The robot client: time sync of frames and commands (against a plain
+// search written here), the logs' parsing, and a synthetic robot log made
+// at test time (an MJPEG video written with OpenCV, a CSV of jittered
+// commands with a gap, a takeover) replayed through the real
+// metaadapt-robot binary to a real TLS server with a robot token. The
+// stored episode is compared step by step with what the log should give.
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <random>
+
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+#include <opencv2/imgproc.hpp>
+#include <opencv2/videoio.hpp>
+
+#include "absl/strings/str_cat.h"
+#include "absl/strings/strip.h"
+#include "client/lib/channel.h"
+#include "client/robot/robot_log.h"
+#include "common/observation.h"
+#include "common/world_model/world_model.h"
+#include "metaadapt/v1/auth.grpc.pb.h"
+#include "metaadapt/v1/demonstration.grpc.pb.h"
+#include "tests/integration/integration_util.h"
+#include "tests/integration/test_certs.h"
+#include "tests/testing/server_process.h"
+#include "tests/testing/status_matchers.h"
+
+namespace metaadapt::testing {
+namespace {
+
+using ::metaadapt::robot::Command;
+using ::testing::HasSubstr;
+
+constexpr int64_t kMs = 1'000'000;
+
+// The command in force at t: the latest at or before t within tolerance,
+// by a linear search (the reference for PairFrames).
+int Expected(const std::vector<Command>& commands, int64_t t, int64_t tolerance) {
+  int best = -1;
+  for (size_t i = 0; i < commands.size(); ++i) {
+    if (commands[i].timestamp_ns <= t) best = static_cast<int>(i);
+  }
+  return best >= 0 && t - commands[best].timestamp_ns <= tolerance ? best : -1;
+}
+
+TEST(PairFramesTest, EachFrameTakesTheCommandInForceWithinTheTolerance) {
+  std::mt19937 rng(5);
+  std::uniform_int_distribution<int64_t> jitter(-8 * kMs, 8 * kMs);
+  std::vector<Command> commands;
+  for (int i = 0; i < 200; ++i) {
+    if (i >= 80 && i < 95) continue;  // a gap: the link dropped commands
+    commands.push_back({1000 * kMs + i * 33 * kMs + jitter(rng), i % 5});
+  }
+  std::sort(commands.begin(), commands.end(),
+            [](const Command& a, const Command& b) { return a.timestamp_ns < b.timestamp_ns; });
+  std::vector<int64_t> frames;
+  for (int i = 0; i < 220; ++i) frames.push_back(990 * kMs + i * 30 * kMs);  // 33 fps, from before the first command
+  const int64_t tolerance = 40 * kMs;
+  const robot::Pairing pairing = robot::PairFrames(frames, commands, tolerance);
+  size_t k = 0;
+  int64_t dropped = 0;
+  for (size_t f = 0; f < frames.size(); ++f) {
+    const int expected = Expected(commands, frames[f], tolerance);
+    if (expected < 0) {
+      ++dropped;
+      continue;
+    }
+    ASSERT_LT(k, pairing.frame.size());
+    EXPECT_EQ(pairing.frame[k], f);
+    EXPECT_EQ(pairing.command[k], static_cast<size_t>(expected)) << "frame " << f;
+    ++k;
+  }
+  EXPECT_EQ(k, pairing.frame.size());
+  EXPECT_EQ(pairing.dropped, dropped);
+  EXPECT_GT(dropped, 10) << "the first frame, the gap and the tail";
+  EXPECT_GT(pairing.offset_p99_ms, pairing.offset_p50_ms);
+  EXPECT_LE(pairing.offset_p99_ms, 40.0);
+  EXPECT_THAT(robot::Describe(pairing, tolerance), HasSubstr(absl::StrCat("dropped ", dropped, " (no command within 40 ms)")));
+}
+
+TEST(RobotLogTest, MalformedRowsAreRefusedNamingTheFileAndLine) {
+  const std::string dir = MakeTempDir("metaadapt-robot-log");
+  std::ofstream(dir + "/commands.csv") << "timestamp_ns,action\n100,1\n200,x\n";
+  EXPECT_THAT(robot::ReadCommands(dir + "/commands.csv").status(),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("line 3: expected timestamp_ns,action")));
+  std::ofstream(dir + "/takeovers.csv") << "100,START,bumper\n200,STOP\n";
+  EXPECT_THAT(robot::ReadTakeovers(dir + "/takeovers.csv").status(),
+              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("line 2")));
+  std::ofstream(dir + "/ok.csv") << "300,2\n100,1\n";
+  ASSERT_OK_AND_ASSIGN(std::vector<Command> sorted, robot::ReadCommands(dir + "/ok.csv"));
+  ASSERT_EQ(sorted.size(), 2u);
+  EXPECT_EQ(sorted[0].timestamp_ns, 100);
+  std::filesystem::remove_all(dir);
+}
+
+std::string RunCommand(const std::string& command) {
+  std::string out;
+  FILE* pipe = ::popen(command.c_str(), "r");
+  char buffer[4096];
+  size_t n = 0;
+  while (pipe != nullptr && (n = std::fread(buffer, 1, sizeof(buffer), pipe)) > 0) out.append(buffer, n);
+  if (pipe != nullptr) ::pclose(pipe);
+  return out;
+}
+
+TEST(RobotReplayTest, ASyntheticRunReplaysToATlsServerStepByStep) {
+  const std::string dir = MakeTempDir("metaadapt-robot");
+  TestCerts certs(dir);
+  ASSERT_TRUE(certs.MakeCa("ca"));
+  ASSERT_TRUE(certs.MakeLeaf("server", "ca", true));
+
+  // The run: 90 frames at 30 fps of a moving scene, 160 x 120.
+  constexpr int kFrames = 90;
+  const int64_t start_ns = 1'700'000'000'000'000'000;
+  {
+    cv::VideoWriter writer(dir + "/run.avi", cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), 30.0, cv::Size(160, 120));
+    ASSERT_TRUE(writer.isOpened()) << "OpenCV cannot write MJPEG AVI";
+    for (int i = 0; i < kFrames; ++i) {
+      cv::Mat bgr(120, 160, CV_8UC3, cv::Scalar(40, 90, 40));
+      cv::circle(bgr, cv::Point(10 + i, 60), 12, cv::Scalar(20, 20, 200 - i), cv::FILLED);
+      cv::rectangle(bgr, cv::Rect(0, 100, 160, 20), cv::Scalar(200, 200, 200), cv::FILLED);
+      writer.write(bgr);
+    }
+  }
+  // Commands at about 30 Hz with jitter, none for frames 40 to 49; a person
+  // takes over from 0.7 s to 1.0 s.
+  std::vector<Command> commands;
+  {
+    std::mt19937 rng(11);
+    std::uniform_int_distribution<int64_t> jitter(1 * kMs, 9 * kMs);
+    std::ofstream csv(dir + "/commands.csv");
+    csv << "timestamp_ns,action\n";
+    for (int i = 0; i < kFrames; ++i) {
+      if (i >= 40 && i < 50) continue;
+      const int64_t t = start_ns + i * 1'000'000'000LL / 30 - jitter(rng);
+      commands.push_back({t, (i / 7) % 5});
+      csv << t << "," << (i / 7) % 5 << "\n";
+    }
+    std::ofstream(dir + "/takeovers.csv") << start_ns + 700 * kMs << ",START,too close to the wall\n"
+                                          << start_ns + 1000 * kMs << ",END\n";
+  }
+
+  // A TLS server; an admin creates the task and a robot token bound to it.
+  const std::string db = dir + "/db.sqlite";
+  const std::string admin = MakeAdminToken(db);
+  ASSERT_TRUE(absl::StartsWith(admin, "mta_")) << admin;
+  ServerProcess server(METAADAPT_SERVER_BINARY, db,
+                       {"--tls_cert=" + certs.Path("server.pem"), "--tls_key=" + certs.Path("server.key")});
+  server.set_credentials(certs.Trusting("ca"));
+  ASSERT_OK(server.Start());
+  client::ChannelOptions admin_options;
+  admin_options.credentials = certs.Trusting("ca");
+  admin_options.token = admin;
+  auto channel = client::MakeChannel(server.address(), admin_options);
+  auto demos = v1::DemonstrationService::NewStub(channel);
+  ASSERT_TRUE(CreateTask(*demos, "corridor", v1::SPLIT_TEST).ok());
+  std::string robot_token;
+  {
+    grpc::ClientContext context;
+    v1::CreateTokenRequest request;
+    request.set_name("robot-1");
+    request.set_role(v1::ROLE_ROBOT);
+    request.add_tasks("corridor");
+    v1::CreateTokenResponse response;
+    ASSERT_TRUE(v1::AuthService::NewStub(channel)->CreateToken(&context, request, &response).ok());
+    robot_token = response.bearer();
+    std::ofstream(dir + "/robot.token") << robot_token << "\n";
+  }
+
+  const std::string out = RunCommand(absl::StrCat(
+      "{ ", METAADAPT_ROBOT_BINARY, " record --server=", server.address(), " --task=corridor --episode_id=run-1",
+      " --video=", dir, "/run.avi --video_start_ns=", start_ns, " --commands=", dir, "/commands.csv",
+      " --takeovers=", dir, "/takeovers.csv --source=agent --policy_version=3 --tolerance_ms=20",
+      " --tls_ca=", certs.Path("ca.pem"), " --token_file=", dir, "/robot.token 2>&1; echo exit=$?; }"));
+  ASSERT_THAT(out, HasSubstr("exit=0")) << out;
+
+  // What the log should give: frame f at start + f / 30 s, paired by the
+  // reference search; in control of the person from 0.7 s to 1.0 s.
+  std::vector<int> expected_frame, expected_command;
+  for (int f = 0; f < kFrames; ++f) {
+    const int64_t t = start_ns + static_cast<int64_t>(std::llround(f * 1e9 / 30.0));
+    const int c = Expected(commands, t, 20 * kMs);
+    if (c < 0) continue;
+    expected_frame.push_back(f);
+    expected_command.push_back(c);
+  }
+  EXPECT_THAT(out, HasSubstr(absl::StrCat("pairs ", expected_frame.size(), ", dropped ",
+                                          kFrames - static_cast<int>(expected_frame.size()))));
+  grpc::Status status;
+  const std::vector<v1::Step> stored = ReadAll(*demos, "run-1", &status);
+  ASSERT_TRUE(status.ok()) << status.error_message();
+  ASSERT_EQ(stored.size(), expected_frame.size());
+  cv::VideoCapture video(dir + "/run.avi");
+  int next = 0;
+  cv::Mat bgr;
+  int64_t first_person = -1, last_person = -1;
+  for (size_t k = 0; k < stored.size(); ++k) {
+    SCOPED_TRACE(absl::StrCat("step ", k, " (frame ", expected_frame[k], ")"));
+    const v1::Step& step = stored[k];
+    const int64_t t = start_ns + static_cast<int64_t>(std::llround(expected_frame[k] * 1e9 / 30.0));
+    EXPECT_EQ(step.timestamp_ns(), t);
+    const bool person = t >= start_ns + 700 * kMs && t < start_ns + 1000 * kMs;
+    EXPECT_EQ(step.expert_in_control(), person);
+    const int32_t action = commands[expected_command[k]].action;
+    if (person) {
+      EXPECT_EQ(step.expert_action(), action);
+      if (first_person < 0) first_person = static_cast<int64_t>(k);
+      last_person = static_cast<int64_t>(k);
+    } else {
+      EXPECT_EQ(step.agent_action(), action);
+      EXPECT_FALSE(step.has_expert_action());
+    }
+    // The frame, preprocessed with the server's own code.
+    while (next <= expected_frame[k]) {
+      ASSERT_TRUE(video.read(bgr));
+      ++next;
+    }
+    cv::Mat rgb;
+    cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
+    std::vector<uint8_t> chw(3 * 64 * 64);
+    ASSERT_OK(world_model::Preprocess(world_model::DefaultPreprocessing(160, 120), {3, 64, 64}, rgb, chw.data()));
+    ASSERT_OK_AND_ASSIGN(cv::Mat stored_rgb, DecodeImageRgb(step.observation().image()));
+    ASSERT_EQ(stored_rgb.cols, 64);
+    for (int y = 0; y < 64; ++y) {
+      for (int x = 0; x < 64; ++x) {
+        for (int ch = 0; ch < 3; ++ch) {
+          ASSERT_EQ(stored_rgb.at<cv::Vec3b>(y, x)[ch], chw[(ch * 64 + y) * 64 + x]) << x << "," << y;
+        }
+      }
+    }
+  }
+  ASSERT_GE(first_person, 0);
+  // The takeover as overrides at the steps it began and ended.
+  grpc::ClientContext context;
+  v1::GetEpisodeRequest get;
+  get.set_episode_id("run-1");
+  get.set_include_overrides(true);
+  v1::GetEpisodeResponse episode;
+  ASSERT_TRUE(demos->GetEpisode(&context, get, &episode).ok());
+  EXPECT_EQ(episode.episode().source(), v1::SOURCE_AGENT);
+  EXPECT_EQ(episode.episode().policy_version(), 3);
+  EXPECT_TRUE(episode.episode().ended());
+  ASSERT_EQ(episode.overrides_size(), 2);
+  EXPECT_EQ(episode.overrides(0).kind(), v1::OverrideEvent::KIND_START);
+  EXPECT_EQ(episode.overrides(0).step_index(), first_person);
+  EXPECT_EQ(episode.overrides(0).reason(), "too close to the wall");
+  EXPECT_EQ(episode.overrides(1).kind(), v1::OverrideEvent::KIND_END);
+  EXPECT_EQ(episode.overrides(1).step_index(), last_person + 1);
+
+  // The robot's token records only its task.
+  const std::string refused = RunCommand(absl::StrCat(
+      "{ ", METAADAPT_ROBOT_BINARY, " record --server=", server.address(), " --task=elsewhere --episode_id=run-2",
+      " --video=", dir, "/run.avi --commands=", dir, "/commands.csv --tls_ca=", certs.Path("ca.pem"),
+      " --token_file=", dir, "/robot.token 2>&1; echo exit=$?; }"));
+  EXPECT_THAT(refused, HasSubstr("PERMISSION_DENIED"));
+  std::filesystem::remove_all(dir);
+}
+
+}  // namespace
+}  // namespace metaadapt::testing
