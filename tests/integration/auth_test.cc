@@ -31,16 +31,6 @@ using ::testing::AllOf;
 using ::testing::HasSubstr;
 using ::testing::Not;
 
-std::string RunCommand(const std::string& command) {
-  std::string out;
-  FILE* pipe = ::popen(command.c_str(), "r");
-  char buffer[4096];
-  size_t n = 0;
-  while (pipe != nullptr && (n = std::fread(buffer, 1, sizeof(buffer), pipe)) > 0) out.append(buffer, n);
-  if (pipe != nullptr) ::pclose(pipe);
-  return out;
-}
-
 class AuthTest : public ::testing::Test {
  protected:
   void SetUp() override {
@@ -49,10 +39,10 @@ class AuthTest : public ::testing::Test {
     ASSERT_TRUE(certs_->MakeCa("ca"));
     ASSERT_TRUE(certs_->MakeLeaf("server", "ca", true));
     // The first admin token, on the database before any server runs.
-    admin_ = std::string(absl::StripAsciiWhitespace(RunCommand(absl::StrCat(
+    admin_ = std::string(absl::StripAsciiWhitespace(CommandOutput(absl::StrCat(
         METAADAPT_SERVER_BINARY, " token create --role=admin --name=root --db=", db(), " 2>/dev/null"))));
     // The command refuses what it cannot do, naming the flag.
-    EXPECT_THAT(RunCommand(absl::StrCat(METAADAPT_SERVER_BINARY, " token create --role=pilot --name=x --db=", db(),
+    EXPECT_THAT(CommandOutput(absl::StrCat(METAADAPT_SERVER_BINARY, " token create --role=pilot --name=x --db=", db(),
                                         " 2>&1; echo exit=$?")),
                 AllOf(HasSubstr("--role: 'pilot' is not robot, operator or admin"), HasSubstr("exit=2")));
     ASSERT_TRUE(absl::StartsWith(admin_, "mta_")) << admin_;

@@ -2,6 +2,7 @@
 #ifndef METAADAPT_TESTS_INTEGRATION_INTEGRATION_UTIL_H_
 #define METAADAPT_TESTS_INTEGRATION_INTEGRATION_UTIL_H_
 
+#include <cstdio>
 #include <filesystem>
 #include <memory>
 #include <string>
@@ -21,6 +22,17 @@ namespace metaadapt::testing {
 inline std::unique_ptr<v1::DemonstrationService::Stub> MakeStub(const std::string& address) {
   return v1::DemonstrationService::NewStub(
       grpc::CreateChannel(address, grpc::InsecureChannelCredentials()));
+}
+
+// What a shell command printed on stdout (add 2>&1 to see stderr too).
+inline std::string CommandOutput(const std::string& command) {
+  std::string out;
+  FILE* pipe = ::popen(command.c_str(), "r");
+  char buffer[4096];
+  size_t n = 0;
+  while (pipe != nullptr && (n = std::fread(buffer, 1, sizeof(buffer), pipe)) > 0) out.append(buffer, n);
+  if (pipe != nullptr) ::pclose(pipe);
+  return out;
 }
 
 inline std::chrono::system_clock::time_point In(int seconds) {

@@ -95,16 +95,6 @@ TEST(RobotLogTest, MalformedRowsAreRefusedNamingTheFileAndLine) {
   std::filesystem::remove_all(dir);
 }
 
-std::string RunCommand(const std::string& command) {
-  std::string out;
-  FILE* pipe = ::popen(command.c_str(), "r");
-  char buffer[4096];
-  size_t n = 0;
-  while (pipe != nullptr && (n = std::fread(buffer, 1, sizeof(buffer), pipe)) > 0) out.append(buffer, n);
-  if (pipe != nullptr) ::pclose(pipe);
-  return out;
-}
-
 TEST(RobotReplayTest, ASyntheticRunReplaysToATlsServerStepByStep) {
   const std::string dir = MakeTempDir("metaadapt-robot");
   TestCerts certs(dir);
@@ -169,7 +159,7 @@ TEST(RobotReplayTest, ASyntheticRunReplaysToATlsServerStepByStep) {
     std::ofstream(dir + "/robot.token") << robot_token << "\n";
   }
 
-  const std::string out = RunCommand(absl::StrCat(
+  const std::string out = CommandOutput(absl::StrCat(
       "{ ", METAADAPT_ROBOT_BINARY, " record --server=", server.address(), " --task=corridor --episode_id=run-1",
       " --video=", dir, "/run.avi --video_start_ns=", start_ns, " --commands=", dir, "/commands.csv",
       " --takeovers=", dir, "/takeovers.csv --source=agent --policy_version=3 --tolerance_ms=20",
@@ -250,7 +240,7 @@ TEST(RobotReplayTest, ASyntheticRunReplaysToATlsServerStepByStep) {
   EXPECT_EQ(episode.overrides(1).step_index(), last_person + 1);
 
   // The robot's token records only its task.
-  const std::string refused = RunCommand(absl::StrCat(
+  const std::string refused = CommandOutput(absl::StrCat(
       "{ ", METAADAPT_ROBOT_BINARY, " record --server=", server.address(), " --task=elsewhere --episode_id=run-2",
       " --video=", dir, "/run.avi --commands=", dir, "/commands.csv --tls_ca=", certs.Path("ca.pem"),
       " --token_file=", dir, "/robot.token 2>&1; echo exit=$?; }"));

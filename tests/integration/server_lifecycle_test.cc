@@ -67,15 +67,7 @@ class ServerLifecycleTest : public ::testing::Test {
 };
 
 // Runs a command and returns what it printed on stdout and stderr.
-std::string Output(const std::string& command) {
-  FILE* pipe = ::popen((command + " 2>&1").c_str(), "r");
-  if (pipe == nullptr) return "";
-  std::string out;
-  char buffer[4096];
-  while (size_t n = std::fread(buffer, 1, sizeof(buffer), pipe)) out.append(buffer, n);
-  ::pclose(pipe);
-  return out;
-}
+std::string Output(const std::string& command) { return CommandOutput(command + " 2>&1"); }
 
 // The server's resident memory, from /proc.
 int64_t ResidentBytes(pid_t pid) {

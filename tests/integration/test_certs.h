@@ -14,6 +14,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "client/lib/channel.h"
+#include "tests/integration/integration_util.h"
 
 namespace metaadapt::testing {
 
@@ -64,19 +65,10 @@ class TestCerts {
 // open: the bearer string (stdout, trimmed), or what the command printed
 // if it failed.
 inline std::string MakeAdminToken(const std::string& db_path) {
-  std::string out;
-  FILE* pipe = ::popen(
-      absl::StrCat(METAADAPT_SERVER_BINARY, " token create --role=admin --name=test --db=", db_path, " 2>&1").c_str(),
-      "r");
-  char buffer[512];
-  size_t n = 0;
-  while (pipe != nullptr && (n = std::fread(buffer, 1, sizeof(buffer), pipe)) > 0) out.append(buffer, n);
-  if (pipe != nullptr) ::pclose(pipe);
-  // The bearer string is the last line (stderr's note comes first).
+  const std::string out = CommandOutput(
+      absl::StrCat(METAADAPT_SERVER_BINARY, " token create --role=admin --name=test --db=", db_path, " 2>/dev/null"));
   const size_t end = out.find_last_not_of("\n");
-  if (end == std::string::npos) return out;
-  const size_t start = out.rfind('\n', end);
-  return out.substr(start == std::string::npos ? 0 : start + 1, end - (start == std::string::npos ? 0 : start + 1) + 1);
+  return end == std::string::npos ? out : out.substr(0, end + 1);
 }
 
 }  // namespace metaadapt::testing

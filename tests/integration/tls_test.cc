@@ -181,16 +181,8 @@ TEST_F(TlsTest, TheCtlToolSpeaksTlsWithItsFlags) {
                "--tls_client_ca=" + Path("ca.pem")},
               Trusting("ca", "client"));
   auto run = [&](const std::string& flags) {
-    const std::string command = absl::StrCat("{ METAADAPT_TOKEN=", token_, " ", METAADAPT_CTL_BINARY,
-                                             " tasks --server=", server_->address(), " ", flags,
-                                             " 2>&1; echo exit=$?; }");
-    std::string out;
-    FILE* pipe = ::popen(command.c_str(), "r");
-    char buffer[4096];
-    size_t n = 0;
-    while (pipe != nullptr && (n = std::fread(buffer, 1, sizeof(buffer), pipe)) > 0) out.append(buffer, n);
-    if (pipe != nullptr) ::pclose(pipe);
-    return out;
+    return CommandOutput(absl::StrCat("{ METAADAPT_TOKEN=", token_, " ", METAADAPT_CTL_BINARY, " tasks --server=",
+                                      server_->address(), " ", flags, " 2>&1; echo exit=$?; }"));
   };
   EXPECT_THAT(run(absl::StrCat("--tls_ca=", Path("ca.pem"), " --tls_cert=", Path("client.pem"),
                                " --tls_key=", Path("client.key"))),
