@@ -10,6 +10,13 @@
 // preprocesses it as the world model takes it and records the episode
 // through the Recorder (acks, reconnects, resends). Prints the pairing
 // statistics, progress, and what the server acknowledged.
+//
+//   metaadapt-robot drive --server=... --task=T (--video=... | --images=...)
+//       [--episodes=N --await_new_policy --sink=stdout|udp:HOST:PORT --record]
+//
+// Acts on each frame with the newest world model and the task's policy
+// (drive.h), writes "timestamp_ns,action" lines to the sink, records the
+// episodes, and takes a new policy version at episode boundaries.
 #include <cstdio>
 #include <iostream>
 #include <string>
@@ -20,6 +27,7 @@
 #include "absl/time/clock.h"
 #include "client/lib/channel.h"
 #include "client/lib/recorder.h"
+#include "client/robot/drive.h"
 #include "client/robot/robot_log.h"
 #include "common/flags.h"
 #include "common/status.h"
@@ -41,9 +49,59 @@ ABSL_FLAG(std::string, tls_cert, "", "PEM client certificate chain (mutual TLS)"
 ABSL_FLAG(std::string, tls_key, "", "PEM private key of --tls_cert (mutual TLS)");
 ABSL_FLAG(std::string, token, "", "bearer token (mta_...); never logged. Default: --token_file, then $METAADAPT_TOKEN");
 ABSL_FLAG(std::string, token_file, "", "a file holding the bearer token");
+ABSL_FLAG(int, episodes, 1, "drive: episodes (trials) to drive, the run replayed for each");
+ABSL_FLAG(std::string, episode_prefix, "drive", "drive: episode ids are <prefix>-<n>");
+ABSL_FLAG(bool, await_new_policy, false,
+          "drive: before each episode after the first, wait for a policy version newer than the last one's");
+ABSL_FLAG(int, await_timeout_s, 1800, "drive: how long --await_new_policy waits");
+ABSL_FLAG(std::string, sink, "stdout", "drive: where actions go: stdout, or udp:HOST:PORT");
+ABSL_FLAG(bool, record, true, "drive: record the driven episodes");
 
 namespace metaadapt::robot {
 namespace {
+
+absl::StatusOr<client::ChannelOptions> ChannelFromFlags() {
+  client::ChannelOptions channel;
+  client::TlsClientFiles tls;
+  tls.ca_path = absl::GetFlag(FLAGS_tls_ca);
+  tls.cert_path = absl::GetFlag(FLAGS_tls_cert);
+  tls.key_path = absl::GetFlag(FLAGS_tls_key);
+  ASSIGN_OR_RETURN(channel.credentials, client::ClientCredentials(tls));
+  ASSIGN_OR_RETURN(channel.token, client::TokenFromFlags(absl::GetFlag(FLAGS_token), absl::GetFlag(FLAGS_token_file)));
+  return channel;
+}
+
+absl::StatusOr<std::unique_ptr<FrameSource>> FramesFromFlags() {
+  if (absl::GetFlag(FLAGS_video).empty() == absl::GetFlag(FLAGS_images).empty()) {
+    return absl::InvalidArgumentError("--video: give --video or --images, one of them");
+  }
+  if (!absl::GetFlag(FLAGS_video).empty()) return OpenVideo(absl::GetFlag(FLAGS_video), absl::GetFlag(FLAGS_video_start_ns));
+  return OpenImageFolder(absl::GetFlag(FLAGS_images));
+}
+
+absl::Status DriveCommand() {
+  DriveOptions options;
+  options.server = absl::GetFlag(FLAGS_server);
+  ASSIGN_OR_RETURN(options.channel, ChannelFromFlags());
+  options.task = absl::GetFlag(FLAGS_task);
+  options.episodes = absl::GetFlag(FLAGS_episodes);
+  options.episode_prefix = absl::GetFlag(FLAGS_episode_prefix);
+  options.first_trial = absl::GetFlag(FLAGS_trial);
+  options.record = absl::GetFlag(FLAGS_record);
+  options.await_new_policy = absl::GetFlag(FLAGS_await_new_policy);
+  options.await_timeout = absl::Seconds(absl::GetFlag(FLAGS_await_timeout_s));
+  RETURN_IF_ERROR(FramesFromFlags().status());  // the inputs are checked before connecting
+  std::unique_ptr<ActionSink> sink;
+  const std::string where = absl::GetFlag(FLAGS_sink);
+  if (where == "stdout") {
+    sink = StreamSink(&std::cout);
+  } else if (where.rfind("udp:", 0) == 0) {
+    ASSIGN_OR_RETURN(sink, UdpSink(where.substr(4)));
+  } else {
+    return absl::InvalidArgumentError(absl::StrCat("--sink: '", where, "' is not stdout or udp:HOST:PORT"));
+  }
+  return Drive(options, FramesFromFlags, *sink, std::cerr).status();
+}
 
 absl::Status Record() {
   EpisodeOptions options;
@@ -119,13 +177,14 @@ int main(int argc, char** argv) {
   metaadapt::InitFlagsUsage("metaadapt-robot record --server=HOST:PORT --task=T --episode_id=ID "
                             "(--video=F | --images=DIR) --commands=F [--takeovers=F]");
   const std::vector<char*> args = absl::ParseCommandLine(argc, argv);
-  if (args.size() != 2 || std::string(args[1]) != "record") {
-    std::fprintf(stderr, "usage: metaadapt-robot record ... (see --help)\n");
+  const std::string command = args.size() == 2 ? args[1] : "";
+  if (command != "record" && command != "drive") {
+    std::fprintf(stderr, "usage: metaadapt-robot record|drive ... (see --help)\n");
     return 2;
   }
-  const absl::Status status = metaadapt::robot::Record();
+  const absl::Status status = command == "record" ? metaadapt::robot::Record() : metaadapt::robot::DriveCommand();
   if (!status.ok()) {
-    std::fprintf(stderr, "metaadapt-robot record: %s\n", status.ToString().c_str());
+    std::fprintf(stderr, "metaadapt-robot %s: %s\n", command.c_str(), status.ToString().c_str());
     return absl::IsInvalidArgument(status) ? 2 : 1;
   }
   return 0;

@@ -8,6 +8,7 @@
 #include <filesystem>
 #include <fstream>
 #include <random>
+#include <thread>
 
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
@@ -16,12 +17,17 @@
 
 #include "absl/strings/str_cat.h"
 #include "absl/strings/strip.h"
+#include "absl/strings/numbers.h"
+#include "absl/strings/str_split.h"
+#include "client/lib/agent.h"
 #include "client/lib/channel.h"
 #include "client/robot/robot_log.h"
 #include "common/observation.h"
 #include "common/world_model/world_model.h"
 #include "metaadapt/v1/auth.grpc.pb.h"
 #include "metaadapt/v1/demonstration.grpc.pb.h"
+#include "metaadapt/v1/training.grpc.pb.h"
+#include "metaadapt/v1/world_model.pb.h"
 #include "tests/integration/integration_util.h"
 #include "tests/integration/test_certs.h"
 #include "tests/testing/server_process.h"
@@ -95,6 +101,20 @@ TEST(RobotLogTest, MalformedRowsAreRefusedNamingTheFileAndLine) {
   std::filesystem::remove_all(dir);
 }
 
+// A synthetic run: `frames` frames at 30 fps of a moving scene, 160 x 120,
+// as MJPEG AVI in dir/run.avi.
+bool WriteRun(const std::string& dir, int frames) {
+  cv::VideoWriter writer(dir + "/run.avi", cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), 30.0, cv::Size(160, 120));
+  if (!writer.isOpened()) return false;
+  for (int i = 0; i < frames; ++i) {
+    cv::Mat bgr(120, 160, CV_8UC3, cv::Scalar(40, 90, 40));
+    cv::circle(bgr, cv::Point(10 + i, 60), 12, cv::Scalar(20, 20, 200 - i), cv::FILLED);
+    cv::rectangle(bgr, cv::Rect(0, 100, 160, 20), cv::Scalar(200, 200, 200), cv::FILLED);
+    writer.write(bgr);
+  }
+  return true;
+}
+
 TEST(RobotReplayTest, ASyntheticRunReplaysToATlsServerStepByStep) {
   const std::string dir = MakeTempDir("metaadapt-robot");
   TestCerts certs(dir);
@@ -104,16 +124,7 @@ TEST(RobotReplayTest, ASyntheticRunReplaysToATlsServerStepByStep) {
   // The run: 90 frames at 30 fps of a moving scene, 160 x 120.
   constexpr int kFrames = 90;
   const int64_t start_ns = 1'700'000'000'000'000'000;
-  {
-    cv::VideoWriter writer(dir + "/run.avi", cv::VideoWriter::fourcc('M', 'J', 'P', 'G'), 30.0, cv::Size(160, 120));
-    ASSERT_TRUE(writer.isOpened()) << "OpenCV cannot write MJPEG AVI";
-    for (int i = 0; i < kFrames; ++i) {
-      cv::Mat bgr(120, 160, CV_8UC3, cv::Scalar(40, 90, 40));
-      cv::circle(bgr, cv::Point(10 + i, 60), 12, cv::Scalar(20, 20, 200 - i), cv::FILLED);
-      cv::rectangle(bgr, cv::Rect(0, 100, 160, 20), cv::Scalar(200, 200, 200), cv::FILLED);
-      writer.write(bgr);
-    }
-  }
+  ASSERT_TRUE(WriteRun(dir, kFrames)) << "OpenCV cannot write MJPEG AVI";
   // Commands at about 30 Hz with jitter, none for frames 40 to 49; a person
   // takes over from 0.7 s to 1.0 s.
   std::vector<Command> commands;
@@ -245,6 +256,145 @@ TEST(RobotReplayTest, ASyntheticRunReplaysToATlsServerStepByStep) {
       " --video=", dir, "/run.avi --commands=", dir, "/commands.csv --tls_ca=", certs.Path("ca.pem"),
       " --token_file=", dir, "/robot.token 2>&1; echo exit=$?; }"));
   EXPECT_THAT(refused, HasSubstr("PERMISSION_DENIED"));
+  std::filesystem::remove_all(dir);
+}
+
+
+// Tiny world-model sizes: trains in about a second on one core.
+v1::WorldModelParameters TinyWorldModel() {
+  v1::WorldModelParameters p;
+  p.set_latent(4);
+  for (int c : {4, 8, 8, 8}) p.add_encoder_channels(c);
+  p.set_decoder_dense(8);
+  for (int c : {8, 8, 4, 3}) p.add_decoder_channels(c);
+  p.set_hidden(8);
+  p.set_components(2);
+  p.set_vae_epochs(2);
+  p.set_vae_batch_size(16);
+  p.set_vae_learning_rate(1e-3f);
+  p.set_mdn_epochs(2);
+  p.set_mdn_batch_size(4);
+  p.set_bptt_steps(16);
+  return p;
+}
+
+// The online loop: a robot drives a trial with theta* v1, the operator
+// trains v2 meanwhile, and the robot's next trial runs on v2, picked up from
+// WatchPolicy at the episode boundary. Every action the robot wrote and
+// recorded equals what an Agent computes from the same frames with the
+// version that drove.
+TEST(RobotDriveTest, TheNextTrialRunsOnTheVersionPublishedDuringThisOne) {
+  const std::string dir = MakeTempDir("metaadapt-drive");
+  constexpr int kFrames = 60;
+  const int64_t start_ns = 1'700'000'000'000'000'000;
+  ASSERT_TRUE(WriteRun(dir, kFrames));
+  {
+    std::ofstream csv(dir + "/commands.csv");
+    for (int i = 0; i < kFrames; ++i) csv << start_ns + i * 1'000'000'000LL / 30 - 2 * kMs << "," << (i / 10) % 5 << "\n";
+  }
+  ServerProcess server(METAADAPT_SERVER_BINARY, dir + "/db.sqlite", {"--job_threads=1"});
+  ASSERT_OK(server.Start());
+  auto channel = grpc::CreateChannel(server.address(), grpc::InsecureChannelCredentials());
+  auto demos = v1::DemonstrationService::NewStub(channel);
+  auto training = v1::TrainingService::NewStub(channel);
+  auto models = v1::ModelService::NewStub(channel);
+  ASSERT_TRUE(CreateTask(*demos, "corridor", v1::SPLIT_TRAIN).ok());
+  // Two runs a person drove: the demonstrations.
+  for (int e = 0; e < 2; ++e) {
+    const std::string out = CommandOutput(absl::StrCat(
+        "{ ", METAADAPT_ROBOT_BINARY, " record --server=", server.address(), " --task=corridor --episode_id=human-", e,
+        " --video=", dir, "/run.avi --video_start_ns=", start_ns, " --commands=", dir,
+        "/commands.csv --source=human --tolerance_ms=20 2>&1; echo exit=$?; }"));
+    ASSERT_THAT(out, HasSubstr("exit=0")) << out;
+  }
+  auto train_policy = [&](int64_t initial) {
+    grpc::ClientContext context;
+    v1::TrainPolicyRequest request;
+    request.mutable_parameters()->set_steps(50);
+    request.mutable_parameters()->set_alpha(0.5f);
+    request.set_initial_version(initial);
+    auto reader = training->TrainPolicy(&context, request);
+    return Drain(reader);
+  };
+  {
+    grpc::ClientContext context;
+    v1::TrainWorldModelRequest request;
+    request.add_tasks("corridor");
+    request.add_sources(v1::SOURCE_HUMAN);
+    *request.mutable_parameters() = TinyWorldModel();
+    auto reader = training->TrainWorldModel(&context, request);
+    const JobStream job = Drain(reader);
+    ASSERT_TRUE(job.status.ok()) << job.status.error_message();
+  }
+  const JobStream v1 = train_policy(0);
+  ASSERT_TRUE(v1.status.ok()) << v1.status.error_message();
+  ASSERT_EQ(v1.last().policy_version(), 1);
+
+  std::string drive_out;
+  std::thread robot([&] {
+    drive_out = CommandOutput(absl::StrCat(
+        "{ ", METAADAPT_ROBOT_BINARY, " drive --server=", server.address(), " --task=corridor --video=", dir,
+        "/run.avi --video_start_ns=", start_ns, " --episodes=2 --await_new_policy --await_timeout_s=60 2>", dir,
+        "/drive.log; echo exit=$?; }"));
+  });
+  // Once the first trial is in, the operator publishes version 2.
+  bool first_done = false;
+  for (int i = 0; i < 600 && !first_done; ++i) {  // bounded: 60 s
+    grpc::ClientContext context;
+    v1::GetEpisodeRequest get;
+    get.set_episode_id("drive-0");
+    v1::GetEpisodeResponse episode;
+    first_done = demos->GetEpisode(&context, get, &episode).ok() && episode.episode().ended();
+    if (!first_done) std::this_thread::sleep_for(std::chrono::milliseconds(100));
+  }
+  EXPECT_TRUE(first_done);
+  const JobStream v2 = train_policy(1);
+  ASSERT_TRUE(v2.status.ok()) << v2.status.error_message();
+  ASSERT_EQ(v2.last().policy_version(), 2);
+  robot.join();
+  std::ifstream log_file(dir + "/drive.log");
+  const std::string log((std::istreambuf_iterator<char>(log_file)), std::istreambuf_iterator<char>());
+  ASSERT_THAT(drive_out, HasSubstr("exit=0")) << drive_out << log;
+  EXPECT_THAT(log, HasSubstr("episode 1: policy version 2 (pushed by WatchPolicy)"));
+  EXPECT_THAT(log, HasSubstr("frame-to-action p50"));
+  std::printf("%s", log.c_str());
+
+  // The actions written, episode after episode.
+  std::vector<int> written;
+  for (absl::string_view line : absl::StrSplit(drive_out, '\n')) {
+    const std::vector<std::string> fields = absl::StrSplit(line, ',');
+    int action = 0;
+    if (fields.size() == 2 && absl::SimpleAtoi(fields[1], &action)) written.push_back(action);
+  }
+  ASSERT_EQ(written.size(), 2u * kFrames);
+  ASSERT_OK_AND_ASSIGN(v1::WorldModel world_model, client::FetchWorldModel(*models, 0));
+  for (int e = 0; e < 2; ++e) {
+    SCOPED_TRACE(absl::StrCat("episode drive-", e));
+    grpc::ClientContext context;
+    v1::GetEpisodeRequest get;
+    get.set_episode_id(absl::StrCat("drive-", e));
+    v1::GetEpisodeResponse episode;
+    ASSERT_TRUE(demos->GetEpisode(&context, get, &episode).ok());
+    EXPECT_EQ(episode.episode().source(), v1::SOURCE_AGENT);
+    EXPECT_EQ(episode.episode().policy_version(), e + 1);
+    grpc::Status status;
+    const std::vector<v1::Step> steps = ReadAll(*demos, absl::StrCat("drive-", e), &status);
+    ASSERT_EQ(steps.size(), static_cast<size_t>(kFrames));
+    ASSERT_OK_AND_ASSIGN(v1::Policy policy, client::FetchPolicy(*models, "", e + 1));
+    ASSERT_OK_AND_ASSIGN(std::unique_ptr<client::Agent> agent, client::Agent::Create(world_model, policy));
+    agent->Reset();
+    cv::VideoCapture video(dir + "/run.avi");
+    cv::Mat bgr, rgb;
+    for (int f = 0; f < kFrames; ++f) {
+      ASSERT_TRUE(video.read(bgr));
+      cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
+      ASSERT_OK_AND_ASSIGN(const cv::Mat small, robot::PreprocessForWorldModel(rgb));
+      ASSERT_OK_AND_ASSIGN(const int expected, agent->Act(small));
+      EXPECT_EQ(written[e * kFrames + f], expected) << "frame " << f;
+      EXPECT_EQ(steps[f].agent_action(), expected) << "frame " << f;
+      EXPECT_FALSE(steps[f].expert_in_control());
+    }
+  }
   std::filesystem::remove_all(dir);
 }
 

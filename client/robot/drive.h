@@ -1,0 +1,73 @@
+// Drive mode: the robot acts with the newest policy, trial after trial.
+//
+// Fetches the newest world model and the task's policy (theta*, the global
+// policy, while the task has none), computes each frame's action with the
+// Agent (V, one M step, C: the server's own arithmetic), writes it to a
+// sink as "timestamp_ns,action", and records the episode (source AGENT,
+// with the policy version that drove it). A WatchPolicy stream follows the
+// policy; a new version is taken at the next episode boundary, never
+// mid-episode. With await_new_policy each episode after the first waits
+// for a version newer than the last one's: the loop trial, Adapt, next
+// trial on the new version.
+//
+// The camera here is a replayed run (robot_log.h's FrameSource), opened
+// again for each episode.
+//
+// Thread safety: Drive runs on the caller's thread (plus the watch stream's).
+#ifndef METAADAPT_CLIENT_ROBOT_DRIVE_H_
+#define METAADAPT_CLIENT_ROBOT_DRIVE_H_
+
+#include <cstdint>
+#include <functional>
+#include <memory>
+#include <ostream>
+#include <string>
+#include <vector>
+
+#include "absl/status/statusor.h"
+#include "absl/time/time.h"
+#include "client/lib/channel.h"
+#include "client/robot/robot_log.h"
+
+namespace metaadapt::robot {
+
+// Where the actions go: one line per frame.
+class ActionSink {
+ public:
+  virtual ~ActionSink() = default;
+  virtual absl::Status Write(int64_t timestamp_ns, int action) = 0;
+};
+// Lines on `out` (not owned).
+std::unique_ptr<ActionSink> StreamSink(std::ostream* out);
+// Datagrams "timestamp_ns,action" to host:port. INVALID_ARGUMENT naming
+// --sink for an address that does not parse or resolve.
+absl::StatusOr<std::unique_ptr<ActionSink>> UdpSink(const std::string& host_port);
+
+struct DriveOptions {
+  std::string server;
+  client::ChannelOptions channel;
+  std::string task;
+  int episodes = 1;
+  std::string episode_prefix = "drive";
+  int first_trial = 0;
+  bool record = true;
+  bool await_new_policy = false;
+  absl::Duration await_timeout = absl::Minutes(30);
+};
+
+struct DrivenEpisode {
+  std::string episode_id;
+  int64_t policy_version = 0;
+  int64_t steps = 0;
+  double latency_p50_ms = 0.0;  // frame decoded -> action written
+  double latency_p99_ms = 0.0;
+};
+
+using FrameFactory = std::function<absl::StatusOr<std::unique_ptr<FrameSource>>()>;
+
+absl::StatusOr<std::vector<DrivenEpisode>> Drive(const DriveOptions& options, const FrameFactory& frames,
+                                                 ActionSink& sink, std::ostream& log);
+
+}  // namespace metaadapt::robot
+
+#endif  // METAADAPT_CLIENT_ROBOT_DRIVE_H_
