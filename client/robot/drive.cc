@@ -56,13 +56,6 @@ class Udp : public ActionSink {
   socklen_t length_;
 };
 
-double Percentile(std::vector<double> values, double q) {
-  if (values.empty()) return 0.0;
-  std::sort(values.begin(), values.end());
-  const size_t i = static_cast<size_t>(std::ceil(q * static_cast<double>(values.size()))) - 1;
-  return values[std::min(i, values.size() - 1)];
-}
-
 // The newest version WatchPolicy has pushed for one policy key, kept by a
 // reader thread.
 class PolicyWatch {

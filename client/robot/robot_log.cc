@@ -45,13 +45,6 @@ absl::StatusOr<std::vector<std::pair<int, std::vector<std::string>>>> ReadCsv(co
   return rows;
 }
 
-double Percentile(std::vector<double> values, double q) {
-  if (values.empty()) return 0.0;
-  std::sort(values.begin(), values.end());
-  const size_t i = static_cast<size_t>(std::ceil(q * static_cast<double>(values.size()))) - 1;
-  return values[std::min(i, values.size() - 1)];
-}
-
 class ImageFolder : public FrameSource {
  public:
   explicit ImageFolder(std::vector<std::pair<int64_t, std::string>> files) : files_(std::move(files)) {
@@ -163,6 +156,13 @@ absl::StatusOr<std::unique_ptr<FrameSource>> OpenVideo(const std::string& path, 
     timestamps[i] = start_ns + static_cast<int64_t>(std::llround(static_cast<double>(i) * 1e9 / fps));
   }
   return std::make_unique<Video>(std::move(capture), std::move(timestamps), path);
+}
+
+double Percentile(std::vector<double> values, double q) {
+  if (values.empty()) return 0.0;
+  std::sort(values.begin(), values.end());
+  const size_t i = static_cast<size_t>(std::ceil(q * static_cast<double>(values.size()))) - 1;
+  return values[std::min(i, values.size() - 1)];
 }
 
 Pairing PairFrames(const std::vector<int64_t>& frame_ns, const std::vector<Command>& commands, int64_t tolerance_ns) {

@@ -73,6 +73,10 @@ struct Pairing {
 Pairing PairFrames(const std::vector<int64_t>& frame_ns, const std::vector<Command>& commands,
                    int64_t tolerance_ns);
 
+// The q-quantile (0 < q <= 1) of values by the nearest-rank method; 0 for
+// none. Shared by the pairing offsets and drive mode's latencies.
+double Percentile(std::vector<double> values, double q);
+
 // "pairs 118, dropped 4 (no command within 50 ms), offset p50 16.2 ms, p99 33.1 ms"
 std::string Describe(const Pairing& pairing, int64_t tolerance_ns);
 

@@ -14,6 +14,7 @@
 #include "metaadapt/v1/demonstration.grpc.pb.h"
 #include "metaadapt/v1/model.grpc.pb.h"
 #include "metaadapt/v1/training.grpc.pb.h"
+#include "metaadapt/v1/world_model.pb.h"
 #include "tests/testing/server_process.h"
 #include "tests/testing/status_matchers.h"
 
@@ -146,6 +147,25 @@ JobStream Drain(Reader& reader) {
   while (reader->Read(&p)) r.progress.push_back(p);
   r.status = reader->Finish();
   return r;
+}
+
+// Tiny world-model sizes: TrainWorldModel finishes in about a second on
+// one core.
+inline v1::WorldModelParameters TinyWorldModelParameters() {
+  v1::WorldModelParameters p;
+  p.set_latent(4);
+  for (int c : {4, 8, 8, 8}) p.add_encoder_channels(c);
+  p.set_decoder_dense(8);
+  for (int c : {8, 8, 4, 3}) p.add_decoder_channels(c);
+  p.set_hidden(8);
+  p.set_components(2);
+  p.set_vae_epochs(2);
+  p.set_vae_batch_size(16);
+  p.set_vae_learning_rate(1e-3f);
+  p.set_mdn_epochs(2);
+  p.set_mdn_batch_size(4);
+  p.set_bptt_steps(16);
+  return p;
 }
 
 // A real metaadapt-server process on 127.0.0.1 (port 0) with a SQLite file

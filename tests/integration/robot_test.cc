@@ -260,23 +260,6 @@ TEST(RobotReplayTest, ASyntheticRunReplaysToATlsServerStepByStep) {
 }
 
 
-// Tiny world-model sizes: trains in about a second on one core.
-v1::WorldModelParameters TinyWorldModel() {
-  v1::WorldModelParameters p;
-  p.set_latent(4);
-  for (int c : {4, 8, 8, 8}) p.add_encoder_channels(c);
-  p.set_decoder_dense(8);
-  for (int c : {8, 8, 4, 3}) p.add_decoder_channels(c);
-  p.set_hidden(8);
-  p.set_components(2);
-  p.set_vae_epochs(2);
-  p.set_vae_batch_size(16);
-  p.set_vae_learning_rate(1e-3f);
-  p.set_mdn_epochs(2);
-  p.set_mdn_batch_size(4);
-  p.set_bptt_steps(16);
-  return p;
-}
 
 // The online loop: a robot drives a trial with theta* v1, the operator
 // trains v2 meanwhile, and the robot's next trial runs on v2, picked up from
@@ -321,7 +304,7 @@ TEST(RobotDriveTest, TheNextTrialRunsOnTheVersionPublishedDuringThisOne) {
     v1::TrainWorldModelRequest request;
     request.add_tasks("corridor");
     request.add_sources(v1::SOURCE_HUMAN);
-    *request.mutable_parameters() = TinyWorldModel();
+    *request.mutable_parameters() = TinyWorldModelParameters();
     auto reader = training->TrainWorldModel(&context, request);
     const JobStream job = Drain(reader);
     ASSERT_TRUE(job.status.ok()) << job.status.error_message();

@@ -30,23 +30,6 @@ namespace {
 using ::testing::HasSubstr;
 
 
-// Tiny sizes: trains in about a second on one core.
-v1::WorldModelParameters TinyParameters() {
-  v1::WorldModelParameters p;
-  p.set_latent(4);
-  for (int c : {4, 8, 8, 8}) p.add_encoder_channels(c);
-  p.set_decoder_dense(8);
-  for (int c : {8, 8, 4, 3}) p.add_decoder_channels(c);
-  p.set_hidden(8);
-  p.set_components(2);
-  p.set_vae_epochs(2);
-  p.set_vae_batch_size(16);
-  p.set_vae_learning_rate(1e-3f);
-  p.set_mdn_epochs(2);
-  p.set_mdn_batch_size(4);
-  p.set_bptt_steps(16);
-  return p;
-}
 
 class WorldModelTest : public LiveServerTest {
  protected:
@@ -85,7 +68,7 @@ class WorldModelTest : public LiveServerTest {
   }
   JobStream TrainWorldModel() {
     v1::TrainWorldModelRequest request;
-    *request.mutable_parameters() = TinyParameters();
+    *request.mutable_parameters() = TinyWorldModelParameters();
     return TrainWorldModel(request);
   }
 
@@ -132,7 +115,9 @@ TEST_F(WorldModelTest, TrainsPublishesAndServesTheWorldModel) {
     phases.insert(p.world_model().phase());
     // World-model figures travel in world_model, never in the adaptation's fields.
     EXPECT_EQ(p.weighted_train_loss(), 0.0) << p.world_model().phase();
-    if (p.world_model().phase() == "vae") EXPECT_GT(p.world_model().loss(), 0.0);
+    if (p.world_model().phase() == "vae") {
+      EXPECT_GT(p.world_model().loss(), 0.0);
+    }
     if (p.world_model().phase() == "states") {
       ++states_reports;
       EXPECT_GE(p.world_model().episodes(), p.world_model().episodes_done());
@@ -286,7 +271,7 @@ TEST_F(WorldModelTest, OneWorldModelJobAtATimeAndACancelledOnePublishesNothing) 
   SetUpTasks();
   // A long job: many epochs of the tiny model.
   v1::TrainWorldModelRequest request;
-  *request.mutable_parameters() = TinyParameters();
+  *request.mutable_parameters() = TinyWorldModelParameters();
   request.mutable_parameters()->set_vae_epochs(5000);
   grpc::ClientContext context;
   context.set_deadline(In(120));
@@ -331,7 +316,7 @@ TEST_F(WorldModelTest, ACrashMidJobLeavesThePublishedModelAndItsStates) {
   std::string job_id;
   {
     v1::TrainWorldModelRequest request;
-    *request.mutable_parameters() = TinyParameters();
+    *request.mutable_parameters() = TinyWorldModelParameters();
     request.mutable_parameters()->set_vae_epochs(5000);
     grpc::ClientContext context;
     context.set_deadline(In(60));
@@ -403,7 +388,7 @@ TEST_F(WorldModelTest, BadRequestsGetClearStatusesAndChangeNothing) {
   {
     v1::TrainWorldModelRequest request;
     request.add_tasks("track-a");
-    *request.mutable_parameters() = TinyParameters();
+    *request.mutable_parameters() = TinyWorldModelParameters();
     request.mutable_parameters()->set_vae_epochs(-1);
     EXPECT_THAT(TrainWorldModel(request).status,
                 StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("parameters.vae_epochs")));
@@ -454,7 +439,7 @@ TEST_F(WorldModelTest, BadRequestsGetClearStatusesAndChangeNothing) {
   // Now a model of the 64x64 frames of one chosen episode.
   v1::TrainWorldModelRequest request;
   request.add_episode_ids("track-a-1-0");
-  *request.mutable_parameters() = TinyParameters();
+  *request.mutable_parameters() = TinyWorldModelParameters();
   ASSERT_TRUE(TrainWorldModel(request).status.ok());
   ASSERT_OK_AND_ASSIGN(v1::WorldModel header, client::FetchWorldModel(*models_, 0));
   EXPECT_EQ(header.provenance().episodes(), 1);
