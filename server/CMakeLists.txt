@@ -1,3 +1,11 @@
+# The SQLite layer alone (sqlite.h, file_lock.h): the server's store and the robot
+# client's spool both stand on it.
+add_library(metaadapt_sqlite STATIC storage/file_lock.cc storage/sqlite.cc)
+add_library(metaadapt::sqlite ALIAS metaadapt_sqlite)
+target_include_directories(metaadapt_sqlite PUBLIC ${PROJECT_SOURCE_DIR})
+target_link_libraries(metaadapt_sqlite PUBLIC metaadapt::base SQLite::SQLite3 absl::flat_hash_map
+                      PRIVATE metaadapt::warnings)
+
 add_library(metaadapt_server_lib STATIC
   server.cc
   jobs/dataset.cc
@@ -16,12 +24,10 @@ add_library(metaadapt_server_lib STATIC
   service/auth_service.cc
   service/model_service.cc
   service/training_service.cc
-  storage/file_lock.cc
   storage/job_table.cc
   storage/labelled_steps.cc
   storage/policy_table.cc
   storage/schema.cc
-  storage/sqlite.cc
   storage/step_state_table.cc
   storage/store.cc
   storage/token_table.cc
@@ -31,7 +37,7 @@ add_library(metaadapt::server_lib ALIAS metaadapt_server_lib)
 target_include_directories(metaadapt_server_lib PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(metaadapt_server_lib
   PUBLIC metaadapt::common metaadapt::learning metaadapt::world_model metaadapt::proto metaadapt::health_proto gRPC::grpc++
-         gRPC::grpc++_reflection SQLite::SQLite3 OpenSSL::SSL OpenSSL::Crypto absl::synchronization absl::flat_hash_map
+         gRPC::grpc++_reflection metaadapt::sqlite SQLite::SQLite3 OpenSSL::SSL OpenSSL::Crypto absl::synchronization absl::flat_hash_map
          absl::flat_hash_set absl::time Threads::Threads
   PRIVATE metaadapt::warnings)
 

@@ -5,6 +5,7 @@
 #include "absl/strings/str_cat.h"
 #include "client/lib/channel.h"
 #include "common/grpc_status.h"
+#include "common/log.h"
 #include "common/status.h"
 
 namespace metaadapt::client {
@@ -23,8 +24,40 @@ absl::StatusOr<std::unique_ptr<Recorder>> Recorder::Create(RecorderOptions optio
   if (options.target.empty()) return absl::InvalidArgumentError("target: empty");
   if (options.max_unacked < 1) return absl::InvalidArgumentError("max_unacked: must be positive");
   std::unique_ptr<Recorder> recorder(new Recorder(std::move(options)));
+  if (!recorder->options_.spool.path.empty()) {
+    ASSIGN_OR_RETURN(recorder->spool_, Spool::Open(recorder->options_.spool));
+    RETURN_IF_ERROR(recorder->Recover());
+  }
   recorder->worker_ = std::thread([r = recorder.get()] { r->Run(); });
   return recorder;
+}
+
+absl::Status Recorder::Recover() {
+  std::vector<Spool::Episode> episodes;
+  std::vector<Spool::Message> messages;
+  RETURN_IF_ERROR(spool_->Load(&episodes, &messages));
+  absl::MutexLock lock(&mu_);
+  for (Spool::Episode& held : episodes) {
+    const std::string id = held.start.episode_id();
+    Episode& e = episodes_[id];
+    e.start = std::move(held.start);
+    e.steps_added = held.steps_added;
+    e.overrides_added = held.overrides_added;
+    e.end_added = held.end_added;
+    auto request = std::make_shared<v1::RecordRequest>();
+    *request->mutable_start() = e.start;
+    outbox_.push_back(Item{Kind::kStart, &e, 0, request, 0, static_cast<int64_t>(request->ByteSizeLong())});
+    recovered_.push_back(id);
+  }
+  for (const Spool::Message& m : messages) {
+    auto it = episodes_.find(m.episode_id);
+    if (it == episodes_.end()) continue;  // cannot happen: one transaction adds both
+    const Kind kind = m.kind == Spool::Kind::kStep       ? Kind::kStep
+                      : m.kind == Spool::Kind::kOverride ? Kind::kOverride
+                                                         : Kind::kEnd;
+    outbox_.push_back(Item{kind, &it->second, m.ordinal, nullptr, m.id, m.bytes});
+  }
+  return absl::OkStatus();
 }
 
 Recorder::Recorder(RecorderOptions options) : options_(std::move(options)) {
@@ -44,89 +77,108 @@ Recorder::Recorder(RecorderOptions options) : options_(std::move(options)) {
 
 Recorder::~Recorder() { (void)Close(absl::Seconds(5)); }
 
-absl::Status Recorder::Enqueue(Kind kind, const std::string& episode_id, int64_t ordinal,
-                               v1::RecordRequest request) {
-  auto shared = std::make_shared<const v1::RecordRequest>(std::move(request));
+absl::Status Recorder::Enqueue(Item item) {
   absl::MutexLock lock(&mu_);
-  auto room = [this]() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_) {
-    return static_cast<int>(outbox_.size()) < options_.max_unacked || !error_.ok() || stopped_;
+  // A spooled message holds no memory here: only in-memory ones count.
+  auto room = [&]() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_) {
+    return item.request == nullptr || static_cast<int>(outbox_.size()) < options_.max_unacked ||
+           !error_.ok() || stopped_;
   };
   mu_.Await(absl::Condition(&room));
   if (!error_.ok()) return error_;
   if (stopped_ || closing_) return absl::FailedPreconditionError("recorder is closed");
   // Anything but a step (start, override, end) goes out without lingering.
-  if (kind != Kind::kStep) urgent_ = true;
-  outbox_.push_back(Item{kind, &episodes_.at(episode_id), ordinal, std::move(shared)});
+  if (item.kind != Kind::kStep) urgent_ = true;
+  Episode& e = *item.episode;
+  switch (item.kind) {
+    case Kind::kStart: break;
+    case Kind::kStep: ++e.steps_added; break;
+    case Kind::kOverride: ++e.overrides_added; break;
+    case Kind::kEnd: e.end_added = true; break;
+  }
+  outbox_.push_back(std::move(item));
   return absl::OkStatus();
 }
 
 absl::Status Recorder::StartEpisode(const v1::EpisodeStart& start) {
+  absl::MutexLock add(&add_mu_);
+  Episode* episode;
   {
     absl::MutexLock lock(&mu_);
+    if (stopped_ || closing_) return absl::FailedPreconditionError("recorder is closed");
     if (episodes_.contains(start.episode_id())) {
       return absl::FailedPreconditionError(
-          absl::StrCat("episode '", start.episode_id(), "' was already started on this recorder"));
+          absl::StrCat("episode '", start.episode_id(), "' was already started on this recorder",
+                       spool_ != nullptr ? " or its spool" : ""));
     }
-    episodes_[start.episode_id()].start = start;
   }
-  v1::RecordRequest request;
-  *request.mutable_start() = start;
-  return Enqueue(Kind::kStart, start.episode_id(), 0, std::move(request));
+  if (spool_ != nullptr) RETURN_IF_ERROR(spool_->AddEpisode(start));
+  {
+    absl::MutexLock lock(&mu_);
+    episode = &episodes_[start.episode_id()];
+    episode->start = start;
+  }
+  auto request = std::make_shared<v1::RecordRequest>();
+  *request->mutable_start() = start;
+  const auto bytes = static_cast<int64_t>(request->ByteSizeLong());
+  return Enqueue(Item{Kind::kStart, episode, 0, std::move(request), 0, bytes});
+}
+
+absl::Status Recorder::Add(Kind kind, v1::RecordRequest request) {
+  absl::MutexLock add(&add_mu_);
+  const std::string& id = kind == Kind::kStep       ? request.step().episode_id()
+                          : kind == Kind::kOverride ? request.override_event().episode_id()
+                                                    : request.end().episode_id();
+  const char* what = kind == Kind::kStep ? "step" : kind == Kind::kOverride ? "override" : "end";
+  Episode* episode;
+  int64_t ordinal = 0;
+  {
+    absl::MutexLock lock(&mu_);
+    auto it = episodes_.find(id);
+    if (it == episodes_.end() || it->second.end_added) {
+      return absl::FailedPreconditionError(absl::StrCat(what, " for episode '", id, "' which is not open"));
+    }
+    episode = &it->second;
+    switch (kind) {
+      case Kind::kStep:
+        ordinal = episode->steps_added;
+        if (request.step().index() != ordinal) {
+          return absl::InvalidArgumentError(
+              absl::StrCat("step.index: expected ", ordinal, ", got ", request.step().index()));
+        }
+        break;
+      case Kind::kOverride: ordinal = episode->overrides_added; break;
+      case Kind::kEnd: request.mutable_end()->set_step_count(episode->steps_added); break;
+      case Kind::kStart: break;
+    }
+  }
+  const auto bytes = static_cast<int64_t>(request.ByteSizeLong());
+  if (spool_ != nullptr) {
+    const Spool::Kind spool_kind = kind == Kind::kStep       ? Spool::Kind::kStep
+                                   : kind == Kind::kOverride ? Spool::Kind::kOverride
+                                                             : Spool::Kind::kEnd;
+    ASSIGN_OR_RETURN(const int64_t spool_id, spool_->Add(spool_kind, id, ordinal, request));
+    return Enqueue(Item{kind, episode, ordinal, nullptr, spool_id, bytes});
+  }
+  return Enqueue(Item{kind, episode, ordinal, std::make_shared<const v1::RecordRequest>(std::move(request)), 0, bytes});
 }
 
 absl::Status Recorder::AddStep(v1::Step step) {
-  int64_t ordinal;
-  {
-    absl::MutexLock lock(&mu_);
-    auto it = episodes_.find(step.episode_id());
-    if (it == episodes_.end() || it->second.end_added) {
-      return absl::FailedPreconditionError(
-          absl::StrCat("step for episode '", step.episode_id(), "' which is not open"));
-    }
-    if (step.index() != it->second.steps_added) {
-      return absl::InvalidArgumentError(absl::StrCat("step.index: expected ", it->second.steps_added,
-                                                     ", got ", step.index()));
-    }
-    ordinal = it->second.steps_added++;
-  }
-  const std::string id = step.episode_id();
   v1::RecordRequest request;
   *request.mutable_step() = std::move(step);
-  return Enqueue(Kind::kStep, id, ordinal, std::move(request));
+  return Add(Kind::kStep, std::move(request));
 }
 
 absl::Status Recorder::AddOverride(v1::OverrideEvent event) {
-  int64_t ordinal;
-  {
-    absl::MutexLock lock(&mu_);
-    auto it = episodes_.find(event.episode_id());
-    if (it == episodes_.end() || it->second.end_added) {
-      return absl::FailedPreconditionError(
-          absl::StrCat("override for episode '", event.episode_id(), "' which is not open"));
-    }
-    ordinal = it->second.overrides_added++;
-  }
-  const std::string id = event.episode_id();
   v1::RecordRequest request;
   *request.mutable_override_event() = std::move(event);
-  return Enqueue(Kind::kOverride, id, ordinal, std::move(request));
+  return Add(Kind::kOverride, std::move(request));
 }
 
 absl::Status Recorder::EndEpisode(const std::string& episode_id) {
-  int64_t steps;
-  {
-    absl::MutexLock lock(&mu_);
-    auto it = episodes_.find(episode_id);
-    if (it == episodes_.end() || it->second.end_added) {
-      return absl::FailedPreconditionError(absl::StrCat("episode '", episode_id, "' is not open"));
-    }
-    it->second.end_added = true;
-    steps = it->second.steps_added;
-  }
   v1::RecordRequest request;
   request.mutable_end()->set_episode_id(episode_id);
-  request.mutable_end()->set_step_count(steps);
-  return Enqueue(Kind::kEnd, episode_id, 0, std::move(request));
+  return Add(Kind::kEnd, std::move(request));
 }
 
 bool Recorder::Acked(const Item& item) const {
@@ -155,22 +207,38 @@ void Recorder::PruneLocked() {
 }
 
 void Recorder::HandleAck(const v1::RecordAck& ack) {
-  absl::MutexLock lock(&mu_);
-  auto it = episodes_.find(ack.episode_id());
-  if (it == episodes_.end()) return;
-  Episode& e = it->second;
-  e.start_acked = true;
-  e.progress.committed_steps = std::max(e.progress.committed_steps, ack.committed_steps());
-  e.progress.committed_overrides =
-      std::max(e.progress.committed_overrides, ack.committed_overrides());
-  e.progress.ended = e.progress.ended || ack.ended();
-  // Drop acked messages from the front (the common case: one episode at a
-  // time); walk the whole outbox only when it is full.
-  while (!outbox_.empty() && Acked(outbox_.front())) {
-    outbox_.pop_front();
-    if (next_send_ > 0) --next_send_;
+  bool tell_spool = false;
+  EpisodeProgress progress;
+  {
+    absl::MutexLock lock(&mu_);
+    auto it = episodes_.find(ack.episode_id());
+    if (it == episodes_.end()) return;
+    Episode& e = it->second;
+    e.start_acked = true;
+    e.progress.committed_steps = std::max(e.progress.committed_steps, ack.committed_steps());
+    e.progress.committed_overrides =
+        std::max(e.progress.committed_overrides, ack.committed_overrides());
+    e.progress.ended = e.progress.ended || ack.ended();
+    // Drop acked messages from the front (the common case: one episode at a
+    // time); walk the whole outbox only when it is full.
+    while (!outbox_.empty() && Acked(outbox_.front())) {
+      outbox_.pop_front();
+      if (next_send_ > 0) --next_send_;
+    }
+    if (static_cast<int>(outbox_.size()) >= options_.max_unacked) PruneLocked();
+    progress = e.progress;
+    tell_spool = spool_ != nullptr && (progress.committed_steps > e.spool_acked.committed_steps ||
+                                       progress.committed_overrides > e.spool_acked.committed_overrides ||
+                                       (progress.ended && !e.spool_acked.ended));
+    if (tell_spool) e.spool_acked = progress;
   }
-  if (static_cast<int>(outbox_.size()) >= options_.max_unacked) PruneLocked();
+  if (tell_spool) {
+    // Outside the lock: a delete costs a commit. A failure only means the
+    // message is sent again after a restart, which the server recognises.
+    const absl::Status status = spool_->Acknowledge(ack.episode_id(), progress.committed_steps,
+                                                    progress.committed_overrides, progress.ended);
+    if (!status.ok()) METAADAPT_LOG(WARNING) << "spool: " << status;
+  }
 }
 
 grpc::Status Recorder::RunStream() {
@@ -219,7 +287,10 @@ grpc::Status Recorder::RunStream() {
   // Send loop: write the outbox in order, coalescing writes while more are
   // waiting (buffer_hint), until closing with everything acked. The
   // messages are picked under the lock and copied into the batch outside it.
-  std::vector<std::shared_ptr<const v1::RecordRequest>> picked;
+  // A spooled message (no request in memory) is read back from the spool
+  // after the lock is released.
+  std::vector<std::pair<std::shared_ptr<const v1::RecordRequest>, int64_t>> picked;
+  grpc::Status spool_error;
   while (ok) {
     bool more = false;
     picked.clear();
@@ -246,27 +317,48 @@ grpc::Status Recorder::RunStream() {
       const Item& item = outbox_[next_send_++];
       // A start already re-sent at the top of this stream is skipped.
       if (item.kind == Kind::kStart && item.episode->start_acked) continue;
-      picked.push_back(item.request);
+      picked.emplace_back(item.request, item.spool_id);
       if (item.kind == Kind::kStep) {
-        size_t bytes = item.request->step().ByteSizeLong();
+        int64_t bytes = item.bytes;
         while (next_send_ < outbox_.size() && outbox_[next_send_].kind == Kind::kStep &&
-               static_cast<int>(picked.size()) < options_.max_batch_steps &&
-               bytes < static_cast<size_t>(options_.max_batch_bytes)) {
-          picked.push_back(outbox_[next_send_].request);
-          bytes += outbox_[next_send_++].request->step().ByteSizeLong();
+               static_cast<int>(picked.size()) < options_.max_batch_steps && bytes < options_.max_batch_bytes) {
+          const Item& next = outbox_[next_send_++];
+          picked.emplace_back(next.request, next.spool_id);
+          bytes += next.bytes;
         }
       }
       more = next_send_ < outbox_.size();
     }
-    if (picked.empty()) continue;
+    std::vector<std::shared_ptr<const v1::RecordRequest>> requests;
+    requests.reserve(picked.size());
+    for (auto& [request, spool_id] : picked) {
+      if (request != nullptr) {
+        requests.push_back(std::move(request));
+        continue;
+      }
+      absl::StatusOr<v1::RecordRequest> read = spool_->Read(spool_id);
+      // Gone: acknowledged (by the ack of a resend) since it was picked;
+      // acks cover a prefix, so what follows it is still in order.
+      if (absl::IsNotFound(read.status())) continue;
+      if (!read.ok()) {
+        spool_error = ToGrpcStatus(Annotate(read.status(), "spool"));
+        break;
+      }
+      requests.push_back(std::make_shared<const v1::RecordRequest>(*std::move(read)));
+    }
+    if (!spool_error.ok()) {
+      ok = false;
+      break;
+    }
+    if (requests.empty()) continue;
     v1::RecordRequest batch;
-    const v1::RecordRequest* request = picked.front().get();
-    if (picked.front()->has_step()) {
+    const v1::RecordRequest* request = requests.front().get();
+    if (requests.front()->has_step()) {
       // Consecutive steps go out as one StepBatch: whatever has queued up
       // since the last write.
       v1::StepBatch* steps = batch.mutable_steps();
-      steps->mutable_steps()->Reserve(static_cast<int>(picked.size()));
-      for (const auto& r : picked) *steps->add_steps() = r->step();
+      steps->mutable_steps()->Reserve(static_cast<int>(requests.size()));
+      for (const auto& r : requests) *steps->add_steps() = r->step();
       request = &batch;
     }
     ok = stream->Write(*request, more ? grpc::WriteOptions().set_buffer_hint() : grpc::WriteOptions());
@@ -287,6 +379,7 @@ grpc::Status Recorder::RunStream() {
   }
   reader.join();
   grpc::Status status = stream->Finish();
+  if (!spool_error.ok()) return spool_error;  // not retried: the spool is unreadable
   if (clean_close) return status;
   return status.ok() ? grpc::Status(grpc::StatusCode::UNAVAILABLE, "stream ended early") : status;
 }
@@ -368,6 +461,13 @@ EpisodeProgress Recorder::Progress(const std::string& episode_id) const {
   absl::MutexLock lock(&mu_);
   auto it = episodes_.find(episode_id);
   return it == episodes_.end() ? EpisodeProgress{} : it->second.progress;
+}
+
+std::optional<EpisodeAdded> Recorder::Added(const std::string& episode_id) const {
+  absl::MutexLock lock(&mu_);
+  auto it = episodes_.find(episode_id);
+  if (it == episodes_.end()) return std::nullopt;
+  return EpisodeAdded{it->second.steps_added, it->second.overrides_added, it->second.end_added};
 }
 
 int Recorder::reconnects() const {

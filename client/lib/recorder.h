@@ -16,6 +16,15 @@
 // Memory: at most max_unacked messages are held; AddStep blocks beyond that
 // until acks arrive (backpressure instead of unbounded buffering).
 //
+// Spool (options.spool.path set): every message is committed to an
+// on-disk spool (spool.h) before the call that adds it returns, and read
+// back from it to be sent, so the memory bound gives way to the spool's
+// size bound, and what the server has not acknowledged survives the
+// process. A Recorder created on an existing spool takes up its episodes
+// where the last one left them (recovered(), Added()) and uploads the rest.
+// A step that does not fit in a full spool is refused (RESOURCE_EXHAUSTED)
+// without ending the recording.
+//
 // Thread safety: all public methods are thread safe. One background thread
 // writes the stream, another reads its acks.
 #ifndef METAADAPT_CLIENT_LIB_RECORDER_H_
@@ -23,9 +32,11 @@
 
 #include <cstdint>
 #include <deque>
+#include <optional>
 #include <memory>
 #include <string>
 #include <thread>
+#include <vector>
 
 #include <grpcpp/grpcpp.h>
 
@@ -35,6 +46,7 @@
 #include "absl/status/statusor.h"
 #include "absl/synchronization/mutex.h"
 #include "absl/time/time.h"
+#include "client/lib/spool.h"
 #include "metaadapt/v1/demonstration.grpc.pb.h"
 
 namespace metaadapt::client {
@@ -61,6 +73,16 @@ struct RecorderOptions {
   absl::Duration max_backoff = absl::Seconds(2);
   // Give up (fail with UNAVAILABLE) after this long without a working stream.
   absl::Duration reconnect_deadline = absl::Seconds(60);
+  // Empty path: messages are held in memory only.
+  SpoolOptions spool;
+};
+
+// What has been added to an episode (by this Recorder, or by an earlier
+// one on the same spool).
+struct EpisodeAdded {
+  int64_t steps = 0;
+  int64_t overrides = 0;
+  bool ended = false;
 };
 
 // Committed progress of one episode, as the server last acknowledged it.
@@ -95,6 +117,12 @@ class Recorder {
   absl::Status Close(absl::Duration timeout = absl::Seconds(30));
 
   EpisodeProgress Progress(const std::string& episode_id) const;
+  // nullopt for an episode this Recorder does not hold.
+  std::optional<EpisodeAdded> Added(const std::string& episode_id) const;
+  // Episodes taken up from the spool at Create, in the order they started.
+  const std::vector<std::string>& recovered() const { return recovered_; }
+  // Bytes the spool holds unacknowledged (0 without a spool).
+  int64_t spooled_bytes() const { return spool_ == nullptr ? 0 : spool_->bytes(); }
   // Times the stream was re-established after a failure.
   int reconnects() const;
   // The first error that ended the recording, or OK.
@@ -108,7 +136,10 @@ class Recorder {
     Episode* episode;  // owned by episodes_ (node map: stable)
     int64_t ordinal;   // step index, or the override's position in its episode
     // Shared so that the sender copies it into a batch outside the lock.
+    // Null for a spooled message: the sender reads it from the spool.
     std::shared_ptr<const v1::RecordRequest> request;
+    int64_t spool_id = 0;  // > 0: the spool's message
+    int64_t bytes = 0;     // serialized size
   };
   struct Episode {
     v1::EpisodeStart start;
@@ -117,11 +148,18 @@ class Recorder {
     bool end_added = false;
     EpisodeProgress progress;
     bool start_acked = false;  // on the current stream
+    // What the spool was last told was acknowledged (reader thread only).
+    EpisodeProgress spool_acked;
   };
 
   explicit Recorder(RecorderOptions options);
-  absl::Status Enqueue(Kind kind, const std::string& episode_id, int64_t ordinal,
-                       v1::RecordRequest request) ABSL_LOCKS_EXCLUDED(mu_);
+  absl::Status Recover() ABSL_LOCKS_EXCLUDED(mu_);
+  // Adds one step, override or end: checks it against the episode, spools
+  // it (with a spool), then queues it. Producers are serialised by add_mu_,
+  // so that an episode's messages reach the spool and the outbox in the
+  // order of their ordinals.
+  absl::Status Add(Kind kind, v1::RecordRequest request) ABSL_LOCKS_EXCLUDED(mu_, add_mu_);
+  absl::Status Enqueue(Item item) ABSL_LOCKS_EXCLUDED(mu_);
   bool Acked(const Item& item) const ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_);
   void PruneLocked() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_);
   void HandleAck(const v1::RecordAck& ack) ABSL_LOCKS_EXCLUDED(mu_);
@@ -132,8 +170,11 @@ class Recorder {
   const RecorderOptions options_;
   std::shared_ptr<grpc::Channel> channel_;
   std::unique_ptr<v1::DemonstrationService::Stub> stub_;
+  std::unique_ptr<Spool> spool_;
+  std::vector<std::string> recovered_;  // set by Create, then constant
   std::thread worker_;
 
+  absl::Mutex add_mu_ ABSL_ACQUIRED_BEFORE(mu_);
   mutable absl::Mutex mu_;  // guards everything below
   absl::node_hash_map<std::string, Episode> episodes_ ABSL_GUARDED_BY(mu_);
   // Unacked messages in the order they were queued; next_send_ is the first

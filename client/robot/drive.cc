@@ -145,7 +145,18 @@ absl::StatusOr<std::vector<DrivenEpisode>> Drive(const DriveOptions& options, co
     recorder_options.target = options.server;
     recorder_options.credentials = options.channel.credentials;
     recorder_options.token = options.channel.token;
+    recorder_options.spool = options.spool;
+    recorder_options.reconnect_deadline = options.reconnect_deadline;
     ASSIGN_OR_RETURN(recorder, client::Recorder::Create(recorder_options));
+    for (const std::string& id : recorder->recovered()) {
+      const client::EpisodeAdded added = recorder->Added(id).value_or(client::EpisodeAdded{});
+      log << "spool: episode '" << id << "' taken up with " << added.steps << " steps";
+      if (!added.ended) {
+        RETURN_IF_ERROR(recorder->EndEpisode(id));
+        log << ", ended there";
+      }
+      log << "; uploading " << recorder->spooled_bytes() << " bytes\n";
+    }
   }
   std::vector<DrivenEpisode> driven;
   for (int e = 0; e < options.episodes; ++e) {
@@ -200,7 +211,7 @@ absl::StatusOr<std::vector<DrivenEpisode>> Drive(const DriveOptions& options, co
     }
     if (recorder != nullptr) {
       RETURN_IF_ERROR(recorder->EndEpisode(episode.episode_id));
-      RETURN_IF_ERROR(recorder->Flush(absl::Minutes(2)));
+      if (options.spool.path.empty()) RETURN_IF_ERROR(recorder->Flush(absl::Minutes(2)));
     }
     episode.latency_p50_ms = Percentile(latency_ms, 0.5);
     episode.latency_p99_ms = Percentile(latency_ms, 0.99);

@@ -27,6 +27,7 @@
 #include "absl/status/statusor.h"
 #include "absl/time/time.h"
 #include "client/lib/channel.h"
+#include "client/lib/spool.h"
 #include "client/robot/robot_log.h"
 
 namespace metaadapt::robot {
@@ -53,6 +54,13 @@ struct DriveOptions {
   bool record = true;
   bool await_new_policy = false;
   absl::Duration await_timeout = absl::Minutes(30);
+  // The recording's spool (empty path: memory only) and how long it keeps
+  // reconnecting. With a spool, an episode boundary does not wait for the
+  // server: what it has not acknowledged is on disk, and uploads while the
+  // robot drives on. Episodes an earlier run left open in the spool are
+  // ended where they stopped (their frames are gone with that run).
+  client::SpoolOptions spool;
+  absl::Duration reconnect_deadline = absl::Seconds(60);
 };
 
 struct DrivenEpisode {

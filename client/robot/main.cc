@@ -56,6 +56,13 @@ ABSL_FLAG(bool, await_new_policy, false,
 ABSL_FLAG(int, await_timeout_s, 1800, "drive: how long --await_new_policy waits");
 ABSL_FLAG(std::string, sink, "stdout", "drive: where actions go: stdout, or udp:HOST:PORT");
 ABSL_FLAG(bool, record, true, "drive: record the driven episodes");
+ABSL_FLAG(std::string, spool, "",
+          "an on-disk spool (SQLite) for what the server has not acknowledged: it survives a dropped network and "
+          "a restart, and a rerun with the same spool goes on where the last one stopped. Empty: memory only");
+ABSL_FLAG(int64_t, spool_max_mb, 1024, "--spool: unacknowledged payload it holds at most; beyond it steps are refused");
+ABSL_FLAG(bool, spool_sync, false, "--spool: fsync every message (survives power loss, not only a crash)");
+ABSL_FLAG(int, reconnect_deadline_s, 60,
+          "give up after this long without a working stream (what is spooled stays for the next run)");
 
 namespace metaadapt::robot {
 namespace {
@@ -69,6 +76,34 @@ absl::StatusOr<client::ChannelOptions> ChannelFromFlags() {
   ASSIGN_OR_RETURN(channel.credentials, client::ClientCredentials(tls));
   ASSIGN_OR_RETURN(channel.token, client::TokenFromFlags(absl::GetFlag(FLAGS_token), absl::GetFlag(FLAGS_token_file)));
   return channel;
+}
+
+absl::StatusOr<client::RecorderOptions> RecorderFromFlags() {
+  client::RecorderOptions recorder;
+  recorder.target = absl::GetFlag(FLAGS_server);
+  ASSIGN_OR_RETURN(const client::ChannelOptions channel, ChannelFromFlags());
+  recorder.credentials = channel.credentials;
+  recorder.token = channel.token;
+  if (absl::GetFlag(FLAGS_reconnect_deadline_s) <= 0) {
+    return absl::InvalidArgumentError("--reconnect_deadline_s: must be positive");
+  }
+  recorder.reconnect_deadline = absl::Seconds(absl::GetFlag(FLAGS_reconnect_deadline_s));
+  recorder.spool.path = absl::GetFlag(FLAGS_spool);
+  if (absl::GetFlag(FLAGS_spool_max_mb) <= 0) return absl::InvalidArgumentError("--spool_max_mb: must be positive");
+  recorder.spool.max_bytes = absl::GetFlag(FLAGS_spool_max_mb) << 20;
+  recorder.spool.sync_every_message = absl::GetFlag(FLAGS_spool_sync);
+  return recorder;
+}
+
+// What an earlier run left in the spool, uploaded by this one.
+void PrintRecovered(const client::Recorder& recorder) {
+  for (const std::string& id : recorder.recovered()) {
+    const client::EpisodeAdded added = recorder.Added(id).value_or(client::EpisodeAdded{});
+    std::printf("spool: episode '%s' taken up (%lld steps, %lld overrides added%s; %lld bytes unacknowledged)\n",
+                id.c_str(), static_cast<long long>(added.steps), static_cast<long long>(added.overrides),
+                added.ended ? ", ended" : "", static_cast<long long>(recorder.spooled_bytes()));
+  }
+  std::fflush(stdout);
 }
 
 absl::StatusOr<std::unique_ptr<FrameSource>> FramesFromFlags() {
@@ -90,6 +125,9 @@ absl::Status DriveCommand() {
   options.record = absl::GetFlag(FLAGS_record);
   options.await_new_policy = absl::GetFlag(FLAGS_await_new_policy);
   options.await_timeout = absl::Seconds(absl::GetFlag(FLAGS_await_timeout_s));
+  ASSIGN_OR_RETURN(const client::RecorderOptions recorder, RecorderFromFlags());
+  options.spool = recorder.spool;
+  options.reconnect_deadline = recorder.reconnect_deadline;
   RETURN_IF_ERROR(FramesFromFlags().status());  // the inputs are checked before connecting
   std::unique_ptr<ActionSink> sink;
   const std::string where = absl::GetFlag(FLAGS_sink);
@@ -135,38 +173,51 @@ absl::Status Record() {
     ASSIGN_OR_RETURN(takeovers, ReadTakeovers(absl::GetFlag(FLAGS_takeovers)));
   }
 
-  client::RecorderOptions recorder_options;
-  recorder_options.target = absl::GetFlag(FLAGS_server);
-  client::TlsClientFiles tls;
-  tls.ca_path = absl::GetFlag(FLAGS_tls_ca);
-  tls.cert_path = absl::GetFlag(FLAGS_tls_cert);
-  tls.key_path = absl::GetFlag(FLAGS_tls_key);
-  ASSIGN_OR_RETURN(recorder_options.credentials, client::ClientCredentials(tls));
-  ASSIGN_OR_RETURN(recorder_options.token,
-                   client::TokenFromFlags(absl::GetFlag(FLAGS_token), absl::GetFlag(FLAGS_token_file)));
+  ASSIGN_OR_RETURN(const client::RecorderOptions recorder_options, RecorderFromFlags());
   ASSIGN_OR_RETURN(std::unique_ptr<client::Recorder> recorder, client::Recorder::Create(recorder_options));
+  PrintRecovered(*recorder);
+  // A rerun on the same spool goes on where the last run stopped: what it
+  // already added (and so holds or has uploaded) is skipped, the rest added.
+  const client::EpisodeAdded already = recorder->Added(options.episode_id).value_or(client::EpisodeAdded{});
+  const bool resumed = recorder->Added(options.episode_id).has_value();
   const absl::Time start = absl::Now();
-  int64_t steps = 0;
+  int64_t steps = 0, overrides = 0;
   Pairing pairing;
   RETURN_IF_ERROR(BuildEpisode(
       *frames, commands, takeovers, options,
       [&](v1::RecordRequest request) -> absl::Status {
         if (request.has_start()) {
           std::printf("%s\n", Describe(pairing, options.tolerance_ns).c_str());
+          if (resumed) {
+            std::printf("resuming episode '%s' from the spool: %lld steps and %lld overrides added before\n",
+                        options.episode_id.c_str(), static_cast<long long>(already.steps),
+                        static_cast<long long>(already.overrides));
+            return absl::OkStatus();
+          }
           return recorder->StartEpisode(request.start());
         }
-        if (request.has_override_event()) return recorder->AddOverride(request.override_event());
-        if (request.has_end()) return recorder->EndEpisode(request.end().episode_id());
+        if (request.has_override_event()) {
+          if (overrides++ < already.overrides) return absl::OkStatus();
+          return recorder->AddOverride(request.override_event());
+        }
+        if (request.has_end()) {
+          if (already.ended) return absl::OkStatus();
+          return recorder->EndEpisode(request.end().episode_id());
+        }
         if (++steps % 500 == 0) {
-          std::printf("  %lld of %zu steps queued\n", static_cast<long long>(steps), pairing.frame.size());
+          std::printf("  %lld of %zu steps queued, %lld acknowledged\n", static_cast<long long>(steps),
+                      pairing.frame.size(),
+                      static_cast<long long>(recorder->Progress(options.episode_id).committed_steps));
           std::fflush(stdout);
         }
+        if (request.step().index() < already.steps) return absl::OkStatus();
         return recorder->AddStep(request.step());
       },
       &pairing));
-  RETURN_IF_ERROR(recorder->Close(absl::Seconds(120)));
-  std::printf("episode '%s' on task '%s': %lld steps acknowledged in %.1f s\n", options.episode_id.c_str(),
-              options.task.c_str(), static_cast<long long>(steps), absl::ToDoubleSeconds(absl::Now() - start));
+  RETURN_IF_ERROR(recorder->Close(absl::Seconds(absl::GetFlag(FLAGS_reconnect_deadline_s) + 60)));
+  std::printf("episode '%s' on task '%s': %lld steps acknowledged in %.1f s (%d reconnects)\n",
+              options.episode_id.c_str(), options.task.c_str(), static_cast<long long>(steps),
+              absl::ToDoubleSeconds(absl::Now() - start), recorder->reconnects());
   return absl::OkStatus();
 }
 

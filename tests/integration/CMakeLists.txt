@@ -6,6 +6,8 @@ add_dependencies(bad_input_test metaadapt-server)
 metaadapt_test(record_test SOURCES record_test.cc
   LIBS metaadapt::client_lib metaadapt::proto metaadapt::health_proto metaadapt::reflection_proto)
 add_dependencies(record_test metaadapt-server)
+metaadapt_test(spool_test SOURCES spool_test.cc LIBS metaadapt::client_lib metaadapt::proto)
+add_dependencies(spool_test metaadapt-server)
 metaadapt_test(training_test SOURCES training_test.cc LIBS metaadapt::client_lib metaadapt::proto)
 add_dependencies(training_test metaadapt-server)
 metaadapt_test(world_model_integration_test SOURCES world_model_test.cc
