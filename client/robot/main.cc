@@ -188,10 +188,12 @@ absl::Status Record() {
       [&](v1::RecordRequest request) -> absl::Status {
         if (request.has_start()) {
           std::printf("%s\n", Describe(pairing, options.tolerance_ns).c_str());
+          std::fflush(stdout);
           if (resumed) {
             std::printf("resuming episode '%s' from the spool: %lld steps and %lld overrides added before\n",
                         options.episode_id.c_str(), static_cast<long long>(already.steps),
                         static_cast<long long>(already.overrides));
+            std::fflush(stdout);
             return absl::OkStatus();
           }
           return recorder->StartEpisode(request.start());

@@ -4,9 +4,15 @@
 // commands with a gap, a takeover) replayed through the real
 // metaadapt-robot binary to a real TLS server with a robot token. The
 // stored episode is compared step by step with what the log should give.
+#include <signal.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <atomic>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+#include <functional>
 #include <random>
 #include <thread>
 
@@ -21,6 +27,7 @@
 #include "absl/strings/str_split.h"
 #include "client/lib/agent.h"
 #include "client/lib/channel.h"
+#include "client/lib/spool.h"
 #include "client/robot/robot_log.h"
 #include "common/observation.h"
 #include "common/world_model/world_model.h"
@@ -32,6 +39,7 @@
 #include "tests/integration/test_certs.h"
 #include "tests/testing/server_process.h"
 #include "tests/testing/status_matchers.h"
+#include "tests/testing/tcp_proxy.h"
 
 namespace metaadapt::testing {
 namespace {
@@ -115,151 +123,297 @@ bool WriteRun(const std::string& dir, int frames) {
   return true;
 }
 
-TEST(RobotReplayTest, ASyntheticRunReplaysToATlsServerStepByStep) {
-  const std::string dir = MakeTempDir("metaadapt-robot");
-  TestCerts certs(dir);
-  ASSERT_TRUE(certs.MakeCa("ca"));
-  ASSERT_TRUE(certs.MakeLeaf("server", "ca", true));
+// A synthetic robot log, a TLS server with the task 'corridor', and a
+// robot token bound to it; ExpectStoredRun compares the stored episode
+// with what the log should give, step by step.
+class RobotRunTest : public ::testing::Test {
+ protected:
+  static constexpr int64_t kStartNs = 1'700'000'000'000'000'000;
+  static constexpr int64_t kToleranceNs = 20 * kMs;
 
-  // The run: 90 frames at 30 fps of a moving scene, 160 x 120.
-  constexpr int kFrames = 90;
-  const int64_t start_ns = 1'700'000'000'000'000'000;
-  ASSERT_TRUE(WriteRun(dir, kFrames)) << "OpenCV cannot write MJPEG AVI";
-  // Commands at about 30 Hz with jitter, none for frames 40 to 49; a person
-  // takes over from 0.7 s to 1.0 s.
-  std::vector<Command> commands;
-  {
+  void SetUp() override {
+    dir_ = MakeTempDir("metaadapt-robot");
+    certs_ = std::make_unique<TestCerts>(dir_);
+    ASSERT_TRUE(certs_->MakeCa("ca"));
+    ASSERT_TRUE(certs_->MakeLeaf("server", "ca", true));
+  }
+  void TearDown() override {
+    server_.reset();
+    std::filesystem::remove_all(dir_);
+  }
+
+  // `frames` frames at 30 fps of a moving scene, 160 x 120. Commands at
+  // about 30 Hz with jitter, none for frames 40 to 49; a person takes over
+  // from 0.7 s to 1.0 s.
+  void MakeRun(int frames) {
+    frames_ = frames;
+    ASSERT_TRUE(WriteRun(dir_, frames)) << "OpenCV cannot write MJPEG AVI";
     std::mt19937 rng(11);
     std::uniform_int_distribution<int64_t> jitter(1 * kMs, 9 * kMs);
-    std::ofstream csv(dir + "/commands.csv");
+    std::ofstream csv(dir_ + "/commands.csv");
     csv << "timestamp_ns,action\n";
-    for (int i = 0; i < kFrames; ++i) {
+    for (int i = 0; i < frames; ++i) {
       if (i >= 40 && i < 50) continue;
-      const int64_t t = start_ns + i * 1'000'000'000LL / 30 - jitter(rng);
-      commands.push_back({t, (i / 7) % 5});
+      const int64_t t = kStartNs + i * 1'000'000'000LL / 30 - jitter(rng);
+      commands_.push_back({t, (i / 7) % 5});
       csv << t << "," << (i / 7) % 5 << "\n";
     }
-    std::ofstream(dir + "/takeovers.csv") << start_ns + 700 * kMs << ",START,too close to the wall\n"
-                                          << start_ns + 1000 * kMs << ",END\n";
+    std::ofstream(dir_ + "/takeovers.csv") << kStartNs + 700 * kMs << ",START,too close to the wall\n"
+                                           << kStartNs + 1000 * kMs << ",END\n";
   }
 
   // A TLS server; an admin creates the task and a robot token bound to it.
-  const std::string db = dir + "/db.sqlite";
-  const std::string admin = MakeAdminToken(db);
-  ASSERT_TRUE(absl::StartsWith(admin, "mta_")) << admin;
-  ServerProcess server(METAADAPT_SERVER_BINARY, db,
-                       {"--tls_cert=" + certs.Path("server.pem"), "--tls_key=" + certs.Path("server.key")});
-  server.set_credentials(certs.Trusting("ca"));
-  ASSERT_OK(server.Start());
-  client::ChannelOptions admin_options;
-  admin_options.credentials = certs.Trusting("ca");
-  admin_options.token = admin;
-  auto channel = client::MakeChannel(server.address(), admin_options);
-  auto demos = v1::DemonstrationService::NewStub(channel);
-  ASSERT_TRUE(CreateTask(*demos, "corridor", v1::SPLIT_TEST).ok());
-  std::string robot_token;
-  {
+  void StartServer() {
+    const std::string db = dir_ + "/db.sqlite";
+    const std::string admin = MakeAdminToken(db);
+    ASSERT_TRUE(absl::StartsWith(admin, "mta_")) << admin;
+    server_ = std::make_unique<ServerProcess>(
+        METAADAPT_SERVER_BINARY, db,
+        std::vector<std::string>{"--tls_cert=" + certs_->Path("server.pem"), "--tls_key=" + certs_->Path("server.key")});
+    server_->set_credentials(certs_->Trusting("ca"));
+    ASSERT_OK(server_->Start());
+    client::ChannelOptions admin_options;
+    admin_options.credentials = certs_->Trusting("ca");
+    admin_options.token = admin;
+    channel_ = client::MakeChannel(server_->address(), admin_options);
+    demos_ = v1::DemonstrationService::NewStub(channel_);
+    ASSERT_TRUE(CreateTask(*demos_, "corridor", v1::SPLIT_TEST).ok());
     grpc::ClientContext context;
     v1::CreateTokenRequest request;
     request.set_name("robot-1");
     request.set_role(v1::ROLE_ROBOT);
     request.add_tasks("corridor");
     v1::CreateTokenResponse response;
-    ASSERT_TRUE(v1::AuthService::NewStub(channel)->CreateToken(&context, request, &response).ok());
-    robot_token = response.bearer();
-    std::ofstream(dir + "/robot.token") << robot_token << "\n";
+    ASSERT_TRUE(v1::AuthService::NewStub(channel_)->CreateToken(&context, request, &response).ok());
+    std::ofstream(dir_ + "/robot.token") << response.bearer() << "\n";
   }
 
-  const std::string out = CommandOutput(absl::StrCat(
-      "{ ", METAADAPT_ROBOT_BINARY, " record --server=", server.address(), " --task=corridor --episode_id=run-1",
-      " --video=", dir, "/run.avi --video_start_ns=", start_ns, " --commands=", dir, "/commands.csv",
-      " --takeovers=", dir, "/takeovers.csv --source=agent --policy_version=3 --tolerance_ms=20",
-      " --tls_ca=", certs.Path("ca.pem"), " --token_file=", dir, "/robot.token 2>&1; echo exit=$?; }"));
-  ASSERT_THAT(out, HasSubstr("exit=0")) << out;
+  // metaadapt-robot record of the run as episode `id`, to `server`.
+  std::string RecordCommand(const std::string& server, const std::string& id, const std::string& extra = "") const {
+    return absl::StrCat(METAADAPT_ROBOT_BINARY, " record --server=", server, " --task=corridor --episode_id=", id,
+                        " --video=", dir_, "/run.avi --video_start_ns=", kStartNs, " --commands=", dir_,
+                        "/commands.csv --takeovers=", dir_, "/takeovers.csv --source=agent --policy_version=3",
+                        " --tolerance_ms=20 --tls_ca=", certs_->Path("ca.pem"), " --token_file=", dir_, "/robot.token ",
+                        extra);
+  }
 
   // What the log should give: frame f at start + f / 30 s, paired by the
-  // reference search; in control of the person from 0.7 s to 1.0 s.
-  std::vector<int> expected_frame, expected_command;
-  for (int f = 0; f < kFrames; ++f) {
-    const int64_t t = start_ns + static_cast<int64_t>(std::llround(f * 1e9 / 30.0));
-    const int c = Expected(commands, t, 20 * kMs);
-    if (c < 0) continue;
-    expected_frame.push_back(f);
-    expected_command.push_back(c);
+  // reference search.
+  std::vector<int> ExpectedFrames(std::vector<int>* command) const {
+    std::vector<int> frame;
+    for (int f = 0; f < frames_; ++f) {
+      const int64_t t = kStartNs + static_cast<int64_t>(std::llround(f * 1e9 / 30.0));
+      const int c = Expected(commands_, t, kToleranceNs);
+      if (c < 0) continue;
+      frame.push_back(f);
+      command->push_back(c);
+    }
+    return frame;
   }
-  EXPECT_THAT(out, HasSubstr(absl::StrCat("pairs ", expected_frame.size(), ", dropped ",
-                                          kFrames - static_cast<int>(expected_frame.size()))));
-  grpc::Status status;
-  const std::vector<v1::Step> stored = ReadAll(*demos, "run-1", &status);
-  ASSERT_TRUE(status.ok()) << status.error_message();
-  ASSERT_EQ(stored.size(), expected_frame.size());
-  cv::VideoCapture video(dir + "/run.avi");
-  int next = 0;
-  cv::Mat bgr;
-  int64_t first_person = -1, last_person = -1;
-  for (size_t k = 0; k < stored.size(); ++k) {
-    SCOPED_TRACE(absl::StrCat("step ", k, " (frame ", expected_frame[k], ")"));
-    const v1::Step& step = stored[k];
-    const int64_t t = start_ns + static_cast<int64_t>(std::llround(expected_frame[k] * 1e9 / 30.0));
-    EXPECT_EQ(step.timestamp_ns(), t);
-    const bool person = t >= start_ns + 700 * kMs && t < start_ns + 1000 * kMs;
-    EXPECT_EQ(step.expert_in_control(), person);
-    const int32_t action = commands[expected_command[k]].action;
-    if (person) {
-      EXPECT_EQ(step.expert_action(), action);
-      if (first_person < 0) first_person = static_cast<int64_t>(k);
-      last_person = static_cast<int64_t>(k);
-    } else {
-      EXPECT_EQ(step.agent_action(), action);
-      EXPECT_FALSE(step.has_expert_action());
-    }
-    // The frame, preprocessed with the server's own code.
-    while (next <= expected_frame[k]) {
-      ASSERT_TRUE(video.read(bgr));
-      ++next;
-    }
-    cv::Mat rgb;
-    cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
+
+  // The stored episode, step by step and with its overrides; in control of
+  // the person from 0.7 s to 1.0 s.
+  void ExpectStoredRun(const std::string& id) {
+    std::vector<int> expected_command;
+    const std::vector<int> expected_frame = ExpectedFrames(&expected_command);
+    grpc::Status status;
+    const std::vector<v1::Step> stored = ReadAll(*demos_, id, &status);
+    ASSERT_TRUE(status.ok()) << status.error_message();
+    ASSERT_EQ(stored.size(), expected_frame.size());
+    cv::VideoCapture video(dir_ + "/run.avi");
+    int next = 0;
+    cv::Mat bgr;
+    int64_t first_person = -1, last_person = -1;
     std::vector<uint8_t> chw(3 * 64 * 64);
-    ASSERT_OK(world_model::Preprocess(world_model::DefaultPreprocessing(160, 120), {3, 64, 64}, rgb, chw.data()));
-    ASSERT_OK_AND_ASSIGN(cv::Mat stored_rgb, DecodeImageRgb(step.observation().image()));
-    ASSERT_EQ(stored_rgb.cols, 64);
-    for (int y = 0; y < 64; ++y) {
-      for (int x = 0; x < 64; ++x) {
-        for (int ch = 0; ch < 3; ++ch) {
-          ASSERT_EQ(stored_rgb.at<cv::Vec3b>(y, x)[ch], chw[(ch * 64 + y) * 64 + x]) << x << "," << y;
+    for (size_t k = 0; k < stored.size(); ++k) {
+      SCOPED_TRACE(absl::StrCat("step ", k, " (frame ", expected_frame[k], ")"));
+      const v1::Step& step = stored[k];
+      ASSERT_EQ(step.index(), static_cast<int64_t>(k));
+      const int64_t t = kStartNs + static_cast<int64_t>(std::llround(expected_frame[k] * 1e9 / 30.0));
+      EXPECT_EQ(step.timestamp_ns(), t);
+      const bool person = t >= kStartNs + 700 * kMs && t < kStartNs + 1000 * kMs;
+      EXPECT_EQ(step.expert_in_control(), person);
+      const int32_t action = commands_[expected_command[k]].action;
+      if (person) {
+        EXPECT_EQ(step.expert_action(), action);
+        if (first_person < 0) first_person = static_cast<int64_t>(k);
+        last_person = static_cast<int64_t>(k);
+      } else {
+        EXPECT_EQ(step.agent_action(), action);
+        EXPECT_FALSE(step.has_expert_action());
+      }
+      // The frame, preprocessed with the server's own code.
+      while (next <= expected_frame[k]) {
+        ASSERT_TRUE(video.read(bgr));
+        ++next;
+      }
+      cv::Mat rgb;
+      cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
+      ASSERT_OK(world_model::Preprocess(world_model::DefaultPreprocessing(160, 120), {3, 64, 64}, rgb, chw.data()));
+      ASSERT_OK_AND_ASSIGN(cv::Mat stored_rgb, DecodeImageRgb(step.observation().image()));
+      ASSERT_EQ(stored_rgb.cols, 64);
+      for (int y = 0; y < 64; ++y) {
+        for (int x = 0; x < 64; ++x) {
+          for (int ch = 0; ch < 3; ++ch) {
+            ASSERT_EQ(stored_rgb.at<cv::Vec3b>(y, x)[ch], chw[(ch * 64 + y) * 64 + x]) << x << "," << y;
+          }
         }
       }
     }
+    ASSERT_GE(first_person, 0);
+    // The takeover as overrides at the steps it began and ended.
+    grpc::ClientContext context;
+    v1::GetEpisodeRequest get;
+    get.set_episode_id(id);
+    get.set_include_overrides(true);
+    v1::GetEpisodeResponse episode;
+    ASSERT_TRUE(demos_->GetEpisode(&context, get, &episode).ok());
+    EXPECT_EQ(episode.episode().source(), v1::SOURCE_AGENT);
+    EXPECT_EQ(episode.episode().policy_version(), 3);
+    EXPECT_TRUE(episode.episode().ended());
+    ASSERT_EQ(episode.overrides_size(), 2);
+    EXPECT_EQ(episode.overrides(0).kind(), v1::OverrideEvent::KIND_START);
+    EXPECT_EQ(episode.overrides(0).step_index(), first_person);
+    EXPECT_EQ(episode.overrides(0).reason(), "too close to the wall");
+    EXPECT_EQ(episode.overrides(1).kind(), v1::OverrideEvent::KIND_END);
+    EXPECT_EQ(episode.overrides(1).step_index(), last_person + 1);
   }
-  ASSERT_GE(first_person, 0);
-  // The takeover as overrides at the steps it began and ended.
-  grpc::ClientContext context;
-  v1::GetEpisodeRequest get;
-  get.set_episode_id("run-1");
-  get.set_include_overrides(true);
-  v1::GetEpisodeResponse episode;
-  ASSERT_TRUE(demos->GetEpisode(&context, get, &episode).ok());
-  EXPECT_EQ(episode.episode().source(), v1::SOURCE_AGENT);
-  EXPECT_EQ(episode.episode().policy_version(), 3);
-  EXPECT_TRUE(episode.episode().ended());
-  ASSERT_EQ(episode.overrides_size(), 2);
-  EXPECT_EQ(episode.overrides(0).kind(), v1::OverrideEvent::KIND_START);
-  EXPECT_EQ(episode.overrides(0).step_index(), first_person);
-  EXPECT_EQ(episode.overrides(0).reason(), "too close to the wall");
-  EXPECT_EQ(episode.overrides(1).kind(), v1::OverrideEvent::KIND_END);
-  EXPECT_EQ(episode.overrides(1).step_index(), last_person + 1);
+
+  // Steps the server has committed for the episode (0 if unknown).
+  int64_t StoredSteps(const std::string& id) {
+    grpc::ClientContext context;
+    v1::GetEpisodeRequest get;
+    get.set_episode_id(id);
+    v1::GetEpisodeResponse episode;
+    if (!demos_->GetEpisode(&context, get, &episode).ok()) return 0;
+    return episode.episode().step_count();
+  }
+
+  std::string dir_;
+  std::unique_ptr<TestCerts> certs_;
+  std::unique_ptr<ServerProcess> server_;
+  std::shared_ptr<grpc::Channel> channel_;
+  std::unique_ptr<v1::DemonstrationService::Stub> demos_;
+  std::vector<Command> commands_;
+  int frames_ = 0;
+};
+
+TEST_F(RobotRunTest, ASyntheticRunReplaysToATlsServerStepByStep) {
+  MakeRun(90);
+  StartServer();
+  const std::string out = CommandOutput("{ " + RecordCommand(server_->address(), "run-1") + " 2>&1; echo exit=$?; }");
+  ASSERT_THAT(out, HasSubstr("exit=0")) << out;
+  std::vector<int> commands;
+  const size_t pairs = ExpectedFrames(&commands).size();
+  EXPECT_THAT(out, HasSubstr(absl::StrCat("pairs ", pairs, ", dropped ", 90 - static_cast<int>(pairs))));
+  ExpectStoredRun("run-1");
 
   // The robot's token records only its task.
   const std::string refused = CommandOutput(absl::StrCat(
-      "{ ", METAADAPT_ROBOT_BINARY, " record --server=", server.address(), " --task=elsewhere --episode_id=run-2",
-      " --video=", dir, "/run.avi --commands=", dir, "/commands.csv --tls_ca=", certs.Path("ca.pem"),
-      " --token_file=", dir, "/robot.token 2>&1; echo exit=$?; }"));
+      "{ ", METAADAPT_ROBOT_BINARY, " record --server=", server_->address(), " --task=elsewhere --episode_id=run-2",
+      " --video=", dir_, "/run.avi --commands=", dir_, "/commands.csv --tls_ca=", certs_->Path("ca.pem"),
+      " --token_file=", dir_, "/robot.token 2>&1; echo exit=$?; }"));
   EXPECT_THAT(refused, HasSubstr("PERMISSION_DENIED"));
-  std::filesystem::remove_all(dir);
 }
 
+// A long run replays through a loopback proxy that cuts every connection
+// every 100 ms: the client reconnects from its spool, and the stored
+// episode is exactly the log's, nothing lost and nothing twice.
+TEST_F(RobotRunTest, ALongRunSurvivesRepeatedConnectionCutsWithoutLossOrDuplication) {
+  MakeRun(1500);
+  StartServer();
+  ASSERT_OK_AND_ASSIGN(auto proxy, TcpProxy::Start(server_->port()));
+  std::atomic<bool> done{false};
+  std::string out;
+  std::thread robot([&] {
+    out = CommandOutput("{ " + RecordCommand(proxy->address(), "long", "--spool=" + dir_ + "/spool.sqlite") +
+                        " 2>&1; echo exit=$?; }");
+    done = true;
+  });
+  int cuts = 0;
+  for (int i = 0; i < 600 && !done; ++i) {  // bounded: 60 s
+    std::this_thread::sleep_for(std::chrono::milliseconds(100));
+    cuts += proxy->CutAll() > 0 ? 1 : 0;
+  }
+  robot.join();
+  ASSERT_THAT(out, HasSubstr("exit=0")) << out;
+  EXPECT_GE(cuts, 3) << out;
+  EXPECT_THAT(out, ::testing::Not(HasSubstr("(0 reconnects)"))) << out;
+  ExpectStoredRun("long");
+}
 
+// The client is SIGKILLed twice: once while it is spooling with no server
+// to reach, once mid-upload; each rerun on the same spool takes up where
+// the last stopped, and the third finishes. The stored episode is exactly
+// the log's.
+TEST_F(RobotRunTest, AKilledClientRestartsFromItsSpool) {
+  MakeRun(1500);
+  StartServer();
+  const std::string spool = "--spool=" + dir_ + "/spool.sqlite";
+  // Starts the client as a child of this process (so that it can be
+  // killed and reaped), its output in `log`.
+  auto spawn = [&](const std::string& server, const std::string& log) {
+    const std::string command = "exec " + RecordCommand(server, "killed", spool) + " > " + log + " 2>&1";
+    const pid_t pid = fork();
+    if (pid == 0) {
+      execl("/bin/sh", "sh", "-c", command.c_str(), static_cast<char*>(nullptr));
+      _exit(127);
+    }
+    return pid;
+  };
+  auto read = [](const std::string& path) {
+    std::ifstream in(path);
+    return std::string(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());
+  };
+  auto kill_when = [&](pid_t pid, const std::function<bool()>& ready) {
+    bool seen = false;
+    for (int i = 0; i < 6000 && !(seen = ready()); ++i) {  // bounded: 30 s
+      std::this_thread::sleep_for(std::chrono::milliseconds(5));
+    }
+    ::kill(pid, SIGKILL);
+    int status = 0;
+    ::waitpid(pid, &status, 0);
+    return seen && WIFSIGNALED(status);
+  };
+
+  // 1. No server: steps only reach the spool. Killed once 500 are queued.
+  const pid_t first = spawn("127.0.0.1:1", dir_ + "/first.log");
+  ASSERT_TRUE(kill_when(first, [&] { return read(dir_ + "/first.log").find("500 of") != std::string::npos; }))
+      << read(dir_ + "/first.log");
+  EXPECT_EQ(StoredSteps("killed"), 0);
+  // What the killed client queued is in its spool (its lock died with it).
+  auto spooled = [&](int64_t* steps, size_t* messages) {
+    ASSERT_OK_AND_ASSIGN(auto held, client::Spool::Open({.path = dir_ + "/spool.sqlite"}));
+    std::vector<client::Spool::Episode> episodes;
+    std::vector<client::Spool::Message> rows;
+    ASSERT_OK(held->Load(&episodes, &rows));
+    *steps = episodes.empty() ? 0 : episodes[0].steps_added;
+    *messages = rows.size();
+  };
+  int64_t steps = 0;
+  size_t messages = 0;
+  spooled(&steps, &messages);
+  EXPECT_GE(steps, 500);
+  EXPECT_GE(messages, static_cast<size_t>(steps));  // all of them, and the takeover's overrides
+
+  // 2. The server is there: killed once it has committed some, not all.
+  const pid_t second = spawn(server_->address(), dir_ + "/second.log");
+  ASSERT_TRUE(kill_when(second, [&] { return StoredSteps("killed") >= 100; })) << read(dir_ + "/second.log");
+  const std::string second_log = read(dir_ + "/second.log");
+  EXPECT_THAT(second_log, HasSubstr("resuming episode 'killed' from the spool")) << second_log;
+  std::vector<int> commands;
+  const auto total = static_cast<int64_t>(ExpectedFrames(&commands).size());
+  EXPECT_LT(StoredSteps("killed"), total) << "the upload finished before the kill";
+
+  // 3. To the end.
+  const std::string out =
+      CommandOutput("{ " + RecordCommand(server_->address(), "killed", spool) + " 2>&1; echo exit=$?; }");
+  ASSERT_THAT(out, HasSubstr("exit=0")) << out;
+  EXPECT_THAT(out, HasSubstr("resuming episode 'killed' from the spool")) << out;
+  ExpectStoredRun("killed");
+  spooled(&steps, &messages);
+  EXPECT_EQ(messages, 0u) << "everything acknowledged leaves the spool";
+}
 
 // The online loop: a robot drives a trial with theta* v1, the operator
 // trains v2 meanwhile, and the robot's next trial runs on v2, picked up from
