@@ -3,7 +3,10 @@
 // at test time (an MJPEG video written with OpenCV, a CSV of jittered
 // commands with a gap, a takeover) replayed through the real
 // metaadapt-robot binary to a real TLS server with a robot token. The
-// stored episode is compared step by step with what the log should give.
+// stored episode is compared step by step with what the log should give,
+// also after a long run replays through a loopback proxy that cuts the
+// connection every 100 ms, and after the client is killed twice and
+// restarted from its on-disk spool.
 #include <signal.h>
 #include <sys/wait.h>
 #include <unistd.h>
