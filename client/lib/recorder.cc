@@ -239,6 +239,7 @@ void Recorder::HandleAck(const v1::RecordAck& ack) {
                                                     progress.committed_overrides, progress.ended);
     if (!status.ok()) METAADAPT_LOG(WARNING) << "spool: " << status;
   }
+  if (options_.on_ack) options_.on_ack(ack.episode_id(), progress);
 }
 
 grpc::Status Recorder::RunStream() {

@@ -32,6 +32,7 @@
 
 #include <cstdint>
 #include <deque>
+#include <functional>
 #include <optional>
 #include <memory>
 #include <string>
@@ -50,6 +51,13 @@
 #include "metaadapt/v1/demonstration.grpc.pb.h"
 
 namespace metaadapt::client {
+
+// Committed progress of one episode, as the server last acknowledged it.
+struct EpisodeProgress {
+  int64_t committed_steps = 0;
+  int64_t committed_overrides = 0;
+  bool ended = false;
+};
 
 struct RecorderOptions {
   // host:port of metaadapt-server.
@@ -75,6 +83,11 @@ struct RecorderOptions {
   absl::Duration reconnect_deadline = absl::Seconds(60);
   // Empty path: messages are held in memory only.
   SpoolOptions spool;
+  // Called for every ack with the episode's committed progress, on the
+  // thread that reads acks, with no lock held: keep it short (a progress
+  // line, a latency sample). It may call Progress but nothing that waits
+  // for acks (Flush, Close, a blocking AddStep).
+  std::function<void(const std::string& episode_id, const EpisodeProgress& progress)> on_ack;
 };
 
 // What has been added to an episode (by this Recorder, or by an earlier
@@ -82,13 +95,6 @@ struct RecorderOptions {
 struct EpisodeAdded {
   int64_t steps = 0;
   int64_t overrides = 0;
-  bool ended = false;
-};
-
-// Committed progress of one episode, as the server last acknowledged it.
-struct EpisodeProgress {
-  int64_t committed_steps = 0;
-  int64_t committed_overrides = 0;
   bool ended = false;
 };
 

@@ -1,7 +1,7 @@
 # The robot client: a robot's run (frames, commands, takeovers) paired in
 # time and recorded (robot_log.h), and the metaadapt-robot binary.
 find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs videoio)
-add_library(metaadapt_robot STATIC drive.cc robot_log.cc)
+add_library(metaadapt_robot STATIC drive.cc live.cc robot_log.cc)
 add_library(metaadapt::robot ALIAS metaadapt_robot)
 target_link_libraries(metaadapt_robot
   PUBLIC metaadapt::client_lib metaadapt::world_model opencv_core opencv_imgproc opencv_imgcodecs opencv_videoio

@@ -119,8 +119,13 @@ absl::StatusOr<std::unique_ptr<ActionSink>> UdpSink(const std::string& host_port
   return std::make_unique<Udp>(fd, to, length);
 }
 
+absl::StatusOr<int> ActOnFrame(client::Agent& agent, const cv::Mat& rgb, cv::Mat* small) {
+  ASSIGN_OR_RETURN(*small, PreprocessForWorldModel(rgb));
+  return agent.Act(*small);
+}
+
 absl::StatusOr<std::vector<DrivenEpisode>> Drive(const DriveOptions& options, const FrameFactory& frames,
-                                                 ActionSink& sink, std::ostream& log) {
+                                                 Teleop* teleop, ActionSink& sink, std::ostream& log) {
   if (options.task.empty()) return absl::InvalidArgumentError("--task: required");
   if (options.episodes < 1) return absl::InvalidArgumentError("--episodes: at least 1");
   ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> channel, client::ConnectToServer(options.server, options.channel));
@@ -183,41 +188,87 @@ absl::StatusOr<std::vector<DrivenEpisode>> Drive(const DriveOptions& options, co
       start.set_policy_version(policy->version());
       RETURN_IF_ERROR(recorder->StartEpisode(start));
     }
-    ASSIGN_OR_RETURN(std::unique_ptr<FrameSource> source, frames());
+    ASSIGN_OR_RETURN(std::unique_ptr<FrameStream> source, frames());
     agent->Reset();
     std::vector<double> latency_ms;
-    latency_ms.reserve(source->timestamps().size());
-    for (size_t f = 0; f < source->timestamps().size(); ++f) {
-      ASSIGN_OR_RETURN(const cv::Mat rgb, source->Frame(f));
+    latency_ms.reserve(4096);
+    bool recording = recorder != nullptr;
+    bool in_control = false;
+    cv::Mat rgb, small;
+    int64_t t = 0;
+    auto add_override = [&](v1::OverrideEvent::Kind kind, const std::string& reason) -> absl::Status {
+      if (!recording) return absl::OkStatus();
+      v1::OverrideEvent event;
+      event.set_episode_id(episode.episode_id);
+      event.set_step_index(episode.steps);
+      event.set_kind(kind);
+      event.set_reason(reason);
+      return recorder->AddOverride(std::move(event));
+    };
+    while (true) {
+      ASSIGN_OR_RETURN(const bool more, source->Next(&rgb, &t));
+      if (!more) break;
       const auto t0 = std::chrono::steady_clock::now();
-      ASSIGN_OR_RETURN(const cv::Mat small, PreprocessForWorldModel(rgb));
-      ASSIGN_OR_RETURN(const int action, agent->Act(small));
-      RETURN_IF_ERROR(sink.Write(source->timestamps()[f], action));
+      ASSIGN_OR_RETURN(const int action, ActOnFrame(*agent, rgb, &small));
+      const TeleopState person = teleop != nullptr ? teleop->At(t) : TeleopState{};
+      if (person.in_control && person.command.has_value()) {
+        RETURN_IF_ERROR(sink.Write(t, *person.command));
+        if (*person.command != action) agent->Observe(*person.command);
+      } else if (!person.in_control) {
+        RETURN_IF_ERROR(sink.Write(t, action));
+      }
       latency_ms.push_back(std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count());
-      if (recorder != nullptr) {
+      if (person.in_control != in_control) {
+        if (person.in_control) {
+          ++episode.overrides;
+          log << "episode " << episode.episode_id << ": takeover at step " << episode.steps << " (" << person.reason
+              << ")\n";
+        }
+        RETURN_IF_ERROR(add_override(person.in_control ? v1::OverrideEvent::KIND_START : v1::OverrideEvent::KIND_END,
+                                     person.reason));
+        in_control = person.in_control;
+      }
+      if (person.in_control) ++episode.person_steps;
+      if (recording) {
         v1::Step step;
         step.set_episode_id(episode.episode_id);
-        step.set_index(static_cast<int64_t>(f));
-        step.set_timestamp_ns(source->timestamps()[f]);
+        step.set_index(episode.steps);
+        step.set_timestamp_ns(t);
         v1::EncodedImage* image = step.mutable_observation()->mutable_image();
         image->set_encoding(v1::IMAGE_ENCODING_PNG);
         image->set_width(small.cols);
         image->set_height(small.rows);
         ASSIGN_OR_RETURN(*image->mutable_data(), EncodePngRgb(small));
         step.set_agent_action(action);
-        RETURN_IF_ERROR(recorder->AddStep(std::move(step)));
+        if (person.in_control) {
+          step.set_expert_in_control(true);
+          if (person.command.has_value()) step.set_expert_action(*person.command);
+        }
+        const absl::Status added = recorder->AddStep(std::move(step));
+        if (absl::IsResourceExhausted(added)) {
+          // The spool is full: the robot drives on, this episode is
+          // recorded up to here (the spool has logged why).
+          log << "episode " << episode.episode_id << ": recording stops at step " << episode.steps << ": "
+              << added.message() << "\n";
+          recording = false;
+        } else {
+          RETURN_IF_ERROR(added);
+        }
       }
       ++episode.steps;
     }
+    if (in_control) RETURN_IF_ERROR(add_override(v1::OverrideEvent::KIND_END, ""));
     if (recorder != nullptr) {
       RETURN_IF_ERROR(recorder->EndEpisode(episode.episode_id));
       if (options.spool.path.empty()) RETURN_IF_ERROR(recorder->Flush(absl::Minutes(2)));
     }
     episode.latency_p50_ms = Percentile(latency_ms, 0.5);
     episode.latency_p99_ms = Percentile(latency_ms, 0.99);
-    log << absl::StrFormat("episode %s: %d steps on policy version %d, frame-to-action p50 %.2f ms, p99 %.2f ms\n",
-                           episode.episode_id, episode.steps, episode.policy_version, episode.latency_p50_ms,
-                           episode.latency_p99_ms);
+    log << absl::StrFormat(
+        "episode %s: %d steps on policy version %d, %d overrides (%d steps in a person's control), "
+        "frame-to-action p50 %.2f ms, p99 %.2f ms\n",
+        episode.episode_id, episode.steps, episode.policy_version, episode.overrides, episode.person_steps,
+        episode.latency_p50_ms, episode.latency_p99_ms);
     log.flush();
     driven.push_back(episode);
   }

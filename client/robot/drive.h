@@ -10,8 +10,14 @@
 // for a version newer than the last one's: the loop trial, Adapt, next
 // trial on the new version.
 //
-// The camera here is a replayed run (robot_log.h's FrameSource), opened
-// again for each episode.
+// The camera is a FrameStream (live.h): a live camera, or a replayed run
+// opened again for each episode. A person may take over (a Teleop: live
+// from stdin or UDP, or from a run's logs): while they have control the
+// sink gets their command instead of the policy's, M advances with it, the
+// steps are recorded as theirs (expert_in_control, their command the
+// expert label, the policy's choice as agent_action), and the moments they
+// take over and hand back are recorded as overrides. A frame in their
+// control with no command of theirs in force writes nothing to the sink.
 //
 // Thread safety: Drive runs on the caller's thread (plus the watch stream's).
 #ifndef METAADAPT_CLIENT_ROBOT_DRIVE_H_
@@ -26,8 +32,10 @@
 
 #include "absl/status/statusor.h"
 #include "absl/time/time.h"
+#include "client/lib/agent.h"
 #include "client/lib/channel.h"
 #include "client/lib/spool.h"
+#include "client/robot/live.h"
 #include "client/robot/robot_log.h"
 
 namespace metaadapt::robot {
@@ -67,14 +75,23 @@ struct DrivenEpisode {
   std::string episode_id;
   int64_t policy_version = 0;
   int64_t steps = 0;
+  int64_t overrides = 0;       // takeovers during the episode
+  int64_t person_steps = 0;    // steps in the person's control
   double latency_p50_ms = 0.0;  // frame decoded -> action written
   double latency_p99_ms = 0.0;
 };
 
-using FrameFactory = std::function<absl::StatusOr<std::unique_ptr<FrameSource>>()>;
+// The frames of one episode (called once per episode).
+using FrameFactory = std::function<absl::StatusOr<std::unique_ptr<FrameStream>>()>;
 
+// teleop: nullable, not owned; outlives the call.
 absl::StatusOr<std::vector<DrivenEpisode>> Drive(const DriveOptions& options, const FrameFactory& frames,
-                                                 ActionSink& sink, std::ostream& log);
+                                                 Teleop* teleop, ActionSink& sink, std::ostream& log);
+
+// One frame of drive mode: the frame as the world model takes it (into
+// *small) and the policy's action for it. What Drive calls per frame, and
+// what its logged latency (and robot_bench) measures.
+absl::StatusOr<int> ActOnFrame(client::Agent& agent, const cv::Mat& rgb, cv::Mat* small);
 
 }  // namespace metaadapt::robot
 

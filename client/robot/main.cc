@@ -6,17 +6,25 @@
 //       [--source=agent|human --policy_version=V --trial=K --tolerance_ms=50]
 //       [--tls_ca=... --tls_cert=... --tls_key=... --token=... | --token_file=...]
 //
-// Pairs each frame with the command in force at its time (robot_log.h),
-// preprocesses it as the world model takes it and records the episode
-// through the Recorder (acks, reconnects, resends). Prints the pairing
-// statistics, progress, and what the server acknowledged.
+//   metaadapt-robot record --server=... --task=T --episode_id=ID
+//       --camera=0|URL --teleop=stdin|udp:PORT [--episode_s=60 --camera_frames=N]
 //
-//   metaadapt-robot drive --server=... --task=T (--video=... | --images=...)
-//       [--episodes=N --await_new_policy --sink=stdout|udp:HOST:PORT --record]
+// Pairs each frame with the command in force at its time (robot_log.h, or
+// live from the teleop link: live.h), preprocesses it as the world model
+// takes it and records the episode through the Recorder (acks, reconnects,
+// resends; with --spool=FILE on disk, so that a rerun goes on where a
+// killed one stopped). A live recording is a person's drive (HUMAN).
+// Prints the pairing statistics, progress, and what the server
+// acknowledged.
+//
+//   metaadapt-robot drive --server=... --task=T (--camera=... | --video=... | --images=...)
+//       [--teleop=stdin|udp:PORT | --commands=F --takeovers=F]
+//       [--episodes=N --await_new_policy --sink=stdout|udp:HOST:PORT --record --spool=FILE]
 //
 // Acts on each frame with the newest world model and the task's policy
-// (drive.h), writes "timestamp_ns,action" lines to the sink, records the
-// episodes, and takes a new policy version at episode boundaries.
+// (drive.h), writes "timestamp_ns,action" lines to the sink (the person's
+// command while they have taken over), records the episodes with their
+// overrides, and takes a new policy version at episode boundaries.
 #include <cstdio>
 #include <iostream>
 #include <string>
@@ -28,8 +36,10 @@
 #include "client/lib/channel.h"
 #include "client/lib/recorder.h"
 #include "client/robot/drive.h"
+#include "client/robot/live.h"
 #include "client/robot/robot_log.h"
 #include "common/flags.h"
+#include "common/observation.h"
 #include "common/status.h"
 
 ABSL_FLAG(std::string, server, "127.0.0.1:50051", "metaadapt-server address");
@@ -38,6 +48,13 @@ ABSL_FLAG(std::string, episode_id, "", "the episode's id (unique per run)");
 ABSL_FLAG(std::string, video, "", "frames: a video file");
 ABSL_FLAG(int64_t, video_start_ns, 0, "--video: the first frame's time, ns since the epoch");
 ABSL_FLAG(std::string, images, "", "frames: a folder of <timestamp_ns>.png|.jpg");
+ABSL_FLAG(std::string, camera, "",
+          "frames, live: a camera's device index (0, 1, ...) or a stream URL OpenCV opens (rtsp://, http://...)");
+ABSL_FLAG(int64_t, camera_frames, 0, "--camera: frames per episode (0: until --episode_s or the stream ends)");
+ABSL_FLAG(double, episode_s, 60, "--camera: seconds per episode");
+ABSL_FLAG(std::string, teleop, "",
+          "a person's takeovers and commands, live: stdin or udp:PORT (lines: <action> | <timestamp_ns>,<action> | "
+          "takeover [reason] | handback). Replays take them from --commands and --takeovers");
 ABSL_FLAG(std::string, commands, "", "CSV: timestamp_ns,action");
 ABSL_FLAG(std::string, takeovers, "", "CSV: timestamp_ns,START|END[,reason] (optional)");
 ABSL_FLAG(std::string, source, "agent", "agent (the policy drove; takeovers label) or human (a person drove)");
@@ -106,9 +123,18 @@ void PrintRecovered(const client::Recorder& recorder) {
   std::fflush(stdout);
 }
 
+absl::StatusOr<std::unique_ptr<FrameStream>> CameraFromFlags() {
+  const double seconds = absl::GetFlag(FLAGS_episode_s);
+  if (!(seconds > 0)) return absl::InvalidArgumentError("--episode_s: must be positive");
+  if (absl::GetFlag(FLAGS_camera_frames) < 0) return absl::InvalidArgumentError("--camera_frames: must be >= 0");
+  return OpenCamera(absl::GetFlag(FLAGS_camera), absl::GetFlag(FLAGS_camera_frames), absl::Seconds(seconds));
+}
+
+int64_t ToleranceFromFlags() { return static_cast<int64_t>(absl::GetFlag(FLAGS_tolerance_ms) * 1e6); }
+
 absl::StatusOr<std::unique_ptr<FrameSource>> FramesFromFlags() {
   if (absl::GetFlag(FLAGS_video).empty() == absl::GetFlag(FLAGS_images).empty()) {
-    return absl::InvalidArgumentError("--video: give --video or --images, one of them");
+    return absl::InvalidArgumentError("--video: give --camera, --video or --images, one of them");
   }
   if (!absl::GetFlag(FLAGS_video).empty()) return OpenVideo(absl::GetFlag(FLAGS_video), absl::GetFlag(FLAGS_video_start_ns));
   return OpenImageFolder(absl::GetFlag(FLAGS_images));
@@ -128,7 +154,36 @@ absl::Status DriveCommand() {
   ASSIGN_OR_RETURN(const client::RecorderOptions recorder, RecorderFromFlags());
   options.spool = recorder.spool;
   options.reconnect_deadline = recorder.reconnect_deadline;
-  RETURN_IF_ERROR(FramesFromFlags().status());  // the inputs are checked before connecting
+  if (!(absl::GetFlag(FLAGS_tolerance_ms) >= 0)) return absl::InvalidArgumentError("--tolerance_ms: must be >= 0");
+  const bool camera = !absl::GetFlag(FLAGS_camera).empty();
+  if (camera && !(absl::GetFlag(FLAGS_video).empty() && absl::GetFlag(FLAGS_images).empty())) {
+    return absl::InvalidArgumentError("--camera: give --camera, --video or --images, one of them");
+  }
+  // The inputs are checked before connecting.
+  if (camera) {
+    RETURN_IF_ERROR(CameraFromFlags().status());
+  } else {
+    RETURN_IF_ERROR(FramesFromFlags().status());
+  }
+  std::unique_ptr<Teleop> teleop;
+  if (!absl::GetFlag(FLAGS_teleop).empty()) {
+    ASSIGN_OR_RETURN(teleop, LiveTeleop(absl::GetFlag(FLAGS_teleop), ToleranceFromFlags()));
+  } else if (!absl::GetFlag(FLAGS_commands).empty() || !absl::GetFlag(FLAGS_takeovers).empty()) {
+    std::vector<Command> commands;
+    std::vector<Takeover> takeovers;
+    if (!absl::GetFlag(FLAGS_commands).empty()) {
+      ASSIGN_OR_RETURN(commands, ReadCommands(absl::GetFlag(FLAGS_commands)));
+    }
+    if (!absl::GetFlag(FLAGS_takeovers).empty()) {
+      ASSIGN_OR_RETURN(takeovers, ReadTakeovers(absl::GetFlag(FLAGS_takeovers)));
+    }
+    teleop = LoggedTeleop(std::move(commands), std::move(takeovers), ToleranceFromFlags());
+  }
+  const FrameFactory frames = [camera]() -> absl::StatusOr<std::unique_ptr<FrameStream>> {
+    if (camera) return CameraFromFlags();
+    ASSIGN_OR_RETURN(std::unique_ptr<FrameSource> source, FramesFromFlags());
+    return ReplayFrames(std::move(source));
+  };
   std::unique_ptr<ActionSink> sink;
   const std::string where = absl::GetFlag(FLAGS_sink);
   if (where == "stdout") {
@@ -138,7 +193,70 @@ absl::Status DriveCommand() {
   } else {
     return absl::InvalidArgumentError(absl::StrCat("--sink: '", where, "' is not stdout or udp:HOST:PORT"));
   }
-  return Drive(options, FramesFromFlags, *sink, std::cerr).status();
+  return Drive(options, frames, teleop.get(), *sink, std::cerr).status();
+}
+
+// A person drives with a live camera: each frame paired with their command
+// in force at its time (the teleop link's), recorded as a HUMAN episode.
+absl::Status RecordLive(const EpisodeOptions& options) {
+  if (absl::GetFlag(FLAGS_teleop).empty()) {
+    return absl::InvalidArgumentError("--teleop: required with --camera (the person's commands label the frames)");
+  }
+  ASSIGN_OR_RETURN(std::unique_ptr<FrameStream> frames, CameraFromFlags());
+  ASSIGN_OR_RETURN(std::unique_ptr<Teleop> teleop, LiveTeleop(absl::GetFlag(FLAGS_teleop), options.tolerance_ns));
+  ASSIGN_OR_RETURN(const client::RecorderOptions recorder_options, RecorderFromFlags());
+  ASSIGN_OR_RETURN(std::unique_ptr<client::Recorder> recorder, client::Recorder::Create(recorder_options));
+  PrintRecovered(*recorder);
+  v1::EpisodeStart start;
+  start.set_episode_id(options.episode_id);
+  start.set_task(options.task);
+  start.set_trial(options.trial);
+  start.set_source(v1::SOURCE_HUMAN);
+  RETURN_IF_ERROR(recorder->StartEpisode(start));
+  Pairing pairing;
+  std::vector<double> offsets_ms;
+  cv::Mat rgb;
+  int64_t t = 0, frame = 0;
+  auto summary = [&] {
+    pairing.offset_p50_ms = Percentile(offsets_ms, 0.5);
+    pairing.offset_p99_ms = Percentile(offsets_ms, 0.99);
+    return Describe(pairing, options.tolerance_ns);
+  };
+  while (true) {
+    ASSIGN_OR_RETURN(const bool more, frames->Next(&rgb, &t));
+    if (!more) break;
+    const TeleopState person = teleop->At(t);
+    if (++frame % 300 == 0) {
+      std::printf("  %lld frames: %s\n", static_cast<long long>(frame), summary().c_str());
+      std::fflush(stdout);
+    }
+    if (!person.command.has_value()) {
+      ++pairing.dropped;
+      continue;
+    }
+    offsets_ms.push_back(static_cast<double>(t - person.command_ns) / 1e6);
+    ASSIGN_OR_RETURN(const cv::Mat small, PreprocessForWorldModel(rgb));
+    v1::Step step;
+    step.set_episode_id(options.episode_id);
+    step.set_index(static_cast<int64_t>(pairing.frame.size()));
+    step.set_timestamp_ns(t);
+    v1::EncodedImage* image = step.mutable_observation()->mutable_image();
+    image->set_encoding(v1::IMAGE_ENCODING_PNG);
+    image->set_width(small.cols);
+    image->set_height(small.rows);
+    ASSIGN_OR_RETURN(*image->mutable_data(), EncodePngRgb(small));
+    step.set_expert_action(*person.command);
+    step.set_expert_in_control(true);
+    RETURN_IF_ERROR(recorder->AddStep(std::move(step)));
+    pairing.frame.push_back(static_cast<size_t>(frame - 1));
+    pairing.command.push_back(0);
+  }
+  RETURN_IF_ERROR(recorder->EndEpisode(options.episode_id));
+  std::printf("%s\n", summary().c_str());
+  RETURN_IF_ERROR(recorder->Close(absl::Seconds(absl::GetFlag(FLAGS_reconnect_deadline_s) + 60)));
+  std::printf("episode '%s' on task '%s': %zu steps acknowledged (%d reconnects)\n", options.episode_id.c_str(),
+              options.task.c_str(), pairing.frame.size(), recorder->reconnects());
+  return absl::OkStatus();
 }
 
 absl::Status Record() {
@@ -157,6 +275,12 @@ absl::Status Record() {
   const double tolerance_ms = absl::GetFlag(FLAGS_tolerance_ms);
   if (!(tolerance_ms >= 0)) return absl::InvalidArgumentError("--tolerance_ms: must be >= 0");
   options.tolerance_ns = static_cast<int64_t>(tolerance_ms * 1e6);
+  if (!absl::GetFlag(FLAGS_camera).empty()) {
+    if (!absl::GetFlag(FLAGS_video).empty() || !absl::GetFlag(FLAGS_images).empty()) {
+      return absl::InvalidArgumentError("--camera: give --camera, --video or --images, one of them");
+    }
+    return RecordLive(options);
+  }
   if (absl::GetFlag(FLAGS_video).empty() == absl::GetFlag(FLAGS_images).empty()) {
     return absl::InvalidArgumentError("--video: give --video or --images, one of them");
   }
