@@ -7,7 +7,10 @@
 // also after a long run replays through a loopback proxy that cuts the
 // connection every 100 ms, and after the client is killed twice and
 // restarted from its on-disk spool.
+#include <arpa/inet.h>
+#include <netinet/in.h>
 #include <signal.h>
+#include <sys/socket.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -31,6 +34,7 @@
 #include "client/lib/agent.h"
 #include "client/lib/channel.h"
 #include "client/lib/spool.h"
+#include "client/robot/live.h"
 #include "client/robot/robot_log.h"
 #include "common/observation.h"
 #include "common/world_model/world_model.h"
@@ -535,6 +539,169 @@ TEST(RobotDriveTest, TheNextTrialRunsOnTheVersionPublishedDuringThisOne) {
       EXPECT_FALSE(steps[f].expert_in_control());
     }
   }
+
+  // A person takes over from 0.5 s to 1.0 s (the run's logs replayed as the
+  // teleop link): the sink gets their command then, M advances with it, and
+  // the episode records their steps and the two overrides.
+  std::ofstream(dir + "/takeovers.csv") << start_ns + 500 * kMs << ",START,drifting left\n"
+                                        << start_ns + 1000 * kMs << ",END\n";
+  const std::string taken = CommandOutput(absl::StrCat(
+      "{ ", METAADAPT_ROBOT_BINARY, " drive --server=", server.address(), " --task=corridor --video=", dir,
+      "/run.avi --video_start_ns=", start_ns, " --episodes=1 --episode_prefix=takeover --commands=", dir,
+      "/commands.csv --takeovers=", dir, "/takeovers.csv --tolerance_ms=20 2>", dir, "/takeover.log; echo exit=$?; }"));
+  std::ifstream takeover_file(dir + "/takeover.log");
+  const std::string takeover_log((std::istreambuf_iterator<char>(takeover_file)), std::istreambuf_iterator<char>());
+  ASSERT_THAT(taken, HasSubstr("exit=0")) << taken << takeover_log;
+  EXPECT_THAT(takeover_log, HasSubstr("1 overrides")) << takeover_log;
+  std::vector<int> driven;
+  for (absl::string_view line : absl::StrSplit(taken, '\n')) {
+    const std::vector<std::string> fields = absl::StrSplit(line, ',');
+    int action = 0;
+    if (fields.size() == 2 && absl::SimpleAtoi(fields[1], &action)) driven.push_back(action);
+  }
+  ASSERT_EQ(driven.size(), static_cast<size_t>(kFrames));
+  grpc::Status status;
+  const std::vector<v1::Step> steps = ReadAll(*demos, "takeover-0", &status);
+  ASSERT_EQ(steps.size(), static_cast<size_t>(kFrames)) << status.error_message();
+  ASSERT_OK_AND_ASSIGN(v1::Policy policy, client::FetchPolicy(*models, "", 2));
+  ASSERT_OK_AND_ASSIGN(std::unique_ptr<client::Agent> agent, client::Agent::Create(world_model, policy));
+  agent->Reset();
+  cv::VideoCapture video(dir + "/run.avi");
+  cv::Mat bgr, rgb;
+  int first_person = -1, last_person = -1;
+  for (int f = 0; f < kFrames; ++f) {
+    ASSERT_TRUE(video.read(bgr));
+    cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
+    ASSERT_OK_AND_ASSIGN(const cv::Mat small, robot::PreprocessForWorldModel(rgb));
+    ASSERT_OK_AND_ASSIGN(const int policy_action, agent->Act(small));
+    const int64_t t = start_ns + static_cast<int64_t>(std::llround(f * 1e9 / 30.0));
+    const bool person = t >= start_ns + 500 * kMs && t < start_ns + 1000 * kMs;
+    const int command = (f / 10) % 5;  // the command in force at frame f (2 ms before it)
+    EXPECT_EQ(steps[f].agent_action(), policy_action) << "frame " << f;
+    EXPECT_EQ(steps[f].expert_in_control(), person) << "frame " << f;
+    if (person) {
+      agent->Observe(command);
+      EXPECT_EQ(driven[f], command) << "frame " << f;
+      EXPECT_EQ(steps[f].expert_action(), command) << "frame " << f;
+      if (first_person < 0) first_person = f;
+      last_person = f;
+    } else {
+      EXPECT_EQ(driven[f], policy_action) << "frame " << f;
+      EXPECT_FALSE(steps[f].has_expert_action()) << "frame " << f;
+    }
+  }
+  ASSERT_GT(first_person, 0);
+  grpc::ClientContext context;
+  v1::GetEpisodeRequest get;
+  get.set_episode_id("takeover-0");
+  get.set_include_overrides(true);
+  v1::GetEpisodeResponse episode;
+  ASSERT_TRUE(demos->GetEpisode(&context, get, &episode).ok());
+  ASSERT_EQ(episode.overrides_size(), 2);
+  EXPECT_EQ(episode.overrides(0).kind(), v1::OverrideEvent::KIND_START);
+  EXPECT_EQ(episode.overrides(0).step_index(), first_person);
+  EXPECT_EQ(episode.overrides(0).reason(), "drifting left");
+  EXPECT_EQ(episode.overrides(1).kind(), v1::OverrideEvent::KIND_END);
+  EXPECT_EQ(episode.overrides(1).step_index(), last_person + 1);
+  std::filesystem::remove_all(dir);
+}
+
+// The live protocol's lines, and a live link over UDP: a takeover, the
+// person's commands (stamped by the sender, and on arrival), the handback.
+TEST(TeleopTest, LinesParseAndALiveUdpLinkReportsTheStateAtEachTime) {
+  robot::TeleopEvent event;
+  ASSERT_TRUE(robot::ParseTeleopLine(" 3 ", 77, &event));
+  EXPECT_EQ(event.kind, robot::TeleopEvent::kCommand);
+  EXPECT_EQ(event.action, 3);
+  EXPECT_EQ(event.timestamp_ns, 77);
+  ASSERT_TRUE(robot::ParseTeleopLine("1700000000000000000,4", 77, &event));
+  EXPECT_EQ(event.timestamp_ns, 1700000000000000000);
+  EXPECT_EQ(event.action, 4);
+  ASSERT_TRUE(robot::ParseTeleopLine("TAKEOVER too close", 5, &event));
+  EXPECT_EQ(event.kind, robot::TeleopEvent::kTakeover);
+  EXPECT_EQ(event.reason, "too close");
+  ASSERT_TRUE(robot::ParseTeleopLine("takeover", 5, &event));
+  EXPECT_EQ(event.reason, "operator");
+  ASSERT_TRUE(robot::ParseTeleopLine("handback", 5, &event));
+  EXPECT_EQ(event.kind, robot::TeleopEvent::kHandback);
+  for (const char* bad : {"", "x", "-1", "1,2,3", "takeoverx", "12,a"}) {
+    EXPECT_FALSE(robot::ParseTeleopLine(bad, 5, &event)) << bad;
+  }
+
+  int port = 0;
+  ASSERT_OK_AND_ASSIGN(std::unique_ptr<robot::Teleop> teleop, robot::LiveTeleop("udp:0", 50 * kMs, &port));
+  ASSERT_GT(port, 0);
+  const int fd = ::socket(AF_INET, SOCK_DGRAM, 0);
+  sockaddr_in to{};
+  to.sin_family = AF_INET;
+  to.sin_port = htons(static_cast<uint16_t>(port));
+  ::inet_pton(AF_INET, "127.0.0.1", &to.sin_addr);
+  auto send = [&](const std::string& line) {
+    ::sendto(fd, line.data(), line.size(), 0, reinterpret_cast<const sockaddr*>(&to), sizeof(to));
+  };
+  // Waits (bounded) until the state at now satisfies `done`.
+  auto await = [&](const std::function<bool(const robot::TeleopState&)>& done) {
+    for (int i = 0; i < 200; ++i) {  // 2 s
+      if (done(teleop->At(robot::WallNowNs()))) return true;
+      std::this_thread::sleep_for(std::chrono::milliseconds(10));
+    }
+    return false;
+  };
+  EXPECT_FALSE(teleop->At(robot::WallNowNs()).in_control);
+  send("takeover wall ahead");
+  ASSERT_TRUE(await([](const robot::TeleopState& s) { return s.in_control; }));
+  EXPECT_EQ(teleop->At(robot::WallNowNs()).reason, "wall ahead");
+  send(absl::StrCat(robot::WallNowNs(), ",2"));
+  ASSERT_TRUE(await([](const robot::TeleopState& s) { return s.command == 2; }));
+  send("4\n1");  // two lines in one datagram: the later one is in force
+  ASSERT_TRUE(await([](const robot::TeleopState& s) { return s.command == 1; }));
+  // A command older than the tolerance is not in force.
+  std::this_thread::sleep_for(std::chrono::milliseconds(80));
+  EXPECT_FALSE(teleop->At(robot::WallNowNs()).command.has_value());
+  send("handback");
+  ASSERT_TRUE(await([](const robot::TeleopState& s) { return !s.in_control; }));
+  ::close(fd);
+}
+
+// A live camera (here a stream OpenCV opens by name, the run's file, at
+// the pace it decodes) with the person's commands on stdin: every frame
+// with a command in force within the tolerance is recorded as a HUMAN step
+// labelled with it, stamped with the wall clock when it was grabbed.
+TEST(RobotLiveTest, ALiveCameraAndStdinCommandsRecordAPersonsDrive) {
+  const std::string dir = MakeTempDir("metaadapt-live");
+  ASSERT_TRUE(WriteRun(dir, 60));
+  ServerProcess server(METAADAPT_SERVER_BINARY, dir + "/db.sqlite");
+  ASSERT_OK(server.Start());
+  auto demos = MakeStub(server.address());
+  ASSERT_TRUE(CreateTask(*demos, "corridor", v1::SPLIT_TRAIN).ok());
+  const int64_t before = robot::WallNowNs();
+  const std::string out = CommandOutput(absl::StrCat(
+      "{ echo ", before, ",3 | ", METAADAPT_ROBOT_BINARY, " record --server=", server.address(),
+      " --task=corridor --episode_id=live-1 --camera=", dir, "/run.avi --teleop=stdin --tolerance_ms=60000",
+      " --episode_s=30 2>&1; echo exit=$?; }"));
+  ASSERT_THAT(out, HasSubstr("exit=0")) << out;
+  grpc::Status status;
+  const std::vector<v1::Step> steps = ReadAll(*demos, "live-1", &status);
+  ASSERT_TRUE(status.ok()) << status.error_message();
+  // Frames grabbed before the line was read have no command and are
+  // dropped; the rest are recorded.
+  ASSERT_GE(steps.size(), 1u) << out;
+  EXPECT_THAT(out, HasSubstr(absl::StrCat("pairs ", steps.size(), ", dropped ", 60 - steps.size()))) << out;
+  const int64_t after = robot::WallNowNs();
+  for (size_t k = 0; k < steps.size(); ++k) {
+    EXPECT_EQ(steps[k].expert_action(), 3);
+    EXPECT_TRUE(steps[k].expert_in_control());
+    EXPECT_GE(steps[k].timestamp_ns(), before);
+    EXPECT_LE(steps[k].timestamp_ns(), after);
+    if (k > 0) EXPECT_GT(steps[k].timestamp_ns(), steps[k - 1].timestamp_ns());
+  }
+  grpc::ClientContext context;
+  v1::GetEpisodeRequest get;
+  get.set_episode_id("live-1");
+  v1::GetEpisodeResponse episode;
+  ASSERT_TRUE(demos->GetEpisode(&context, get, &episode).ok());
+  EXPECT_EQ(episode.episode().source(), v1::SOURCE_HUMAN);
+  EXPECT_TRUE(episode.episode().ended());
   std::filesystem::remove_all(dir);
 }
 
