@@ -1,5 +1,6 @@
-# The robot client: a robot's run (frames, commands, takeovers) paired in
-# time and recorded (robot_log.h), and the metaadapt-robot binary.
+# The robot client: a robot's run (frames, commands, takeovers; recorded or
+# live: live.h) paired in time and recorded (robot_log.h), drive mode
+# (drive.h), and the metaadapt-robot binary.
 find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs videoio)
 add_library(metaadapt_robot STATIC drive.cc live.cc robot_log.cc)
 add_library(metaadapt::robot ALIAS metaadapt_robot)

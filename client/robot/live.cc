@@ -4,6 +4,7 @@
 #include <netinet/in.h>
 #include <poll.h>
 #include <sys/socket.h>
+#include <termios.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -126,8 +127,10 @@ class Logged : public Teleop {
 // per datagram), read by a thread that polls so that it can stop.
 class Live : public Teleop {
  public:
-  Live(int fd, bool datagrams, bool owned, int64_t tolerance_ns)
-      : fd_(fd), datagrams_(datagrams), owned_(owned), timeline_(tolerance_ns) {
+  enum class Input { kLines, kDatagrams, kKeys };
+  Live(int fd, Input input, bool owned, int64_t tolerance_ns)
+      : fd_(fd), datagrams_(input == Input::kDatagrams), keys_(input == Input::kKeys), owned_(owned),
+        timeline_(tolerance_ns) {
     thread_ = std::thread([this] { Read(); });
   }
   ~Live() override {
@@ -151,6 +154,21 @@ class Live : public Teleop {
       const ssize_t n = datagrams_ ? ::recv(fd_, buffer, sizeof(buffer), 0) : ::read(fd_, buffer, sizeof(buffer));
       if (n == 0 && !datagrams_) return;  // stdin closed: no more events
       if (n <= 0) continue;
+      if (keys_) {
+        // One key, one event: a digit, 't' or 'h'.
+        for (ssize_t i = 0; i < n; ++i) {
+          const char key = static_cast<char>(absl::ascii_tolower(static_cast<unsigned char>(buffer[i])));
+          absl::MutexLock lock(&mu_);
+          if (absl::ascii_isdigit(static_cast<unsigned char>(key))) {
+            timeline_.AddCommand(WallNowNs(), key - '0');
+          } else if (key == 't') {
+            timeline_.AddTakeover({WallNowNs(), true, "operator (key)"});
+          } else if (key == 'h') {
+            timeline_.AddTakeover({WallNowNs(), false, ""});
+          }
+        }
+        continue;
+      }
       pending.append(buffer, static_cast<size_t>(n));
       if (datagrams_) pending.push_back('\n');  // a datagram ends its line
       size_t newline;
@@ -175,7 +193,7 @@ class Live : public Teleop {
   }
 
   const int fd_;
-  const bool datagrams_, owned_;
+  const bool datagrams_, keys_, owned_;
   std::atomic<bool> stop_{false};
   std::thread thread_;
   absl::Mutex mu_;
@@ -213,8 +231,45 @@ std::unique_ptr<Teleop> LoggedTeleop(std::vector<Command> commands, std::vector<
   return std::make_unique<Logged>(std::move(commands), std::move(takeovers), tolerance_ns);
 }
 
+// Key presses on a terminal: the Live reader over it, with the terminal's
+// mode restored after the reader has stopped.
+class Keys : public Teleop {
+ public:
+  Keys(int fd, termios saved, int64_t tolerance_ns)
+      : fd_(fd), saved_(saved), live_(std::make_unique<Live>(fd, Live::Input::kKeys, false, tolerance_ns)) {}
+  ~Keys() override {
+    live_.reset();
+    ::tcsetattr(fd_, TCSANOW, &saved_);
+  }
+  TeleopState At(int64_t t_ns) override { return live_->At(t_ns); }
+
+ private:
+  int fd_;
+  termios saved_;
+  std::unique_ptr<Live> live_;
+};
+
+absl::StatusOr<std::unique_ptr<Teleop>> KeyTeleop(int fd, int64_t tolerance_ns) {
+  termios saved{};
+  if (!::isatty(fd) || ::tcgetattr(fd, &saved) != 0) {
+    return absl::FailedPreconditionError("--teleop: key presses need a terminal");
+  }
+  termios raw = saved;
+  raw.c_lflag &= ~static_cast<tcflag_t>(ICANON | ECHO);
+  raw.c_cc[VMIN] = 1;
+  raw.c_cc[VTIME] = 0;
+  if (::tcsetattr(fd, TCSANOW, &raw) != 0) return absl::UnavailableError("--teleop: cannot set the terminal's mode");
+  return std::make_unique<Keys>(fd, saved, tolerance_ns);
+}
+
 absl::StatusOr<std::unique_ptr<Teleop>> LiveTeleop(const std::string& spec, int64_t tolerance_ns, int* bound_port) {
-  if (spec == "stdin") return std::make_unique<Live>(0, false, false, tolerance_ns);
+  if (spec == "stdin") {
+    if (::isatty(0)) {
+      METAADAPT_LOG(INFO) << "--teleop=stdin on a terminal: keys 0-9 are actions, t takes over, h hands back";
+      return KeyTeleop(0, tolerance_ns);
+    }
+    return std::make_unique<Live>(0, Live::Input::kLines, false, tolerance_ns);
+  }
   if (!absl::StartsWith(spec, "udp:")) {
     return absl::InvalidArgumentError(absl::StrCat("--teleop: '", spec, "' is not stdin, udp:PORT or udp:HOST:PORT"));
   }
@@ -243,7 +298,7 @@ absl::StatusOr<std::unique_ptr<Teleop>> LiveTeleop(const std::string& spec, int6
     ::getsockname(fd, reinterpret_cast<sockaddr*>(&address), &length);
     *bound_port = ntohs(address.sin_port);
   }
-  return std::make_unique<Live>(fd, true, true, tolerance_ns);
+  return std::make_unique<Live>(fd, Live::Input::kDatagrams, true, tolerance_ns);
 }
 
 bool ParseTeleopLine(const std::string& line, int64_t now_ns, TeleopEvent* event) {

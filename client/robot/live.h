@@ -15,9 +15,10 @@
 //   <timestamp_ns>,<action>   a command stamped by its sender
 //   takeover [reason]         the person takes control
 //   handback                  the person gives it back
-// A key press on a terminal is a line on stdin ("takeover", "handback",
-// or an action's digit), so a keyboard drives it as well as a joystick
-// bridge that writes datagrams.
+// When stdin is a terminal, single key presses are the events instead (no
+// Enter, no echo): a digit is that action, 't' takes over, 'h' hands back;
+// the terminal's mode is restored when the Teleop is destroyed. A joystick
+// bridge that writes datagrams drives the UDP form.
 //
 // Thread safety: a FrameStream belongs to one thread. A Teleop's At is
 // called by one thread; a live Teleop's reader thread fills it meanwhile.
@@ -77,6 +78,10 @@ std::unique_ptr<Teleop> LoggedTeleop(std::vector<Command> commands, std::vector<
 // if given, receives the UDP port bound (for udp:0).
 absl::StatusOr<std::unique_ptr<Teleop>> LiveTeleop(const std::string& spec, int64_t tolerance_ns,
                                                    int* bound_port = nullptr);
+// Key presses on the terminal `fd` (not owned; stdin's for "stdin" on a
+// terminal), which is switched to non-canonical mode without echo until
+// the Teleop is destroyed. FAILED_PRECONDITION if fd is not a terminal.
+absl::StatusOr<std::unique_ptr<Teleop>> KeyTeleop(int fd, int64_t tolerance_ns);
 
 // One line of the live protocol into the state it changes. `now_ns` stamps
 // a command without a timestamp. False for a line that is none of them.

@@ -31,3 +31,12 @@ if(METAADAPT_BUILD_SIM)
   add_executable(sim_bench sim_bench.cc)
   target_link_libraries(sim_bench PRIVATE metaadapt::sim metaadapt::warnings)
 endif()
+
+# The robot client: drive mode's frame-to-action latency against the Agent
+# alone, and how many 30 fps robots one TLS server keeps up with against
+# its unpaced capacity.
+add_executable(robot_bench robot_bench.cc)
+target_link_libraries(robot_bench PRIVATE metaadapt::robot metaadapt::testing metaadapt::warnings)
+add_dependencies(robot_bench metaadapt-server)
+add_test(NAME robot_bench_smoke COMMAND robot_bench --smoke)
+set_tests_properties(robot_bench_smoke PROPERTIES TIMEOUT 120)

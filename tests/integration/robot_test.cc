@@ -9,7 +9,10 @@
 // restarted from its on-disk spool.
 #include <arpa/inet.h>
 #include <netinet/in.h>
+#include <fcntl.h>
+#include <pty.h>
 #include <signal.h>
+#include <termios.h>
 #include <sys/socket.h>
 #include <sys/wait.h>
 #include <unistd.h>
@@ -661,6 +664,45 @@ TEST(TeleopTest, LinesParseAndALiveUdpLinkReportsTheStateAtEachTime) {
   send("handback");
   ASSERT_TRUE(await([](const robot::TeleopState& s) { return !s.in_control; }));
   ::close(fd);
+}
+
+// Key presses on a terminal (a pseudo-terminal here): no Enter, no echo,
+// and the terminal's mode is given back afterwards.
+TEST(TeleopTest, KeyPressesOnATerminalTakeOverCommandAndHandBack) {
+  int master = -1, slave = -1;
+  ASSERT_EQ(::openpty(&master, &slave, nullptr, nullptr, nullptr), 0);
+  termios before{};
+  ASSERT_EQ(::tcgetattr(slave, &before), 0);
+  ASSERT_TRUE(before.c_lflag & ICANON);
+  const int not_a_terminal = ::open("/dev/null", O_RDONLY);
+  EXPECT_THAT(robot::KeyTeleop(not_a_terminal, kMs).status(),
+              StatusIs(absl::StatusCode::kFailedPrecondition, HasSubstr("terminal")));
+  ::close(not_a_terminal);
+  {
+    ASSERT_OK_AND_ASSIGN(std::unique_ptr<robot::Teleop> keys, robot::KeyTeleop(slave, 1000 * kMs));
+    termios raw{};
+    ASSERT_EQ(::tcgetattr(slave, &raw), 0);
+    EXPECT_FALSE(raw.c_lflag & ICANON);
+    EXPECT_FALSE(raw.c_lflag & ECHO);
+    auto await = [&](const std::function<bool(const robot::TeleopState&)>& done) {
+      for (int i = 0; i < 200; ++i) {  // 2 s
+        if (done(keys->At(robot::WallNowNs()))) return true;
+        std::this_thread::sleep_for(std::chrono::milliseconds(10));
+      }
+      return false;
+    };
+    ASSERT_EQ(::write(master, "t2", 2), 2);
+    ASSERT_TRUE(await([](const robot::TeleopState& s) { return s.in_control && s.command == 2; }));
+    EXPECT_EQ(keys->At(robot::WallNowNs()).reason, "operator (key)");
+    ASSERT_EQ(::write(master, "x4h", 3), 3);  // 'x' means nothing
+    ASSERT_TRUE(await([](const robot::TeleopState& s) { return !s.in_control && s.command == 4; }));
+  }
+  termios after{};
+  ASSERT_EQ(::tcgetattr(slave, &after), 0);
+  EXPECT_TRUE(after.c_lflag & ICANON);
+  EXPECT_TRUE(after.c_lflag & ECHO);
+  ::close(master);
+  ::close(slave);
 }
 
 // A live camera (here a stream OpenCV opens by name, the run's file, at
