@@ -18,7 +18,6 @@
 #include "client/lib/agent.h"
 #include "client/lib/recorder.h"
 #include "common/grpc_status.h"
-#include "common/observation.h"
 #include "common/status.h"
 #include "metaadapt/v1/model.grpc.pb.h"
 
@@ -230,15 +229,7 @@ absl::StatusOr<std::vector<DrivenEpisode>> Drive(const DriveOptions& options, co
       }
       if (person.in_control) ++episode.person_steps;
       if (recording) {
-        v1::Step step;
-        step.set_episode_id(episode.episode_id);
-        step.set_index(episode.steps);
-        step.set_timestamp_ns(t);
-        v1::EncodedImage* image = step.mutable_observation()->mutable_image();
-        image->set_encoding(v1::IMAGE_ENCODING_PNG);
-        image->set_width(small.cols);
-        image->set_height(small.rows);
-        ASSIGN_OR_RETURN(*image->mutable_data(), EncodePngRgb(small));
+        ASSIGN_OR_RETURN(v1::Step step, FrameStep(episode.episode_id, episode.steps, t, small));
         step.set_agent_action(action);
         if (person.in_control) {
           step.set_expert_in_control(true);

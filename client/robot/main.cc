@@ -39,7 +39,6 @@
 #include "client/robot/live.h"
 #include "client/robot/robot_log.h"
 #include "common/flags.h"
-#include "common/observation.h"
 #include "common/status.h"
 
 ABSL_FLAG(std::string, server, "127.0.0.1:50051", "metaadapt-server address");
@@ -236,15 +235,8 @@ absl::Status RecordLive(const EpisodeOptions& options) {
     }
     offsets_ms.push_back(static_cast<double>(t - person.command_ns) / 1e6);
     ASSIGN_OR_RETURN(const cv::Mat small, PreprocessForWorldModel(rgb));
-    v1::Step step;
-    step.set_episode_id(options.episode_id);
-    step.set_index(static_cast<int64_t>(pairing.frame.size()));
-    step.set_timestamp_ns(t);
-    v1::EncodedImage* image = step.mutable_observation()->mutable_image();
-    image->set_encoding(v1::IMAGE_ENCODING_PNG);
-    image->set_width(small.cols);
-    image->set_height(small.rows);
-    ASSIGN_OR_RETURN(*image->mutable_data(), EncodePngRgb(small));
+    ASSIGN_OR_RETURN(v1::Step step,
+                     FrameStep(options.episode_id, static_cast<int64_t>(pairing.frame.size()), t, small));
     step.set_expert_action(*person.command);
     step.set_expert_in_control(true);
     RETURN_IF_ERROR(recorder->AddStep(std::move(step)));

@@ -204,6 +204,20 @@ absl::StatusOr<cv::Mat> PreprocessForWorldModel(const cv::Mat& rgb) {
   return out;
 }
 
+absl::StatusOr<v1::Step> FrameStep(const std::string& episode_id, int64_t index, int64_t timestamp_ns,
+                                   const cv::Mat& small) {
+  v1::Step step;
+  step.set_episode_id(episode_id);
+  step.set_index(index);
+  step.set_timestamp_ns(timestamp_ns);
+  v1::EncodedImage* image = step.mutable_observation()->mutable_image();
+  image->set_encoding(v1::IMAGE_ENCODING_PNG);
+  image->set_width(small.cols);
+  image->set_height(small.rows);
+  ASSIGN_OR_RETURN(*image->mutable_data(), EncodePngRgb(small));
+  return step;
+}
+
 absl::Status BuildEpisode(FrameSource& frames, const std::vector<Command>& commands,
                           const std::vector<Takeover>& takeovers, const EpisodeOptions& options,
                           const std::function<absl::Status(v1::RecordRequest)>& emit, Pairing* pairing) {
@@ -245,14 +259,7 @@ absl::Status BuildEpisode(FrameSource& frames, const std::vector<Command>& comma
     ASSIGN_OR_RETURN(const cv::Mat small, PreprocessForWorldModel(rgb));
     v1::RecordRequest request;
     v1::Step* step = request.mutable_step();
-    step->set_episode_id(options.episode_id);
-    step->set_index(static_cast<int64_t>(k));
-    step->set_timestamp_ns(time);
-    v1::EncodedImage* image = step->mutable_observation()->mutable_image();
-    image->set_encoding(v1::IMAGE_ENCODING_PNG);
-    image->set_width(small.cols);
-    image->set_height(small.rows);
-    ASSIGN_OR_RETURN(*image->mutable_data(), EncodePngRgb(small));
+    ASSIGN_OR_RETURN(*step, FrameStep(options.episode_id, static_cast<int64_t>(k), time, small));
     const int32_t action = commands[pairing->command[k]].action;
     const bool expert = options.source == v1::SOURCE_HUMAN || person;
     if (expert) {

@@ -106,6 +106,12 @@ absl::Status BuildEpisode(FrameSource& frames, const std::vector<Command>& comma
 // 64 x 64), back as RGB.
 absl::StatusOr<cv::Mat> PreprocessForWorldModel(const cv::Mat& rgb);
 
+// A step of `episode_id` at `index` and time `timestamp_ns` whose
+// observation is `small` (PreprocessForWorldModel's output) as PNG; the
+// caller sets the actions and control.
+absl::StatusOr<v1::Step> FrameStep(const std::string& episode_id, int64_t index, int64_t timestamp_ns,
+                                   const cv::Mat& small);
+
 }  // namespace metaadapt::robot
 
 #endif  // METAADAPT_CLIENT_ROBOT_ROBOT_LOG_H_

@@ -30,6 +30,16 @@ v1::RecordRequest StepRequest(const std::string& episode, int64_t index) {
   return request;
 }
 
+v1::OverrideEvent Override(const std::string& episode, int64_t step, v1::OverrideEvent::Kind kind,
+                           const std::string& reason) {
+  v1::OverrideEvent event;
+  event.set_episode_id(episode);
+  event.set_step_index(step);
+  event.set_kind(kind);
+  event.set_reason(reason);
+  return event;
+}
+
 class SpoolTest : public ::testing::Test {
  protected:
   void SetUp() override { dir_ = MakeTempDir("metaadapt-spool"); }
@@ -49,8 +59,7 @@ TEST_F(SpoolTest, HoldsWhatWasAddedAcrossAReopenAndForgetsWhatWasAcknowledged) {
       ASSERT_OK(spool->Add(client::Spool::Kind::kStep, "e1", i, step).status());
     }
     v1::RecordRequest override_event;
-    override_event.mutable_override_event()->set_episode_id("e1");
-    override_event.mutable_override_event()->set_kind(v1::OverrideEvent::KIND_START);
+    *override_event.mutable_override_event() = Override("e1", 3, v1::OverrideEvent::KIND_START, "operator");
     ASSERT_OK(spool->Add(client::Spool::Kind::kOverride, "e1", 0, override_event).status());
     // Steps 0..3 committed by the server.
     ASSERT_OK(spool->Acknowledge("e1", 4, 0, false));
@@ -137,12 +146,7 @@ TEST_F(SpooledRecorderTest, ASecondRecorderTakesUpTheSpoolAndFinishesTheEpisode)
       sent.push_back(client::SyntheticPngStep("robot-1", 5, i));
       ASSERT_OK(recorder->AddStep(sent.back()));
     }
-    v1::OverrideEvent takeover;
-    takeover.set_episode_id("robot-1");
-    takeover.set_step_index(120);
-    takeover.set_kind(v1::OverrideEvent::KIND_START);
-    takeover.set_reason("operator");
-    ASSERT_OK(recorder->AddOverride(takeover));
+    ASSERT_OK(recorder->AddOverride(Override("robot-1", 120, v1::OverrideEvent::KIND_START, "operator")));
     EXPECT_GT(recorder->spooled_bytes(), 0);
     EXPECT_THAT(recorder->Close(absl::Milliseconds(200)), StatusIs(absl::StatusCode::kDeadlineExceeded, ::testing::_));
   }
@@ -163,11 +167,7 @@ TEST_F(SpooledRecorderTest, ASecondRecorderTakesUpTheSpoolAndFinishesTheEpisode)
     sent.push_back(client::SyntheticPngStep("robot-1", 5, i));
     ASSERT_OK(recorder->AddStep(sent.back()));
   }
-  v1::OverrideEvent handback;
-  handback.set_episode_id("robot-1");
-  handback.set_step_index(150);
-  handback.set_kind(v1::OverrideEvent::KIND_END);
-  ASSERT_OK(recorder->AddOverride(handback));
+  ASSERT_OK(recorder->AddOverride(Override("robot-1", 150, v1::OverrideEvent::KIND_END, "")));
   ASSERT_OK(recorder->EndEpisode("robot-1"));
   ASSERT_OK(recorder->Close(absl::Seconds(60)));
 
