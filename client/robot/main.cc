@@ -322,14 +322,16 @@ absl::Status Record() {
           if (already.ended) return absl::OkStatus();
           return recorder->EndEpisode(request.end().episode_id());
         }
+        // The line comes after the step is queued (in the spool, with one):
+        // "500 of" means 500 are held.
+        if (request.step().index() >= already.steps) RETURN_IF_ERROR(recorder->AddStep(request.step()));
         if (++steps % 500 == 0) {
           std::printf("  %lld of %zu steps queued, %lld acknowledged\n", static_cast<long long>(steps),
                       pairing.frame.size(),
                       static_cast<long long>(recorder->Progress(options.episode_id).committed_steps));
           std::fflush(stdout);
         }
-        if (request.step().index() < already.steps) return absl::OkStatus();
-        return recorder->AddStep(request.step());
+        return absl::OkStatus();
       },
       &pairing));
   RETURN_IF_ERROR(recorder->Close(absl::Seconds(absl::GetFlag(FLAGS_reconnect_deadline_s) + 60)));
