@@ -1,6 +1,5 @@
-# The API as C++: metaadapt.v1 messages and services, plus the generated code
-# of grpc.health.v1 so that server reflection can describe the health service
-# (libgrpc++ serves health without registering its descriptors).
+# The API as C++: metaadapt.v1 messages and services, the generated code of
+# grpc.health.v1 and of reflection, and the descriptor set reflection serves.
 
 set(METAADAPT_PROTOS
   metaadapt/v1/demonstration.proto
@@ -47,7 +46,39 @@ endfunction()
 # Server: so that reflection can describe grpc.health.v1.Health.
 metaadapt_grpc_proto(metaadapt_health_proto grpc/health/v1/health.proto)
 add_library(metaadapt::health_proto ALIAS metaadapt_health_proto)
-# Tests only: a reflection client, as grpcurl uses (not linked with
-# grpc++_reflection, which carries its own copy).
+# Reflection: the server's own service (server/service/reflection_service.h)
+# and the tests' client, as grpcurl uses. Nothing links grpc++_reflection,
+# which carries its own copy of these messages.
 metaadapt_grpc_proto(metaadapt_reflection_proto grpc/reflection/v1alpha/reflection.proto)
 add_library(metaadapt::reflection_proto ALIAS metaadapt_reflection_proto)
+
+# The descriptors reflection serves: every file the server's services use,
+# with json_name set and the comments (source info) kept, so that grpcurl
+# prints lowerCamelCase JSON and `grpcurl describe` shows each RPC's and
+# field's comment. The generated code's own descriptors carry neither.
+metaadapt_grpc_proto(metaadapt_reflection_v1_proto grpc/reflection/v1/reflection.proto)
+add_library(metaadapt::reflection_v1_proto ALIAS metaadapt_reflection_v1_proto)
+set(METAADAPT_DESCRIPTOR_SET ${CMAKE_CURRENT_BINARY_DIR}/metaadapt_descriptor_set.pb)
+set(METAADAPT_DESCRIPTOR_CC ${CMAKE_CURRENT_BINARY_DIR}/metaadapt_descriptor_set.cc)
+set(reflected_protos)
+foreach(p ${METAADAPT_PROTOS})
+  list(APPEND reflected_protos ${CMAKE_CURRENT_SOURCE_DIR}/${p})
+endforeach()
+foreach(p grpc/health/v1/health.proto grpc/reflection/v1/reflection.proto grpc/reflection/v1alpha/reflection.proto)
+  list(APPEND reflected_protos ${GRPC_PROTO_DIR}/${p})
+endforeach()
+add_custom_command(
+  OUTPUT ${METAADAPT_DESCRIPTOR_SET}
+  COMMAND protobuf::protoc --include_imports --include_source_info --descriptor_set_out=${METAADAPT_DESCRIPTOR_SET}
+          -I${CMAKE_CURRENT_SOURCE_DIR} -I${GRPC_PROTO_DIR} ${reflected_protos}
+  DEPENDS ${reflected_protos} protobuf::protoc
+  COMMENT "protoc --descriptor_set_out (reflection)")
+add_custom_command(
+  OUTPUT ${METAADAPT_DESCRIPTOR_CC}
+  COMMAND ${CMAKE_COMMAND} -DIN=${METAADAPT_DESCRIPTOR_SET} -DOUT=${METAADAPT_DESCRIPTOR_CC}
+          -P ${CMAKE_CURRENT_SOURCE_DIR}/embed_descriptor_set.cmake
+  DEPENDS ${METAADAPT_DESCRIPTOR_SET} ${CMAKE_CURRENT_SOURCE_DIR}/embed_descriptor_set.cmake
+  COMMENT "embedding the descriptor set")
+add_library(metaadapt_descriptor_set STATIC ${METAADAPT_DESCRIPTOR_CC})
+add_library(metaadapt::descriptor_set ALIAS metaadapt_descriptor_set)
+target_include_directories(metaadapt_descriptor_set PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})

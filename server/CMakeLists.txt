@@ -23,6 +23,7 @@ add_library(metaadapt_server_lib STATIC
   service/record_session.cc
   service/auth_service.cc
   service/model_service.cc
+  service/reflection_service.cc
   service/training_service.cc
   storage/job_table.cc
   storage/labelled_steps.cc
@@ -37,7 +38,7 @@ add_library(metaadapt::server_lib ALIAS metaadapt_server_lib)
 target_include_directories(metaadapt_server_lib PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(metaadapt_server_lib
   PUBLIC metaadapt::common metaadapt::learning metaadapt::world_model metaadapt::proto metaadapt::health_proto gRPC::grpc++
-         gRPC::grpc++_reflection metaadapt::sqlite SQLite::SQLite3 OpenSSL::SSL OpenSSL::Crypto absl::synchronization absl::flat_hash_map
+         metaadapt::reflection_proto metaadapt::reflection_v1_proto metaadapt::descriptor_set metaadapt::sqlite SQLite::SQLite3 OpenSSL::SSL OpenSSL::Crypto absl::synchronization absl::flat_hash_map
          absl::flat_hash_set absl::time Threads::Threads
   PRIVATE metaadapt::warnings)
 

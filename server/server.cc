@@ -11,7 +11,6 @@
 #include <fstream>
 #include <limits>
 
-#include <grpcpp/ext/proto_server_reflection_plugin.h>
 #include <grpcpp/health_check_service_interface.h>
 #include <grpcpp/security/server_credentials.h>
 #include <grpcpp/server_builder.h>
@@ -21,7 +20,6 @@
 #include "absl/strings/str_cat.h"
 #include "common/log.h"
 #include "common/status.h"
-#include "grpc/health/v1/health.pb.h"
 
 namespace metaadapt {
 
@@ -187,17 +185,24 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
   server->models_ = std::make_unique<service::ModelServiceImpl>(deps);
   server->auth_ = std::make_unique<service::AuthServiceImpl>(server->store_.get(), server->tokens_.get());
 
-  // Referencing the generated health descriptor links it in, so reflection
-  // can describe grpc.health.v1.Health to grpcurl.
-  (void)grpc::health::v1::HealthCheckRequest::descriptor();
   grpc::EnableDefaultHealthCheckService(true);
-  grpc::reflection::InitProtoReflectionServerBuilderPlugin();
+  // Reflection from the build's descriptor set (json_name and comments
+  // kept), in both versions clients ask for.
+  ASSIGN_OR_RETURN(std::shared_ptr<const service::DescriptorIndex> descriptors,
+                   service::EmbeddedDescriptors({v1::DemonstrationService::service_full_name(),
+                                                 v1::TrainingService::service_full_name(),
+                                                 v1::ModelService::service_full_name(),
+                                                 v1::AuthService::service_full_name(), "grpc.health.v1.Health",
+                                                 grpc::reflection::v1::ServerReflection::service_full_name(),
+                                                 grpc::reflection::v1alpha::ServerReflection::service_full_name()}));
+  server->reflection_v1_ = std::make_unique<service::ReflectionV1>(descriptors);
+  server->reflection_v1alpha_ = std::make_unique<service::ReflectionV1Alpha>(descriptors);
 
   // Every method runs on the callback API; one missing from
   // DemonstrationCallbackBase would silently answer UNIMPLEMENTED.
   for (grpc::Service* service : std::initializer_list<grpc::Service*>{
            server->demonstrations_.get(), server->training_.get(), server->models_.get(),
-           server->auth_.get()}) {
+           server->auth_.get(), server->reflection_v1_.get(), server->reflection_v1alpha_.get()}) {
     if (service->has_synchronous_methods()) {
       return absl::InternalError(
           "a service method is not wired to the callback API (see DemonstrationCallbackBase)");
@@ -228,6 +233,8 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
   builder.RegisterService(server->training_.get());
   builder.RegisterService(server->models_.get());
   builder.RegisterService(server->auth_.get());
+  builder.RegisterService(server->reflection_v1_.get());
+  builder.RegisterService(server->reflection_v1alpha_.get());
   server->grpc_server_ = builder.BuildAndStart();
   if (server->grpc_server_ == nullptr || server->port_ == 0) {
     return absl::UnavailableError(absl::StrCat("listen: cannot serve on '", options.listen,

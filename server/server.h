@@ -22,6 +22,7 @@
 #include "server/service/auth_service.h"
 #include "server/service/demonstration_service.h"
 #include "server/service/model_service.h"
+#include "server/service/reflection_service.h"
 #include "server/service/training_service.h"
 #include "server/storage/store.h"
 
@@ -115,6 +116,8 @@ class Server {
   std::unique_ptr<service::ModelServiceImpl> models_;
   std::unique_ptr<security::TokenRegistry> tokens_;
   std::unique_ptr<service::AuthServiceImpl> auth_;
+  std::unique_ptr<service::ReflectionV1> reflection_v1_;
+  std::unique_ptr<service::ReflectionV1Alpha> reflection_v1alpha_;
   std::unique_ptr<security::TlsServer> tls_;  // null: plaintext
   std::unique_ptr<grpc::Server> grpc_server_;
   absl::Mutex mu_;

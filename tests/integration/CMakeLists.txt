@@ -4,7 +4,8 @@ metaadapt_test(bad_input_test SOURCES bad_input_test.cc
   LIBS metaadapt::client_lib metaadapt::proto)
 add_dependencies(bad_input_test metaadapt-server)
 metaadapt_test(record_test SOURCES record_test.cc
-  LIBS metaadapt::client_lib metaadapt::proto metaadapt::health_proto metaadapt::reflection_proto)
+  LIBS metaadapt::client_lib metaadapt::proto metaadapt::health_proto metaadapt::reflection_proto
+  metaadapt::reflection_v1_proto)
 add_dependencies(record_test metaadapt-server)
 metaadapt_test(spool_test SOURCES spool_test.cc LIBS metaadapt::client_lib metaadapt::proto)
 add_dependencies(spool_test metaadapt-server)
@@ -50,3 +51,18 @@ add_dependencies(auth_test metaadapt-server)
 metaadapt_test(robot_test SOURCES robot_test.cc LIBS metaadapt::robot metaadapt::proto)
 add_dependencies(robot_test metaadapt-server metaadapt-robot)
 target_compile_definitions(robot_test PRIVATE METAADAPT_ROBOT_BINARY="$<TARGET_FILE:metaadapt-robot>")
+
+# The README's operator runbook, run with the real grpcurl (installed by
+# deploy/install_deps.sh into build/tools/bin) against a real server; each
+# command's output is compared with the README's (runbook_test.py).
+if(METAADAPT_BUILD_SIM)  # the runbook records with the simulator
+  find_program(METAADAPT_GRPCURL grpcurl HINTS ${PROJECT_SOURCE_DIR}/build/tools/bin)
+  if(NOT METAADAPT_GRPCURL)
+    set(METAADAPT_GRPCURL ${PROJECT_SOURCE_DIR}/build/tools/bin/grpcurl)
+  endif()
+  add_test(NAME runbook_test
+    COMMAND /usr/bin/python3 ${CMAKE_CURRENT_SOURCE_DIR}/runbook_test.py --grpcurl=${METAADAPT_GRPCURL}
+            --server=$<TARGET_FILE:metaadapt-server> --bin_dir=$<TARGET_FILE_DIR:metaadapt-sim>
+            --bin_dir=$<TARGET_FILE_DIR:metaadapt-ctl> --readme=${PROJECT_SOURCE_DIR}/README.md)
+  set_tests_properties(runbook_test PROPERTIES TIMEOUT 300)
+endif()

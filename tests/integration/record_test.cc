@@ -7,14 +7,17 @@
 #include <filesystem>
 #include <thread>
 
+#include <google/protobuf/descriptor.pb.h>
 #include <google/protobuf/util/message_differencer.h>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
+#include "absl/strings/match.h"
 #include "client/lib/recorder.h"
 #include "client/lib/synthetic.h"
 #include "common/observation.h"
 #include "grpc/health/v1/health.grpc.pb.h"
+#include "grpc/reflection/v1/reflection.grpc.pb.h"
 #include "grpc/reflection/v1alpha/reflection.grpc.pb.h"
 #include "tests/integration/integration_util.h"
 #include "tests/testing/server_process.h"
@@ -360,6 +363,7 @@ TEST_F(RecordTest, HealthServesAndReflectionDescribesEveryService) {
   for (const auto& s : response.list_services_response().service()) services.insert(s.name());
   EXPECT_TRUE(services.contains("metaadapt.v1.DemonstrationService"));
   EXPECT_TRUE(services.contains("grpc.health.v1.Health"));
+  EXPECT_TRUE(services.contains("grpc.reflection.v1.ServerReflection"));
   for (const std::string symbol : {"grpc.health.v1.Health", "metaadapt.v1.DemonstrationService"}) {
     grpc::reflection::v1alpha::ServerReflectionRequest describe;
     describe.set_file_containing_symbol(symbol);
@@ -368,8 +372,62 @@ TEST_F(RecordTest, HealthServesAndReflectionDescribesEveryService) {
     EXPECT_FALSE(response.has_error_response()) << symbol << ": " << response.error_response().error_message();
     EXPECT_GT(response.file_descriptor_response().file_descriptor_proto_size(), 0) << symbol;
   }
+  // The descriptors carry json_name (grpcurl prints lowerCamelCase) and the
+  // comments (grpcurl describe shows them); imports already sent on this
+  // stream are not sent again.
+  grpc::reflection::v1alpha::ServerReflectionRequest by_name;
+  by_name.set_file_by_filename("metaadapt/v1/demonstration.proto");
+  ASSERT_TRUE(stream->Write(by_name));
+  ASSERT_TRUE(stream->Read(&response));
+  ASSERT_EQ(response.file_descriptor_response().file_descriptor_proto_size(), 0)
+      << "sent once per stream, with the DemonstrationService above";
+  grpc::reflection::v1alpha::ServerReflectionRequest unknown;
+  unknown.set_file_containing_symbol("metaadapt.v1.NoSuchThing");
+  ASSERT_TRUE(stream->Write(unknown));
+  ASSERT_TRUE(stream->Read(&response));
+  EXPECT_EQ(response.error_response().error_code(), static_cast<int>(grpc::StatusCode::NOT_FOUND));
+  EXPECT_THAT(response.error_response().error_message(), HasSubstr("metaadapt.v1.NoSuchThing"));
   stream->WritesDone();
   EXPECT_TRUE(stream->Finish().ok());
+
+  // A fresh stream on v1, which grpcurl asks first.
+  auto v1_reflection = grpc::reflection::v1::ServerReflection::NewStub(channel);
+  grpc::ClientContext v1_context;
+  auto v1_stream = v1_reflection->ServerReflectionInfo(&v1_context);
+  grpc::reflection::v1::ServerReflectionRequest file;
+  file.set_file_containing_symbol("metaadapt.v1.Task");
+  ASSERT_TRUE(v1_stream->Write(file));
+  grpc::reflection::v1::ServerReflectionResponse v1_response;
+  ASSERT_TRUE(v1_stream->Read(&v1_response));
+  google::protobuf::FileDescriptorProto demonstration;
+  bool found = false;
+  for (const std::string& bytes : v1_response.file_descriptor_response().file_descriptor_proto()) {
+    google::protobuf::FileDescriptorProto proto;
+    ASSERT_TRUE(proto.ParseFromString(bytes));
+    if (proto.name() == "metaadapt/v1/demonstration.proto") {
+      demonstration = proto;
+      found = true;
+    }
+  }
+  ASSERT_TRUE(found);
+  bool saw_action_count = false;
+  for (const auto& message : demonstration.message_type()) {
+    for (const auto& field : message.field()) {
+      EXPECT_FALSE(field.json_name().empty()) << message.name() << "." << field.name();
+      if (message.name() == "Task" && field.name() == "action_count") {
+        EXPECT_EQ(field.json_name(), "actionCount");
+        saw_action_count = true;
+      }
+    }
+  }
+  EXPECT_TRUE(saw_action_count);
+  bool commented = false;
+  for (const auto& location : demonstration.source_code_info().location()) {
+    commented = commented || absl::StrContains(location.leading_comments(), "Creates a task.");
+  }
+  EXPECT_TRUE(commented) << "CreateTask's comment is in the served descriptor";
+  v1_stream->WritesDone();
+  EXPECT_TRUE(v1_stream->Finish().ok());
 }
 
 TEST_F(RecordTest, ListEpisodesFiltersByTaskAndCounts) {
