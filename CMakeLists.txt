@@ -40,6 +40,8 @@ find_package(OpenSSL REQUIRED)
 # libspng (Debian: libspng-dev) ships a pkg-config file, no CMake package.
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(SPNG REQUIRED IMPORTED_TARGET spng)
+# The Prometheus endpoint's HTTP server (libcpp-httplib-dev).
+pkg_check_modules(HTTPLIB REQUIRED IMPORTED_TARGET cpp-httplib)
 
 # Warnings for the project's own targets only (generated code is exempt).
 add_library(metaadapt_warnings INTERFACE)

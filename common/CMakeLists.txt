@@ -5,6 +5,7 @@
 # Status helpers, stable hash, logging, thread pool: Abseil only.
 add_library(metaadapt_base STATIC
   hash.cc
+  histogram.cc
   log.cc
   status.cc
   thread_pool.cc

@@ -7,6 +7,7 @@ set(METAADAPT_PROTOS
   metaadapt/v1/model.proto
   metaadapt/v1/auth.proto
   metaadapt/v1/world_model.proto
+  metaadapt/v1/ops.proto
 )
 
 add_library(metaadapt_proto STATIC ${METAADAPT_PROTOS})

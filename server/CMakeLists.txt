@@ -1,6 +1,6 @@
-# The SQLite layer alone (sqlite.h, file_lock.h): the server's store and the robot
+# The SQLite layer alone (sqlite.h, file_lock.h, backup.h): the server's store and the robot
 # client's spool both stand on it.
-add_library(metaadapt_sqlite STATIC storage/file_lock.cc storage/sqlite.cc)
+add_library(metaadapt_sqlite STATIC storage/backup.cc storage/file_lock.cc storage/sqlite.cc)
 add_library(metaadapt::sqlite ALIAS metaadapt_sqlite)
 target_include_directories(metaadapt_sqlite PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(metaadapt_sqlite PUBLIC metaadapt::base SQLite::SQLite3 absl::flat_hash_map
@@ -22,8 +22,11 @@ add_library(metaadapt_server_lib STATIC
   service/episode_registry.cc
   service/record_session.cc
   service/auth_service.cc
+  service/metrics_http.cc
   service/model_service.cc
+  service/ops_service.cc
   service/reflection_service.cc
+  service/rpc_metrics.cc
   service/training_service.cc
   storage/job_table.cc
   storage/labelled_steps.cc
@@ -38,7 +41,7 @@ add_library(metaadapt::server_lib ALIAS metaadapt_server_lib)
 target_include_directories(metaadapt_server_lib PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(metaadapt_server_lib
   PUBLIC metaadapt::common metaadapt::learning metaadapt::world_model metaadapt::proto metaadapt::health_proto gRPC::grpc++
-         metaadapt::reflection_proto metaadapt::reflection_v1_proto metaadapt::descriptor_set metaadapt::sqlite SQLite::SQLite3 OpenSSL::SSL OpenSSL::Crypto absl::synchronization absl::flat_hash_map
+         metaadapt::reflection_proto metaadapt::reflection_v1_proto metaadapt::descriptor_set metaadapt::sqlite SQLite::SQLite3 OpenSSL::SSL OpenSSL::Crypto PkgConfig::HTTPLIB absl::synchronization absl::flat_hash_map
          absl::flat_hash_set absl::time Threads::Threads
   PRIVATE metaadapt::warnings)
 

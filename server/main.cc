@@ -15,6 +15,7 @@
 #include "common/log.h"
 #include "server/security/tokens.h"
 #include "server/server.h"
+#include "server/storage/backup.h"
 
 ABSL_FLAG(std::string, listen, "127.0.0.1:50051", "host:port to serve on (port 0: any free port)");
 ABSL_FLAG(std::string, db, metaadapt::storage::kDefaultDatabasePath, "SQLite database file");
@@ -27,6 +28,12 @@ ABSL_FLAG(std::string, log_level, "info", "debug, info, warning or error");
 ABSL_FLAG(int, job_workers, 1, "training/adaptation jobs running at once");
 ABSL_FLAG(int, job_threads, 1, "helper threads per job for the learning kernels (plus the job's own)");
 ABSL_FLAG(std::string, port_file, "", "write the bound port to this file once serving");
+ABSL_FLAG(std::string, metrics_listen, "",
+          "host:port for Prometheus (GET /metrics, no authentication: bind loopback or a private network); "
+          "empty: off");
+ABSL_FLAG(std::string, backup_dir, "", "where OpsService.Backup writes its copies (empty: Backup is refused)");
+ABSL_FLAG(std::string, out, "", "backup: the copy's path (never overwritten)");
+ABSL_FLAG(std::string, metrics_port_file, "", "write the metrics port to this file once serving (for port 0)");
 ABSL_FLAG(std::string, tls_cert, "", "PEM certificate chain to serve TLS with (reloaded on SIGHUP)");
 ABSL_FLAG(std::string, tls_key, "", "PEM private key of --tls_cert (reloaded on SIGHUP)");
 ABSL_FLAG(std::string, tls_client_ca, "",
@@ -101,14 +108,36 @@ int TokenCommand(const std::string& verb) {
   return fail(absl::InvalidArgumentError(absl::StrCat("token: '", verb, "' is not create, list or revoke")));
 }
 
+// metaadapt-server backup --db=... --out=...: the same online backup as
+// OpsService.Backup, from another process (SQLite lets a reader in while
+// the server writes), so it works whether or not a server has the file.
+int BackupCommand() {
+  const std::string db = absl::GetFlag(FLAGS_db), out = absl::GetFlag(FLAGS_out);
+  if (out.empty()) {
+    std::fprintf(stderr, "metaadapt-server backup: --out: required (the copy's path)\n");
+    return 2;
+  }
+  absl::StatusOr<metaadapt::storage::BackupResult> result = metaadapt::storage::BackupDatabase(db, out);
+  if (!result.ok()) {
+    std::fprintf(stderr, "metaadapt-server backup: %s\n", result.status().ToString().c_str());
+    return absl::IsInvalidArgument(result.status()) || absl::IsFailedPrecondition(result.status()) ? 2 : 1;
+  }
+  std::printf("backup: %s (%lld bytes, %lld pages, %lld steps, %.2f s)\n", out.c_str(),
+              static_cast<long long>(result->bytes), static_cast<long long>(result->pages),
+              static_cast<long long>(result->steps), result->seconds);
+  return 0;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
   metaadapt::InitFlagsUsage(
       "metaadapt training service: stores demonstrations and serves them\n"
       "  metaadapt-server [--tls_cert=... --tls_key=... | --insecure] [--db=...]\n"
-      "  metaadapt-server token create --role=admin --name=NAME --db=...   (list, revoke --token_id=ID)");
+      "  metaadapt-server token create --role=admin --name=NAME --db=...   (list, revoke --token_id=ID)\n"
+      "  metaadapt-server backup --db=... --out=copy.db   (online: the server may be running)");
   const std::vector<char*> positional = absl::ParseCommandLine(argc, argv);
+  if (positional.size() == 2 && std::string(positional[1]) == "backup") return BackupCommand();
   if (positional.size() >= 2) {
     if (std::string(positional[1]) != "token" || positional.size() != 3) {
       std::fprintf(stderr, "metaadapt-server: unexpected arguments; see --help\n");
@@ -127,6 +156,9 @@ int main(int argc, char** argv) {
   options.db_path = absl::GetFlag(FLAGS_db);
   options.max_message_bytes = absl::GetFlag(FLAGS_max_message_bytes);
   options.port_file = absl::GetFlag(FLAGS_port_file);
+  options.metrics_listen = absl::GetFlag(FLAGS_metrics_listen);
+  options.metrics_port_file = absl::GetFlag(FLAGS_metrics_port_file);
+  options.backup_dir = absl::GetFlag(FLAGS_backup_dir);
   options.demonstrations.read_ahead_bytes_per_stream = absl::GetFlag(FLAGS_read_ahead_bytes);
   options.jobs.workers = absl::GetFlag(FLAGS_job_workers);
   options.jobs.compute_threads = absl::GetFlag(FLAGS_job_threads);

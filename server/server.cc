@@ -8,6 +8,7 @@
 
 #include <cerrno>
 #include <cstring>
+#include <filesystem>
 #include <fstream>
 #include <limits>
 
@@ -192,9 +193,14 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
                    service::EmbeddedDescriptors({v1::DemonstrationService::service_full_name(),
                                                  v1::TrainingService::service_full_name(),
                                                  v1::ModelService::service_full_name(),
-                                                 v1::AuthService::service_full_name(), "grpc.health.v1.Health",
+                                                 v1::AuthService::service_full_name(),
+                                                 v1::OpsService::service_full_name(), "grpc.health.v1.Health",
                                                  grpc::reflection::v1::ServerReflection::service_full_name(),
                                                  grpc::reflection::v1alpha::ServerReflection::service_full_name()}));
+  server->rpc_metrics_ = std::make_unique<service::RpcMetrics>();
+  server->ops_ = std::make_unique<service::OpsServiceImpl>(server->store_.get(), server->jobs_.get(),
+                                                           server->rpc_metrics_.get(), server->tokens_.get(),
+                                                           options.backup_dir);
   server->reflection_v1_ = std::make_unique<service::ReflectionV1>(descriptors);
   server->reflection_v1alpha_ = std::make_unique<service::ReflectionV1Alpha>(descriptors);
 
@@ -202,7 +208,8 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
   // DemonstrationCallbackBase would silently answer UNIMPLEMENTED.
   for (grpc::Service* service : std::initializer_list<grpc::Service*>{
            server->demonstrations_.get(), server->training_.get(), server->models_.get(),
-           server->auth_.get(), server->reflection_v1_.get(), server->reflection_v1alpha_.get()}) {
+           server->auth_.get(), server->ops_.get(), server->reflection_v1_.get(),
+           server->reflection_v1alpha_.get()}) {
     if (service->has_synchronous_methods()) {
       return absl::InternalError(
           "a service method is not wired to the callback API (see DemonstrationCallbackBase)");
@@ -233,7 +240,13 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
   builder.RegisterService(server->training_.get());
   builder.RegisterService(server->models_.get());
   builder.RegisterService(server->auth_.get());
+  builder.RegisterService(server->ops_.get());
   builder.RegisterService(server->reflection_v1_.get());
+  {
+    std::vector<std::unique_ptr<grpc::experimental::ServerInterceptorFactoryInterface>> interceptors;
+    interceptors.push_back(server->rpc_metrics_->InterceptorFactory());
+    builder.experimental().SetInterceptorCreators(std::move(interceptors));
+  }
   builder.RegisterService(server->reflection_v1alpha_.get());
   server->grpc_server_ = builder.BuildAndStart();
   if (server->grpc_server_ == nullptr || server->port_ == 0) {
@@ -247,8 +260,33 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
     for (const char* name : {v1::DemonstrationService::service_full_name(),
                              v1::TrainingService::service_full_name(),
                              v1::AuthService::service_full_name(),
-                             v1::ModelService::service_full_name()}) {
+                             v1::ModelService::service_full_name(),
+                             v1::OpsService::service_full_name()}) {
       health->SetServingStatus(name, true);
+    }
+  }
+  if (!options.backup_dir.empty()) {
+    std::error_code ec;
+    std::filesystem::create_directories(options.backup_dir, ec);
+    if (ec || !std::filesystem::is_directory(options.backup_dir)) {
+      return absl::InvalidArgumentError(
+          absl::StrCat("--backup_dir: cannot use '", options.backup_dir, "' as a folder: ", ec.message()));
+    }
+  }
+  if (!options.metrics_listen.empty()) {
+    Server* s = server.get();
+    ASSIGN_OR_RETURN(server->metrics_http_, service::MetricsHttp::Start(options.metrics_listen, [s] {
+                       return service::RenderPrometheus(service::BuildMetrics(*s->store_, *s->jobs_, *s->rpc_metrics_));
+                     }));
+    METAADAPT_LOG(INFO) << "metrics on http://" << options.metrics_listen.substr(0, options.metrics_listen.rfind(':'))
+                        << ":" << server->metrics_http_->port() << "/metrics";
+    if (!options.metrics_port_file.empty()) {
+      std::ofstream out(options.metrics_port_file);
+      out << server->metrics_http_->port() << "\n";
+      if (!out) {
+        return absl::FailedPreconditionError(
+            absl::StrCat("metrics_port_file: cannot write '", options.metrics_port_file, "'"));
+      }
     }
   }
   if (!options.port_file.empty()) {
@@ -275,6 +313,7 @@ void Server::Shutdown() {
   }
   // A server whose Start failed part way has only some of its parts: each
   // step below runs only if its part was built.
+  metrics_http_.reset();  // it reads the store and the jobs
   if (grpc_server_ != nullptr) {
     METAADAPT_LOG(INFO) << "shutting down: closing Record streams";
     if (grpc::HealthCheckServiceInterface* health = grpc_server_->GetHealthCheckService()) {
@@ -297,6 +336,7 @@ void Server::Shutdown() {
   }
   const bool was_serving = grpc_server_ != nullptr;
   grpc_server_.reset();
+  ops_.reset();  // after Wait: a backup has finished its call
   training_.reset();
   models_.reset();
   jobs_.reset();

@@ -21,7 +21,10 @@
 #include "server/security/tokens.h"
 #include "server/service/auth_service.h"
 #include "server/service/demonstration_service.h"
+#include "server/service/metrics_http.h"
 #include "server/service/model_service.h"
+#include "server/service/ops_service.h"
+#include "server/service/rpc_metrics.h"
 #include "server/service/reflection_service.h"
 #include "server/service/training_service.h"
 #include "server/storage/store.h"
@@ -57,6 +60,12 @@ struct ServerOptions {
   // Bearer tokens (auth.proto) on every RPC but health and reflection:
   // always with TLS; in plaintext only when set.
   bool require_tokens = false;
+  // host:port for the Prometheus endpoint (GET /metrics; empty: none), and
+  // a file to write its bound port to (for port 0).
+  std::string metrics_listen;
+  std::string metrics_port_file;
+  // Where OpsService.Backup writes its copies (empty: Backup is refused).
+  std::string backup_dir;
 
   // INVALID_ARGUMENT naming the flag (--listen, --read_ahead_bytes,
   // --job_workers, --job_threads, --max_message_bytes, --db, the TLS
@@ -118,6 +127,11 @@ class Server {
   std::unique_ptr<service::AuthServiceImpl> auth_;
   std::unique_ptr<service::ReflectionV1> reflection_v1_;
   std::unique_ptr<service::ReflectionV1Alpha> reflection_v1alpha_;
+  // Per-method counts and latencies (the interceptor's), GetMetrics, and
+  // the Prometheus endpoint.
+  std::unique_ptr<service::RpcMetrics> rpc_metrics_;
+  std::unique_ptr<service::OpsServiceImpl> ops_;
+  std::unique_ptr<service::MetricsHttp> metrics_http_;
   std::unique_ptr<security::TlsServer> tls_;  // null: plaintext
   std::unique_ptr<grpc::Server> grpc_server_;
   absl::Mutex mu_;

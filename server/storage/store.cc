@@ -181,11 +181,12 @@ void Store::ApplyBatch(std::vector<WriteOp>& batch) {
     for (WriteOp& op : batch) RETURN_IF_ERROR(op.apply(*writer_db_));
     return txn.Commit();
   };
+  const int64_t began = NowNs();
   absl::Status status = run_all();
   if (status.ok()) {
     int64_t steps = 0;
     for (const WriteOp& op : batch) steps += op.steps;
-    RecordCommit(steps);
+    RecordCommit(steps, static_cast<double>(NowNs() - began) / 1e6);
     for (WriteOp& op : batch) op.done(absl::OkStatus());
     return;
   }
@@ -194,13 +195,14 @@ void Store::ApplyBatch(std::vector<WriteOp>& batch) {
                            << " ops failed, replaying one by one: " << status;
   }
   for (WriteOp& op : batch) {
+    const int64_t one_began = NowNs();
     absl::Status one = [&]() -> absl::Status {
       ASSIGN_OR_RETURN(Transaction txn, Transaction::Begin(*writer_db_));
       RETURN_IF_ERROR(op.apply(*writer_db_));
       return txn.Commit();
     }();
     if (one.ok()) {
-      RecordCommit(op.steps);
+      RecordCommit(op.steps, static_cast<double>(NowNs() - one_began) / 1e6);
     } else {
       absl::MutexLock lock(&stats_mu_);
       if (first_write_error_.ok()) first_write_error_ = one;
@@ -209,12 +211,16 @@ void Store::ApplyBatch(std::vector<WriteOp>& batch) {
   }
 }
 
-void Store::RecordCommit(int64_t steps) {
+void Store::RecordCommit(int64_t steps, double ms) {
   const int64_t second = NowNs() / 1000000000;
   absl::MutexLock lock(&stats_mu_);
   committed_steps_ += steps;
   ++transactions_;
-  if (steps > 0) ++step_transactions_;
+  commit_ms_.Observe(ms);
+  if (steps > 0) {
+    ++step_transactions_;
+    batch_steps_.Observe(static_cast<double>(steps));
+  }
   const int slot = static_cast<int>(second % kRateSeconds);
   if (rate_second_[slot] != second) {
     rate_second_[slot] = second;
@@ -223,10 +229,18 @@ void Store::RecordCommit(int64_t steps) {
   rate_count_[slot] += steps;
 }
 
+int64_t Store::database_bytes() const { return FileSize(options_.path) + FileSize(options_.path + "-wal"); }
+
 WriterStats Store::writer_stats() const {
   const int64_t now = NowNs() / 1000000000;
-  absl::MutexLock lock(&stats_mu_);
   WriterStats stats;
+  {
+    absl::MutexLock lock(&queue_mu_);
+    stats.queue_depth = static_cast<int64_t>(queue_.size());
+  }
+  absl::MutexLock lock(&stats_mu_);
+  stats.batch_steps = batch_steps_;
+  stats.commit_ms = commit_ms_;
   stats.committed_steps = committed_steps_;
   stats.transactions = transactions_;
   stats.step_transactions = step_transactions_;
@@ -804,7 +818,7 @@ absl::StatusOr<v1::GetStatsResponse> Store::Stats() {
       if (t->split() == v1::SPLIT_TEST) stats.set_test_steps(stats.test_steps() + t->steps());
     }
   }
-  stats.set_database_bytes(FileSize(options_.path) + FileSize(options_.path + "-wal"));
+  stats.set_database_bytes(database_bytes());
   const WriterStats writer = writer_stats();
   stats.set_ingest_steps_per_second_10s(writer.steps_per_second_10s);
   stats.set_ingest_steps_per_second_60s(writer.steps_per_second_60s);

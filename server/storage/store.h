@@ -32,6 +32,7 @@
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "absl/synchronization/mutex.h"
+#include "common/histogram.h"
 #include "metaadapt/v1/demonstration.pb.h"
 #include "server/storage/file_lock.h"
 #include "server/storage/types.h"
@@ -135,6 +136,12 @@ struct WriterStats {
   int64_t step_transactions = 0;
   double steps_per_second_10s = 0;
   double steps_per_second_60s = 0;
+  // Writes waiting for the writer now.
+  int64_t queue_depth = 0;
+  // Steps per transaction that wrote steps, and the time per transaction
+  // (begin to commit, every transaction), in milliseconds.
+  Histogram batch_steps{Histogram::PowersOfTwo(1024)};
+  Histogram commit_ms{Histogram::LatencyMsBounds()};
 };
 
 class Store {
@@ -200,6 +207,8 @@ class Store {
   absl::StatusOr<absl::flat_hash_map<int64_t, EpisodeName>> EpisodeNames(
       const std::vector<int64_t>& ids);
   absl::StatusOr<v1::GetStatsResponse> Stats();
+  // The database file plus its write-ahead log, in bytes (no query).
+  int64_t database_bytes() const;
   // The largest prepared-statement cache among the idle reader
   // connections (tests: statement texts do not grow with the data).
   int64_t MaxCachedStatements();
@@ -237,7 +246,7 @@ class Store {
   void WriterLoop();
   // Applies ops in one transaction; on failure, one transaction per op.
   void ApplyBatch(std::vector<WriteOp>& batch);
-  void RecordCommit(int64_t steps);
+  void RecordCommit(int64_t steps, double ms);
   absl::StatusOr<v1::Episode> EpisodeFromRow(Statement& row);
 
   const StoreOptions options_;
@@ -263,6 +272,8 @@ class Store {
   int64_t committed_steps_ ABSL_GUARDED_BY(stats_mu_) = 0;
   int64_t transactions_ ABSL_GUARDED_BY(stats_mu_) = 0;
   int64_t step_transactions_ ABSL_GUARDED_BY(stats_mu_) = 0;
+  Histogram batch_steps_ ABSL_GUARDED_BY(stats_mu_){Histogram::PowersOfTwo(1024)};
+  Histogram commit_ms_ ABSL_GUARDED_BY(stats_mu_){Histogram::LatencyMsBounds()};
   absl::Status first_write_error_ ABSL_GUARDED_BY(stats_mu_);  // for Flush
   // Steps committed per wall-clock second, for the last kRateSeconds seconds.
   static constexpr int kRateSeconds = 64;

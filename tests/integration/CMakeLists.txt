@@ -66,3 +66,8 @@ if(METAADAPT_BUILD_SIM)  # the runbook records with the simulator
             --bin_dir=$<TARGET_FILE_DIR:metaadapt-ctl> --readme=${PROJECT_SOURCE_DIR}/README.md)
   set_tests_properties(runbook_test PROPERTIES TIMEOUT 300)
 endif()
+
+metaadapt_test(metrics_test SOURCES metrics_test.cc LIBS metaadapt::client_lib metaadapt::proto PkgConfig::HTTPLIB)
+add_dependencies(metrics_test metaadapt-server)
+metaadapt_test(backup_test SOURCES backup_test.cc LIBS metaadapt::client_lib metaadapt::proto metaadapt::sqlite)
+add_dependencies(backup_test metaadapt-server)

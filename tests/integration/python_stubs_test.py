@@ -18,7 +18,7 @@ import unittest
 
 PROTOC, PLUGIN, PROTO_DIR, SERVER = sys.argv[1:5]
 PROTOS = ["metaadapt/v1/demonstration.proto", "metaadapt/v1/training.proto", "metaadapt/v1/auth.proto",
-          "metaadapt/v1/model.proto", "metaadapt/v1/world_model.proto"]
+          "metaadapt/v1/model.proto", "metaadapt/v1/world_model.proto", "metaadapt/v1/ops.proto"]
 
 
 def read(path):

@@ -15,7 +15,8 @@ runbook that drifts from the code fails the suite, and the README's
 commands are the ones tested: there is no second copy.
 
 Commands see $SERVER, and $JOB and $TOKEN_ID: the last jobId and tokenId an
-earlier command printed.
+earlier command printed. The server's data folder (its database and
+--backup_dir=$DATA/backups) prints as $DATA.
 
 usage: /usr/bin/python3 runbook_test.py --grpcurl=PATH --bin_dir=DIR [--bin_dir=DIR ...]
            --server=PATH --readme=README.md [--update]
@@ -39,7 +40,7 @@ BEGIN, END = "<!-- runbook:begin -->", "<!-- runbook:end -->"
 # so fractional masking alone would not catch it), ids, versions, secrets.
 MASKED_KEYS = re.compile(
     r'"(\w*(?:Time|TimeNs|Ns|Bytes|Seconds|SecondsLeft|Version)|\w*Per[A-Z]\w*|mean\w*|version|jobId|tokenId|bearer|'
-    r'iteration|effectiveSampleSize|\w*Transactions\w*)": ("(?:[^"\\]|\\.)*"|-?[0-9][0-9.eE+-]*)')
+    r'iteration|effectiveSampleSize|pages|\w*Transactions\w*)": ("(?:[^"\\]|\\.)*"|-?[0-9][0-9.eE+-]*)')
 # Values in free text.
 MASKS = [
     (re.compile(r"127\.0\.0\.1:\d+"), "$SERVER"),
@@ -148,7 +149,8 @@ def start_server(binary, tmp):
     port_file = os.path.join(tmp, "port")
     log = open(os.path.join(tmp, "server.log"), "w")
     process = subprocess.Popen([binary, f"--db={tmp}/db.sqlite", "--listen=127.0.0.1:0", f"--port_file={port_file}",
-                                "--insecure", "--job_threads=1"], stdout=log, stderr=subprocess.STDOUT)
+                                "--insecure", "--job_threads=1", f"--backup_dir={tmp}/backups"], stdout=log,
+                               stderr=subprocess.STDOUT)
     deadline = time.monotonic() + 20
     while time.monotonic() < deadline:
         if process.poll() is not None:
@@ -190,7 +192,7 @@ def main():
             run = subprocess.run(["bash", "-c", command.text], cwd=tmp, env=env, stdout=subprocess.PIPE,
                                  stderr=subprocess.STDOUT, text=True, timeout=180)
             lines = run.stdout.rstrip("\n").split("\n") if run.stdout.strip() else []
-            command.output = [re.sub(r"127\.0\.0\.1:\d+", "$SERVER", l).rstrip() for l in lines]
+            command.output = [re.sub(r"127\.0\.0\.1:\d+", "$SERVER", l.replace(tmp, "$DATA")).rstrip() for l in lines]
             for key, var in (("jobId", "JOB"), ("tokenId", "TOKEN_ID")):
                 found = re.findall(rf'"{key}": "([^"]+)"', run.stdout)
                 if found:
