@@ -10,7 +10,7 @@ packages=(
   libeigen3-dev libopencv-dev libabsl-dev libsqlite3-dev sqlite3 libspng-dev libssl-dev openssl
   libgtest-dev libgmock-dev libbenchmark-dev libcpp-httplib-dev
   python3-matplotlib
-  python3-protobuf python3-grpcio python3-prometheus-client
+  python3-protobuf python3-grpcio python3-prometheus-client python3-yaml binutils
 )
 
 missing=()
@@ -37,7 +37,9 @@ fi
 GRPCURL_VERSION=v1.9.3
 repo="$(cd "$(dirname "$0")/.." && pwd)"
 tools="${METAADAPT_TOOLS_DIR:-$repo/build/tools}"
-if [ -x "$tools/bin/grpcurl" ]; then
+if [ -n "${METAADAPT_SKIP_GRPCURL:-}" ]; then
+  echo "install_deps: grpcurl skipped (METAADAPT_SKIP_GRPCURL)"
+elif [ -x "$tools/bin/grpcurl" ]; then
   echo "install_deps: grpcurl present ($tools/bin/grpcurl)"
 else
   go_cmd="$(command -v go || true)"

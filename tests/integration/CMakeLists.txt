@@ -71,3 +71,13 @@ metaadapt_test(metrics_test SOURCES metrics_test.cc LIBS metaadapt::client_lib m
 add_dependencies(metrics_test metaadapt-server)
 metaadapt_test(backup_test SOURCES backup_test.cc LIBS metaadapt::client_lib metaadapt::proto metaadapt::sqlite)
 add_dependencies(backup_test metaadapt-server)
+# 20 SIGKILLs during concurrent ingest (METAADAPT_CRASH_KILLS=200 for the
+# documented long run).
+metaadapt_test(crash_test SOURCES crash_test.cc LIBS metaadapt::client_lib metaadapt::proto metaadapt::sqlite)
+add_dependencies(crash_test metaadapt-server)
+
+# deploy/: the systemd unit (systemd-analyze verify and security), the
+# Kubernetes manifests and the container file, against the built server.
+add_test(NAME deploy_test
+  COMMAND /usr/bin/python3 ${CMAKE_CURRENT_SOURCE_DIR}/deploy_test.py ${PROJECT_SOURCE_DIR} $<TARGET_FILE:metaadapt-server>)
+set_tests_properties(deploy_test PROPERTIES TIMEOUT 120)

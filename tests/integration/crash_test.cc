@@ -1,0 +1,148 @@
+// Crash safety under concurrent ingest: three clients record without pause
+// through a loopback proxy while the server is SIGKILLed at random moments,
+// 20 times, and restarted on the same file each time (the proxy follows it
+// to its new port). After every restart, every step any client had seen
+// acknowledged before the kill is there; at the end every step is stored
+// exactly once, byte for byte, and PRAGMA integrity_check is ok. The
+// documented long run is the same test with METAADAPT_CRASH_KILLS=200.
+#include <atomic>
+#include <cstdlib>
+#include <filesystem>
+#include <random>
+#include <thread>
+
+#include <gmock/gmock.h>
+#include <gtest/gtest.h>
+
+#include <google/protobuf/util/message_differencer.h>
+
+#include "absl/strings/str_cat.h"
+#include "absl/synchronization/mutex.h"
+#include "client/lib/recorder.h"
+#include "server/storage/sqlite.h"
+#include "tests/integration/integration_util.h"
+#include "tests/testing/server_process.h"
+#include "tests/testing/status_matchers.h"
+#include "tests/testing/tcp_proxy.h"
+
+namespace metaadapt::testing {
+namespace {
+
+using ::google::protobuf::util::MessageDifferencer;
+
+constexpr int kClients = 3;
+
+struct Client {
+  std::string episode;
+  std::unique_ptr<client::Recorder> recorder;
+  std::thread thread;
+  absl::Mutex mu;
+  std::vector<v1::Step> sent ABSL_GUARDED_BY(mu);
+};
+
+int Kills() {
+  const char* env = std::getenv("METAADAPT_CRASH_KILLS");
+  return env != nullptr && std::atoi(env) > 0 ? std::atoi(env) : 20;
+}
+
+TEST(CrashTest, AcknowledgedStepsSurviveRepeatedKillsDuringConcurrentIngest) {
+  const std::string dir = MakeTempDir("metaadapt-crash");
+  const std::string db = dir + "/db.sqlite";
+  auto server = std::make_unique<ServerProcess>(METAADAPT_SERVER_BINARY, db);
+  ASSERT_OK(server->Start());
+  ASSERT_TRUE(CreateTask(*MakeStub(server->address()), "train", v1::SPLIT_TRAIN).ok());
+  ASSERT_OK_AND_ASSIGN(auto proxy, TcpProxy::Start(server->port()));
+
+  std::atomic<bool> stop{false};
+  std::vector<std::unique_ptr<Client>> clients;
+  for (int c = 0; c < kClients; ++c) {
+    auto client = std::make_unique<Client>();
+    client->episode = absl::StrCat("client-", c);
+    client::RecorderOptions options;
+    options.target = proxy->address();
+    options.reconnect_deadline = absl::Seconds(120);
+    options.max_unacked = 2048;
+    client->recorder = client::Recorder::Create(options).value();
+    ASSERT_OK(client->recorder->StartEpisode(StartRequest(client->episode, "train").start()));
+    Client* self = client.get();
+    client->thread = std::thread([self, &stop, c] {
+      for (int64_t i = 0; !stop && i < 1'000'000; ++i) {
+        v1::Step step = FeatureStep(self->episode, i, 16);
+        step.set_agent_action(static_cast<int32_t>((i * 7 + c) % 5));
+        {
+          absl::MutexLock lock(&self->mu);
+          self->sent.push_back(step);
+        }
+        if (!self->recorder->AddStep(std::move(step)).ok()) return;
+        if (i % 20 == 19) std::this_thread::sleep_for(std::chrono::milliseconds(1));
+      }
+    });
+    clients.push_back(std::move(client));
+  }
+
+  std::mt19937 rng(2026);
+  std::uniform_int_distribution<int> pause_ms(50, 400);
+  const int kills = Kills();
+  for (int k = 0; k < kills; ++k) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(pause_ms(rng)));
+    // What each client has seen acknowledged before the kill.
+    std::vector<int64_t> acked;
+    for (auto& client : clients) acked.push_back(client->recorder->Progress(client->episode).committed_steps);
+    server->Kill();
+    server = std::make_unique<ServerProcess>(METAADAPT_SERVER_BINARY, db);
+    SCOPED_TRACE(absl::StrCat("restart ", k));
+    ASSERT_OK(server->Start());
+    proxy->SetTarget(server->port());
+    auto stub = MakeStub(server->address());
+    for (int c = 0; c < kClients; ++c) {
+      grpc::ClientContext context;
+      v1::GetEpisodeRequest request;
+      request.set_episode_id(clients[c]->episode);
+      v1::GetEpisodeResponse response;
+      const grpc::Status status = stub->GetEpisode(&context, request, &response);
+      if (acked[c] == 0 && status.error_code() == grpc::StatusCode::NOT_FOUND) continue;
+      ASSERT_TRUE(status.ok()) << status.error_message();
+      ASSERT_GE(response.episode().step_count(), acked[c])
+          << "kill " << k << ": client " << c << " had seen " << acked[c] << " acknowledged";
+    }
+    proxy->CutAll();  // connections to the dead server's port, if any linger
+  }
+  stop = true;
+  for (auto& client : clients) {
+    client->thread.join();
+    // Each client rode through the kills on reconnects (backoff may let a
+    // few kills pass between two of its attempts).
+    EXPECT_GE(client->recorder->reconnects(), 1) << client->episode;
+    ASSERT_OK(client->recorder->EndEpisode(client->episode));
+    ASSERT_OK(client->recorder->Close(absl::Seconds(120)));
+  }
+  auto stub = MakeStub(server->address());
+  int64_t total = 0;
+  for (auto& client : clients) {
+    absl::MutexLock lock(&client->mu);
+    grpc::Status status;
+    const std::vector<v1::Step> stored = ReadAll(*stub, client->episode, &status);
+    ASSERT_TRUE(status.ok()) << status.error_message();
+    ASSERT_EQ(stored.size(), client->sent.size()) << client->episode;
+    for (size_t i = 0; i < stored.size(); ++i) {
+      ASSERT_TRUE(MessageDifferencer::Equals(stored[i], client->sent[i])) << client->episode << " step " << i;
+    }
+    total += static_cast<int64_t>(stored.size());
+  }
+  EXPECT_GT(total, 1000) << "the clients recorded through the kills";
+  ASSERT_OK_AND_ASSIGN(int code, server->Stop());
+  EXPECT_EQ(code, 0);
+  storage::OpenOptions read_only;
+  read_only.read_only = true;
+  {
+    ASSERT_OK_AND_ASSIGN(std::unique_ptr<storage::Database> file, storage::Database::Open(db, read_only));
+    ASSERT_OK_AND_ASSIGN(storage::StatementLease check, file->Prepare("PRAGMA integrity_check"));
+    ASSERT_OK_AND_ASSIGN(bool row, check->Step());
+    ASSERT_TRUE(row);
+    EXPECT_EQ(check->ColumnText(0), "ok");
+  }
+  std::filesystem::remove_all(dir);
+}
+
+}  // namespace
+}  // namespace metaadapt::testing
