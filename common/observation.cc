@@ -35,7 +35,7 @@ absl::Status CheckSides(absl::string_view format, uint32_t width, uint32_t heigh
       height > uint32_t(limits.max_side)) {
     return absl::InvalidArgumentError(absl::StrCat("observation.image: ", format, " of ", width, "x",
                                                    height, " pixels; each side must be 1 to ",
-                                                   limits.max_side));
+                                                   limits.max_side, " (--max_frame_side)"));
   }
   return absl::OkStatus();
 }
@@ -211,7 +211,7 @@ absl::Status CheckRaw(const v1::EncodedImage& image, const ImageLimits& limits) 
   if (image.width() <= 0 || image.height() <= 0 || image.width() > limits.max_side ||
       image.height() > limits.max_side) {
     return absl::InvalidArgumentError(absl::StrCat(
-        "observation.image: RAW_RGB8 needs width and height in 1..", limits.max_side, ", got ",
+        "observation.image: RAW_RGB8 needs width and height in 1..", limits.max_side, " (--max_frame_side), got ",
         image.width(), "x", image.height()));
   }
   const size_t expected = size_t(image.width()) * size_t(image.height()) * 3;

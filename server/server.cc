@@ -97,6 +97,23 @@ absl::Status ServerOptions::Validate() const {
                                                    demonstrations.read_ahead_bytes_per_stream,
                                                    " must be >= 1"));
   }
+  if (demonstrations.limits.max_episode_steps < 1 ||
+      demonstrations.limits.max_episode_steps > storage::kMaxStepIndex + 1) {
+    return absl::InvalidArgumentError(absl::StrCat("--max_episode_steps: ", demonstrations.limits.max_episode_steps,
+                                                   " is outside 1..", storage::kMaxStepIndex + 1));
+  }
+  if (demonstrations.limits.image.max_side < 1) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("--max_frame_side: ", demonstrations.limits.image.max_side, " must be >= 1"));
+  }
+  if (demonstrations.max_record_streams < 1) {
+    return absl::InvalidArgumentError(
+        absl::StrCat("--max_record_streams: ", demonstrations.max_record_streams, " must be >= 1"));
+  }
+  if (demonstrations.max_record_streams_per_peer < 1) {
+    return absl::InvalidArgumentError(absl::StrCat("--max_record_streams_per_peer: ",
+                                                   demonstrations.max_record_streams_per_peer, " must be >= 1"));
+  }
   if (jobs.workers < 1) {
     return absl::InvalidArgumentError(absl::StrCat("--job_workers: ", jobs.workers, " must be >= 1"));
   }

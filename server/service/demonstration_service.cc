@@ -1,5 +1,7 @@
 #include "server/service/demonstration_service.h"
 
+#include <algorithm>
+
 #include <deque>
 #include <thread>
 #include <vector>
@@ -39,17 +41,20 @@ class RecordReactor final : public grpc::ServerBidiReactor<grpc::ByteBuffer, grp
     session_->SetSink(this);
   }
 
-  void Begin(bool refuse) {
+  // refusal: OK, or why the stream is refused before it reads anything
+  // (the server is shutting down; a stream limit).
+  void Begin(const absl::Status& refusal) {
     absl::MutexLock lock(&mu_);
     if (!caller_.ok()) return RefuseLocked(caller_.status());
-    if (refuse) {
-      finish_status_ = absl::UnavailableError("server is shutting down; reconnect and resume");
+    if (!refusal.ok()) {
+      finish_status_ = refusal;
       stop_reading_ = true;
       MaybeFinishLocked();
       return;
     }
     StartReadLocked();
   }
+  const std::string& peer() const { return peer_; }
 
   void OnReadDone(bool ok) override {
     absl::MutexLock lock(&mu_);
@@ -381,13 +386,30 @@ grpc::ServerUnaryReactor* DemonstrationServiceImpl::ListTasks(grpc::CallbackServ
 grpc::ServerBidiReactor<grpc::ByteBuffer, grpc::ByteBuffer>* DemonstrationServiceImpl::Record(
     grpc::CallbackServerContext* context) {
   auto* reactor = new RecordReactor(this, context);
-  bool refuse;
+  // The client's address without its port: one robot reconnecting from a
+  // new port is still one peer.
+  const std::string host = reactor->peer().substr(0, reactor->peer().rfind(':'));
+  absl::Status refusal;
   {
     absl::MutexLock lock(&mu_);
-    refuse = shutting_down_;
+    const int from_peer = static_cast<int>(std::count_if(
+        streams_.begin(), streams_.end(), [&](RecordReactor* r) {
+          return r->peer().substr(0, r->peer().rfind(':')) == host;
+        }));
+    if (shutting_down_) {
+      refusal = absl::UnavailableError("server is shutting down; reconnect and resume");
+    } else if (static_cast<int>(streams_.size()) >= options_.max_record_streams) {
+      refusal = absl::ResourceExhaustedError(absl::StrCat(
+          "Record: ", streams_.size(), " streams are open, the limit (--max_record_streams=",
+          options_.max_record_streams, "); retry later"));
+    } else if (from_peer >= options_.max_record_streams_per_peer) {
+      refusal = absl::ResourceExhaustedError(absl::StrCat(
+          "Record: ", from_peer, " streams are open from ", host, ", the limit (--max_record_streams_per_peer=",
+          options_.max_record_streams_per_peer, "); close one or retry later"));
+    }
     streams_.insert(reactor);
   }
-  reactor->Begin(refuse);
+  reactor->Begin(refusal);
   return reactor;
 }
 

@@ -40,6 +40,11 @@ struct DemonstrationServiceOptions {
   // The largest Record request (the server's --max_message_bytes); also
   // reported by GetServerInfo so that clients can size their receive limit.
   int64_t max_message_bytes = 16 << 20;
+  // Record streams open at once, in all and from one client address
+  // (--max_record_streams, --max_record_streams_per_peer); one more is
+  // refused with RESOURCE_EXHAUSTED naming the flag.
+  int max_record_streams = 256;
+  int max_record_streams_per_peer = 32;
   // Threads that decode and check incoming frames (0: one per core).
   int ingest_threads = 0;
   // Called with episodes.id once an episode's end is durable, on the

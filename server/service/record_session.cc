@@ -457,6 +457,11 @@ absl::Status RecordSession::ApplyStep(const v1::Step& step, const Checked& check
     return absl::InvalidArgumentError(absl::StrCat("step.index: episode '", id, "' expected step ",
                                                    accepted, ", received ", index, " (a gap)"));
   }
+  if (index >= limits_.max_episode_steps) {
+    return absl::ResourceExhaustedError(absl::StrCat(
+        where(), ": the episode has reached --max_episode_steps=", limits_.max_episode_steps,
+        "; start a new episode"));
+  }
   if (step.timestamp_ns() < 0) {
     return absl::InvalidArgumentError(
         absl::StrCat(where(), ": step.timestamp_ns ", step.timestamp_ns(), " is negative"));

@@ -64,6 +64,9 @@ namespace metaadapt::service {
 
 struct RecordLimits {
   ImageLimits image;
+  // Steps one episode may hold (--max_episode_steps); a step beyond it is
+  // RESOURCE_EXHAUSTED naming the flag. At most storage::kMaxStepIndex + 1.
+  int64_t max_episode_steps = int64_t{1} << 24;
   int max_feature_dim = 65536;
   int max_labels = 64;
   int max_label_bytes = 1024;

@@ -205,7 +205,9 @@ TlsServer StartServer(const std::string& root, int run) {
   s.server = std::make_unique<testing::ServerProcess>(
       METAADAPT_SERVER_BINARY, db,
       std::vector<std::string>{"--tls_cert=" + s.certs->Path("server.pem"), "--tls_key=" + s.certs->Path("server.key"),
-                               "--require_tokens", "--log_level=warning"});
+                               "--require_tokens", "--log_level=warning",
+                               // Every robot here connects from 127.0.0.1: lift the per-address cap.
+                               "--max_record_streams=1000", "--max_record_streams_per_peer=1000"});
   s.credentials = s.certs->Trusting("ca");
   s.server->set_credentials(s.credentials);
   if (!s.server->Start().ok()) {

@@ -81,3 +81,5 @@ add_dependencies(crash_test metaadapt-server)
 add_test(NAME deploy_test
   COMMAND /usr/bin/python3 ${CMAKE_CURRENT_SOURCE_DIR}/deploy_test.py ${PROJECT_SOURCE_DIR} $<TARGET_FILE:metaadapt-server>)
 set_tests_properties(deploy_test PROPERTIES TIMEOUT 120)
+metaadapt_test(limits_test SOURCES limits_test.cc LIBS metaadapt::client_lib metaadapt::proto)
+add_dependencies(limits_test metaadapt-server)
