@@ -25,6 +25,9 @@ class MetricsInterceptor final : public grpc::experimental::Interceptor {
   }
 
   void Intercept(grpc::experimental::InterceptorBatchMethods* methods) override {
+    // The peer is read while the call is live, never from the destructor
+    // (the call's context may be gone by then).
+    if (peer_.empty() && info_->server_context() != nullptr) peer_ = info_->server_context()->peer();
     if (methods->QueryInterceptionHookPoint(InterceptionHookPoints::PRE_SEND_STATUS) && !ended_) {
       End(methods->GetSendStatus());
     }
@@ -36,8 +39,7 @@ class MetricsInterceptor final : public grpc::experimental::Interceptor {
     ended_ = true;
     const double ms = std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - start_).count();
     metrics_->Ended(method_, status.error_code(), ms);
-    std::string peer = "?";
-    if (info_->server_context() != nullptr) peer = info_->server_context()->peer();
+    const std::string& peer = peer_.empty() ? std::string("?") : peer_;
     // Health checks are polled every few seconds by probes: debug, not info.
     const bool health = method_.rfind("/grpc.health.", 0) == 0;
     const LogLevel level = !status.ok() ? LogLevel::kWarning : health ? LogLevel::kDebug : LogLevel::kInfo;
@@ -52,6 +54,7 @@ class MetricsInterceptor final : public grpc::experimental::Interceptor {
   RpcMetrics* metrics_;
   const std::string method_;
   const std::chrono::steady_clock::time_point start_;
+  std::string peer_;
   bool ended_ = false;
 };
 
