@@ -34,6 +34,7 @@ ABSL_FLAG(std::string, metrics_listen, "",
 ABSL_FLAG(int64_t, max_episode_steps, int64_t{1} << 24, "steps one episode may hold (at most 16777216)");
 ABSL_FLAG(int, max_frame_side, 4096, "largest frame width or height accepted, checked from the header before decoding");
 ABSL_FLAG(int, max_record_streams, 256, "Record streams open at once");
+ABSL_FLAG(int, max_jobs, 16, "training, adaptation and world-model jobs queued or running at once");
 ABSL_FLAG(int, max_record_streams_per_peer, 32, "Record streams open at once from one client address");
 ABSL_FLAG(std::string, backup_dir, "", "where OpsService.Backup writes its copies (empty: Backup is refused)");
 ABSL_FLAG(std::string, out, "", "backup: the copy's path (never overwritten)");
@@ -166,6 +167,7 @@ int main(int argc, char** argv) {
   options.demonstrations.limits.max_episode_steps = absl::GetFlag(FLAGS_max_episode_steps);
   options.demonstrations.limits.image.max_side = absl::GetFlag(FLAGS_max_frame_side);
   options.demonstrations.max_record_streams = absl::GetFlag(FLAGS_max_record_streams);
+  options.jobs.max_jobs = absl::GetFlag(FLAGS_max_jobs);
   options.demonstrations.max_record_streams_per_peer = absl::GetFlag(FLAGS_max_record_streams_per_peer);
   options.demonstrations.read_ahead_bytes_per_stream = absl::GetFlag(FLAGS_read_ahead_bytes);
   options.jobs.workers = absl::GetFlag(FLAGS_job_workers);

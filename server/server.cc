@@ -114,6 +114,9 @@ absl::Status ServerOptions::Validate() const {
     return absl::InvalidArgumentError(absl::StrCat("--max_record_streams_per_peer: ",
                                                    demonstrations.max_record_streams_per_peer, " must be >= 1"));
   }
+  if (jobs.max_jobs < 1) {
+    return absl::InvalidArgumentError(absl::StrCat("--max_jobs: ", jobs.max_jobs, " must be >= 1"));
+  }
   if (jobs.workers < 1) {
     return absl::InvalidArgumentError(absl::StrCat("--job_workers: ", jobs.workers, " must be >= 1"));
   }

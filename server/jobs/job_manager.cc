@@ -96,6 +96,10 @@ absl::StatusOr<v1::Job> JobManager::Start(v1::Job job, Run run) {
   {
     absl::MutexLock lock(&mu_);
     if (shutting_down_) return absl::UnavailableError("server is shutting down");
+    if (running_ >= options_.max_jobs) {
+      return absl::ResourceExhaustedError(absl::StrCat(running_, " jobs are queued or running, the limit (--max_jobs=",
+                                                       options_.max_jobs, "); wait for one to end or cancel one"));
+    }
     if (auto it = busy_targets_.find(TargetOf(job)); it != busy_targets_.end()) {
       return absl::AbortedError(absl::StrCat("job ", it->second, " is already writing ",
                                              DescribeJobTarget(job),

@@ -62,6 +62,9 @@ class JobContext {
 struct JobManagerOptions {
   int workers = 1;          // jobs running at once
   int compute_threads = 1;  // helper threads of each job's kernels (plus the job's own)
+  // Jobs queued or running at once (--max_jobs); one more is refused with
+  // RESOURCE_EXHAUSTED naming the flag.
+  int max_jobs = 16;
 };
 
 class JobManager {
