@@ -215,6 +215,10 @@ void Recorder::HandleAck(const v1::RecordAck& ack) {
     if (it == episodes_.end()) return;
     Episode& e = it->second;
     e.start_acked = true;
+    if (ack.committed_steps() > e.progress.committed_steps ||
+        ack.committed_overrides() > e.progress.committed_overrides || (ack.ended() && !e.progress.ended)) {
+      ++acks_with_progress_;
+    }
     e.progress.committed_steps = std::max(e.progress.committed_steps, ack.committed_steps());
     e.progress.committed_overrides =
         std::max(e.progress.committed_overrides, ack.committed_overrides());
@@ -397,6 +401,11 @@ void Recorder::Run() {
     }
     first = false;
     const absl::Time started = absl::Now();
+    int64_t acks_before;
+    {
+      absl::MutexLock lock(&mu_);
+      acks_before = acks_with_progress_;
+    }
     grpc::Status status = RunStream();
     absl::MutexLock lock(&mu_);
     if (status.ok() || (closing_ && outbox_.empty())) break;
@@ -404,8 +413,10 @@ void Recorder::Run() {
       error_ = Annotate(FromGrpcStatus(status), "recording failed");
       break;
     }
-    // A stream that made progress resets the backoff.
-    if (absl::Now() - started > absl::Seconds(1)) {
+    // A stream that made progress resets the backoff and the deadline: one
+    // that lasted, or one whose acks moved an episode on (a link that drops
+    // every few hundred milliseconds but carries data is not a dead one).
+    if (absl::Now() - started > absl::Seconds(1) || acks_with_progress_ > acks_before) {
       backoff = options_.initial_backoff;
       failing_since = absl::InfinitePast();
     }

@@ -193,6 +193,9 @@ class Recorder {
   bool stopped_ ABSL_GUARDED_BY(mu_) = false;
   absl::Status error_ ABSL_GUARDED_BY(mu_);
   int reconnects_ ABSL_GUARDED_BY(mu_) = 0;
+  // Acks that moved an episode's committed progress on, since Create: a
+  // stream that raised it made progress, however short it was.
+  int64_t acks_with_progress_ ABSL_GUARDED_BY(mu_) = 0;
 };
 
 }  // namespace metaadapt::client

@@ -224,6 +224,37 @@ TEST_F(RecordTest, RecorderResumesAcrossConnectionCutsWithoutLossOrDuplication) 
   EXPECT_TRUE(GetEpisode("cut").ended());
 }
 
+// A link that drops every 300 ms but carries data between the drops is not
+// a dead one: the reconnect deadline (here 2 s) counts from the last ack
+// that moved an episode on, not from the last stream that lasted a second.
+// Before that, this recording gave up with UNAVAILABLE after 2 s.
+TEST_F(RecordTest, RecorderKeepsGoingOnALinkThatDropsOftenButCarriesData) {
+  ASSERT_OK_AND_ASSIGN(auto proxy, TcpProxy::Start(server_->port()));
+  client::RecorderOptions options;
+  options.target = proxy->address();
+  options.reconnect_deadline = absl::Seconds(2);
+  options.max_backoff = absl::Milliseconds(100);
+  ASSERT_OK_AND_ASSIGN(auto recorder, client::Recorder::Create(options));
+  ASSERT_OK(recorder->StartEpisode(Start("flaky", "train")));
+  std::vector<v1::Step> sent;
+  const absl::Time end = absl::Now() + absl::Seconds(5);
+  absl::Time next_cut = absl::Now() + absl::Milliseconds(300);
+  int cuts = 0;
+  for (int i = 0; absl::Now() < end && i < 100000; ++i) {
+    sent.push_back(FeatureStep("flaky", i));
+    ASSERT_OK(recorder->AddStep(sent.back()));
+    std::this_thread::sleep_for(std::chrono::milliseconds(2));
+    if (absl::Now() >= next_cut) {
+      cuts += proxy->CutAll() > 0 ? 1 : 0;
+      next_cut = absl::Now() + absl::Milliseconds(300);
+    }
+  }
+  ASSERT_OK(recorder->EndEpisode("flaky"));
+  ASSERT_OK(recorder->Flush(absl::Seconds(30)));
+  EXPECT_GE(cuts, 10);
+  ExpectStored("flaky", sent);
+}
+
 TEST_F(RecordTest, RecorderRidesThroughAServerRestart) {
   ASSERT_OK_AND_ASSIGN(auto proxy, TcpProxy::Start(server_->port()));
   client::RecorderOptions options;
