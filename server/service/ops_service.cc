@@ -7,18 +7,17 @@
 
 #include "absl/strings/ascii.h"
 #include "absl/strings/str_cat.h"
-#include "common/log.h"
-#include "server/storage/backup.h"
 #include "absl/strings/str_format.h"
+#include "common/log.h"
 #include "server/service/auth.h"
 #include "server/service/reactors.h"
+#include "server/storage/backup.h"
 
 namespace metaadapt::service {
 namespace {
 
 constexpr char kRecordMethod[] = "/metaadapt.v1.DemonstrationService/Record";
 
-int64_t Seconds(const google::protobuf::Timestamp& t) { return t.seconds(); }
 double SecondsBetween(const google::protobuf::Timestamp& a, const google::protobuf::Timestamp& b) {
   return static_cast<double>(b.seconds() - a.seconds()) + static_cast<double>(b.nanos() - a.nanos()) / 1e9;
 }
@@ -100,7 +99,7 @@ v1::GetMetricsResponse BuildMetrics(storage::Store& store, jobs::JobManager& job
     if (it == kinds.end()) continue;
     ++it->second.first[v1::JobState_Name(job.state())];
     if (jobs::IsFinal(job.state()) && job.has_start_time() && job.has_end_time() &&
-        Seconds(job.end_time()) >= Seconds(job.start_time())) {
+        job.end_time().seconds() >= job.start_time().seconds()) {
       it->second.second.Observe(SecondsBetween(job.start_time(), job.end_time()));
     }
   }

@@ -221,6 +221,14 @@ TEST(CrashTest, AKillDuringAJobPublishesNothingAndKeepsWhatWasPublished) {
     auto reader = training->TrainPolicy(&context, request);
     ASSERT_TRUE(Drain(reader).status.ok());
   }
+  // A new server process on the same file, and stubs to it.
+  auto restart = [&] {
+    server = std::make_unique<ServerProcess>(METAADAPT_SERVER_BINARY, db);
+    ASSERT_OK(server->Start());
+    channel = grpc::CreateChannel(server->address(), grpc::InsecureChannelCredentials());
+    training = v1::TrainingService::NewStub(channel);
+    models = v1::ModelService::NewStub(channel);
+  };
   auto policy = [&](const std::string& task) {
     grpc::ClientContext context;
     v1::GetPolicyRequest request;
@@ -248,11 +256,7 @@ TEST(CrashTest, AKillDuringAJobPublishesNothingAndKeepsWhatWasPublished) {
     context.TryCancel();
     (void)reader->Finish();
   }
-  server = std::make_unique<ServerProcess>(METAADAPT_SERVER_BINARY, db);
-  ASSERT_OK(server->Start());
-  channel = grpc::CreateChannel(server->address(), grpc::InsecureChannelCredentials());
-  training = v1::TrainingService::NewStub(channel);
-  models = v1::ModelService::NewStub(channel);
+  ASSERT_NO_FATAL_FAILURE(restart());
   EXPECT_EQ(FindJob(*training, adapt_id).state(), v1::JOB_STATE_FAILED);
   EXPECT_EQ(policy("test").first.error_code(), grpc::StatusCode::NOT_FOUND) << "nothing half-adapted was published";
   const auto [theta_status, theta_after] = policy("");
@@ -286,11 +290,7 @@ TEST(CrashTest, AKillDuringAJobPublishesNothingAndKeepsWhatWasPublished) {
     context.TryCancel();
     (void)reader->Finish();
   }
-  server = std::make_unique<ServerProcess>(METAADAPT_SERVER_BINARY, db);
-  ASSERT_OK(server->Start());
-  channel = grpc::CreateChannel(server->address(), grpc::InsecureChannelCredentials());
-  training = v1::TrainingService::NewStub(channel);
-  models = v1::ModelService::NewStub(channel);
+  ASSERT_NO_FATAL_FAILURE(restart());
   EXPECT_EQ(FindJob(*training, world_model_id).state(), v1::JOB_STATE_FAILED);
   {
     grpc::ClientContext context;
