@@ -42,6 +42,8 @@ find_package(PkgConfig REQUIRED)
 pkg_check_modules(SPNG REQUIRED IMPORTED_TARGET spng)
 # The Prometheus endpoint's HTTP server (libcpp-httplib-dev).
 pkg_check_modules(HTTPLIB REQUIRED IMPORTED_TARGET cpp-httplib)
+# JSON of the portable export folder (nlohmann-json3-dev, header only).
+find_package(nlohmann_json 3.10 REQUIRED)
 
 # Warnings for the project's own targets only (generated code is exempt).
 add_library(metaadapt_warnings INTERFACE)

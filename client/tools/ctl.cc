@@ -13,6 +13,7 @@
 #include "absl/time/clock.h"
 #include "client/lib/agent.h"
 #include "client/lib/channel.h"
+#include "client/lib/dataset_folder.h"
 #include "client/lib/recorder.h"
 #include "client/lib/synthetic.h"
 #include "common/grpc_status.h"
@@ -76,7 +77,43 @@ std::string MethodName(v1::AdaptMethod method) {
   }
 }
 
+void PrintLine(const std::string& line) {
+  std::printf("%s\n", line.c_str());
+  std::fflush(stdout);
+}
+
 }  // namespace
+
+absl::Status Export(const Target& target, const std::string& task, const std::string& out_dir) {
+  client::ExportOptions options;
+  options.target = target.address;
+  options.channel = target.channel;
+  options.task = task;
+  options.out_dir = out_dir;
+  options.progress = PrintLine;
+  ASSIGN_OR_RETURN(const client::DatasetSummary summary, client::ExportTask(options));
+  std::printf("exported task %s: %lld episodes, %lld steps, %lld overrides, %lld frame bytes to %s\n", task.c_str(),
+              static_cast<long long>(summary.episodes), static_cast<long long>(summary.steps),
+              static_cast<long long>(summary.overrides), static_cast<long long>(summary.frame_bytes),
+              out_dir.c_str());
+  return absl::OkStatus();
+}
+
+absl::Status Import(const Target& target, const std::string& in_dir, const std::string& as_task,
+                    const std::string& episode_prefix) {
+  client::ImportOptions options;
+  options.target = target.address;
+  options.channel = target.channel;
+  options.in_dir = in_dir;
+  options.as_task = as_task;
+  options.episode_prefix = episode_prefix;
+  options.progress = PrintLine;
+  ASSIGN_OR_RETURN(const client::DatasetSummary summary, client::ImportFolder(options));
+  std::printf("imported %s: %lld episodes, %lld steps, %lld overrides committed; %lld episodes already stored\n",
+              in_dir.c_str(), static_cast<long long>(summary.episodes), static_cast<long long>(summary.steps),
+              static_cast<long long>(summary.overrides), static_cast<long long>(summary.episodes_present));
+  return absl::OkStatus();
+}
 
 absl::StatusOr<v1::AdaptMethod> ParseMethod(absl::string_view method) {
   if (method == "weighted") return v1::ADAPT_METHOD_WEIGHTED;

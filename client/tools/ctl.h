@@ -48,6 +48,12 @@ absl::Status Adapt(const Target& target, const v1::AdaptRequest& request);
 // reconstruction sheet written to sheet_path if not empty.
 absl::Status WorldModel(const Target& target, int64_t version, const std::string& sheet_path);
 
+// A task's demonstrations to a portable folder and back
+// (client/lib/dataset_folder.h), printing a line per episode and a total.
+absl::Status Export(const Target& target, const std::string& task, const std::string& out_dir);
+absl::Status Import(const Target& target, const std::string& in_dir, const std::string& as_task,
+                    const std::string& episode_prefix);
+
 // Flag values -> enums; INVALID_ARGUMENT naming the flag.
 absl::StatusOr<v1::AdaptMethod> ParseMethod(absl::string_view method);
 absl::StatusOr<v1::MatchObjective> ParseObjective(absl::string_view objective);

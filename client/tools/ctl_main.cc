@@ -17,6 +17,10 @@
 //        --iterations=N --beta --gamma --scale_free_gamma --kl_weight --objective=direction
 //        --normalize_sample_gradients]
 //        Adapt theta* to T (on the states theta* was trained on)
+//   metaadapt-ctl export --server=... --task=T --out=DIR   a task's demonstrations
+//        as a portable folder (README "Export and import")
+//   metaadapt-ctl import --server=... --in=DIR [--as_task=NAME --episode_prefix=P]
+//        records an exported folder; a rerun resumes and skips what is stored
 #include <cstdio>
 #include <optional>
 #include <string>
@@ -36,6 +40,11 @@ ABSL_FLAG(std::string, tls_cert, "", "PEM client certificate chain (mutual TLS)"
 ABSL_FLAG(std::string, token, "", "bearer token (mta_...); never logged. Default: --token_file, then $METAADAPT_TOKEN");
 ABSL_FLAG(std::string, token_file, "", "a file holding the bearer token");
 ABSL_FLAG(std::string, tls_key, "", "PEM private key of --tls_cert (mutual TLS)");
+ABSL_FLAG(std::string, task, "", "export: the task to export");
+ABSL_FLAG(std::string, out, "", "export: the folder to write (new or empty)");
+ABSL_FLAG(std::string, in, "", "import: the exported folder to read");
+ABSL_FLAG(std::string, as_task, "", "import: import under this task name (empty: the folder's)");
+ABSL_FLAG(std::string, episode_prefix, "", "import: prepended to every episode id");
 ABSL_FLAG(int, timeout_s, 30, "wait: seconds to wait for the server");
 ABSL_FLAG(int, episodes, 3, "demo: episodes to record per task");
 ABSL_FLAG(int, steps, 200, "demo: steps per episode");
@@ -133,6 +142,11 @@ std::optional<absl::Status> Run(const std::string& command, const ctl::Target& s
   if (command == "stats") return ctl::Stats(server);
   if (command == "adapt-demo") return ctl::AdaptDemo(server);
   if (command == "tasks") return ctl::Tasks(server);
+  if (command == "export") return ctl::Export(server, absl::GetFlag(FLAGS_task), absl::GetFlag(FLAGS_out));
+  if (command == "import") {
+    return ctl::Import(server, absl::GetFlag(FLAGS_in), absl::GetFlag(FLAGS_as_task),
+                       absl::GetFlag(FLAGS_episode_prefix));
+  }
   if (command == "world-model") {
     return ctl::WorldModel(server, absl::GetFlag(FLAGS_version), absl::GetFlag(FLAGS_sheet));
   }
@@ -155,10 +169,10 @@ std::optional<absl::Status> Run(const std::string& command, const ctl::Target& s
 }  // namespace metaadapt
 
 int main(int argc, char** argv) {
-  metaadapt::InitFlagsUsage("metaadapt-ctl wait|demo|adapt-demo|stats|tasks|train-world-model|world-model|train-policy|adapt --server=HOST:PORT");
+  metaadapt::InitFlagsUsage("metaadapt-ctl wait|demo|adapt-demo|stats|tasks|export|import|train-world-model|world-model|train-policy|adapt --server=HOST:PORT");
   std::vector<char*> args = absl::ParseCommandLine(argc, argv);
   if (args.size() != 2) {
-    std::fprintf(stderr, "usage: metaadapt-ctl wait|demo|adapt-demo|stats|tasks|train-world-model|world-model|train-policy|adapt --server=HOST:PORT\n");
+    std::fprintf(stderr, "usage: metaadapt-ctl wait|demo|adapt-demo|stats|tasks|export|import|train-world-model|world-model|train-policy|adapt --server=HOST:PORT\n");
     return 2;
   }
   const std::string command = args[1];

@@ -83,3 +83,9 @@ add_test(NAME deploy_test
 set_tests_properties(deploy_test PROPERTIES TIMEOUT 120)
 metaadapt_test(limits_test SOURCES limits_test.cc LIBS metaadapt::client_lib metaadapt::proto)
 add_dependencies(limits_test metaadapt-server)
+
+# The portable export folder between two real servers (metaadapt-ctl
+# export / import): byte-identical round trip, resume, refusals.
+metaadapt_test(dataset_folder_test SOURCES dataset_folder_test.cc
+  LIBS metaadapt::client_lib metaadapt::proto ${OpenCV_LIBS})
+add_dependencies(dataset_folder_test metaadapt-server)
