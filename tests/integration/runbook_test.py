@@ -14,7 +14,7 @@ in the README stands for any number of lines (a stream's middle). So a
 runbook that drifts from the code fails the suite, and the README's
 commands are the ones tested: there is no second copy.
 
-Commands see $SERVER, and $JOB and $TOKEN_ID: the last jobId and tokenId an
+Commands see $SERVER, $DATA, and $JOB and $TOKEN_ID: the last jobId and tokenId an
 earlier command printed. The server's data folder (its database and
 --backup_dir=$DATA/backups) prints as $DATA.
 
@@ -47,6 +47,8 @@ MASKS = [
     (re.compile(r"\b(?:world-model|adapt|train)-\d{10,}-\d+\b"), "<job>"),
     (re.compile(r"\bmta_[0-9a-f]+_[0-9a-f]+\b"), "<bearer>"),
     (re.compile(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d(?:\.\d+)?Z"), "<time>"),
+    # Nanoseconds since the epoch (2001 to 2286), e.g. in an exported steps.csv.
+    (re.compile(r"\b1\d{18}\b"), "<time_ns>"),
     (re.compile(r"\biteration \d+"), "iteration <n>"),
     (re.compile(r"\b\d+ steps/s\b"), "<n> steps/s"),
     (re.compile(r"-?\b\d+\.\d+(?:[eE][-+]?\d+)?\b|-?\b\d+[eE][-+]?\d+\b"), "<num>"),
@@ -185,6 +187,7 @@ def main():
     env["PATH"] = os.pathsep.join([os.path.dirname(os.path.abspath(args.grpcurl))] +
                                   [os.path.abspath(d) for d in args.bin_dir] + [env.get("PATH", "")])
     env["SERVER"] = f"127.0.0.1:{port}"
+    env["DATA"] = tmp
     failures = []
     try:
         for command in commands:
