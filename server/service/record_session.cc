@@ -96,6 +96,20 @@ std::string DescribeShape(const storage::EpisodeShape& shape) {
   return absl::StrCat(shape.width, "x", shape.height, "x", shape.channels, " images");
 }
 
+// How a failed queued write ends the stream. A full disk (SQLITE_FULL) is
+// RESOURCE_EXHAUSTED, gRPC's code for a file system out of space: retrying
+// at once cannot help, freeing space can. Anything else (an episode
+// deleted meanwhile, a busy file) is UNAVAILABLE: reconnect and resume. In
+// both the acks count what is stored.
+absl::Status WriteFailure(const std::string& episode_id, const absl::Status& status) {
+  if (status.code() == absl::StatusCode::kResourceExhausted) {
+    return absl::ResourceExhaustedError(absl::StrCat(
+        "episode '", episode_id, "': not stored, the server's database is out of space (", status.message(),
+        "); the acks count what is stored: resend the rest once the operator has freed space"));
+  }
+  return Annotate(absl::UnavailableError(status.message()), absl::StrCat("episode '", episode_id, "': write failed"));
+}
+
 }  // namespace
 
 absl::Status ValidateEpisodeId(absl::string_view field, absl::string_view episode_id) {
@@ -307,8 +321,7 @@ void RecordSession::Completed(const std::shared_ptr<EpisodeState>& state, const 
     if (status.ok()) {
       sink_->OnAck(ack);
     } else {
-      sink_->OnFailed(Annotate(absl::UnavailableError(status.message()),
-                               absl::StrCat("episode '", state->start.episode_id(), "': write failed")));
+      sink_->OnFailed(WriteFailure(state->start.episode_id(), status));
     }
   }
   pending_.fetch_sub(1);

@@ -89,3 +89,9 @@ add_dependencies(limits_test metaadapt-server)
 metaadapt_test(dataset_folder_test SOURCES dataset_folder_test.cc
   LIBS metaadapt::client_lib metaadapt::proto ${OpenCV_LIBS})
 add_dependencies(dataset_folder_test metaadapt-server)
+
+# A database on a small tmpfs that fills up, then is remounted read-only
+# (needs root to mount; skipped, saying so, elsewhere).
+metaadapt_test(disk_test SOURCES disk_test.cc
+  LIBS metaadapt::client_lib metaadapt::proto metaadapt::health_proto metaadapt::sqlite ${OpenCV_LIBS})
+add_dependencies(disk_test metaadapt-server)
