@@ -36,6 +36,10 @@ ABSL_FLAG(int, max_frame_side, 4096, "largest frame width or height accepted, ch
 ABSL_FLAG(int, max_record_streams, 256, "Record streams open at once");
 ABSL_FLAG(int, max_jobs, 16, "training, adaptation and world-model jobs queued or running at once");
 ABSL_FLAG(int, max_record_streams_per_peer, 32, "Record streams open at once from one client address");
+ABSL_FLAG(int, max_open_episodes_per_stream, 64,
+          "episodes one Record stream may have started and not yet ended at once");
+ABSL_FLAG(int, max_read_seconds, 3600,
+          "how long one ReadSteps stream may last; past it, DEADLINE_EXCEEDED with the start_index to read on from");
 ABSL_FLAG(std::string, backup_dir, "", "where OpsService.Backup writes its copies (empty: Backup is refused)");
 ABSL_FLAG(std::string, out, "", "backup: the copy's path (never overwritten)");
 ABSL_FLAG(std::string, metrics_port_file, "", "write the metrics port to this file once serving (for port 0)");
@@ -170,6 +174,8 @@ int main(int argc, char** argv) {
   options.jobs.max_jobs = absl::GetFlag(FLAGS_max_jobs);
   options.demonstrations.max_record_streams_per_peer = absl::GetFlag(FLAGS_max_record_streams_per_peer);
   options.demonstrations.read_ahead_bytes_per_stream = absl::GetFlag(FLAGS_read_ahead_bytes);
+  options.demonstrations.max_read_duration = absl::Seconds(absl::GetFlag(FLAGS_max_read_seconds));
+  options.demonstrations.limits.max_open_episodes_per_stream = absl::GetFlag(FLAGS_max_open_episodes_per_stream);
   options.jobs.workers = absl::GetFlag(FLAGS_job_workers);
   options.jobs.compute_threads = absl::GetFlag(FLAGS_job_threads);
   options.tls.cert_path = absl::GetFlag(FLAGS_tls_cert);

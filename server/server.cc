@@ -102,6 +102,16 @@ absl::Status ServerOptions::Validate() const {
     return absl::InvalidArgumentError(absl::StrCat("--max_episode_steps: ", demonstrations.limits.max_episode_steps,
                                                    " is outside 1..", storage::kMaxStepIndex + 1));
   }
+  if (demonstrations.max_read_duration < absl::Seconds(1)) {
+    return absl::InvalidArgumentError(absl::StrCat("--max_read_seconds: ",
+                                                   absl::ToInt64Seconds(demonstrations.max_read_duration),
+                                                   " must be >= 1"));
+  }
+  if (demonstrations.limits.max_open_episodes_per_stream < 1) {
+    return absl::InvalidArgumentError(absl::StrCat("--max_open_episodes_per_stream: ",
+                                                   demonstrations.limits.max_open_episodes_per_stream,
+                                                   " must be >= 1"));
+  }
   if (demonstrations.limits.image.max_side < 1) {
     return absl::InvalidArgumentError(
         absl::StrCat("--max_frame_side: ", demonstrations.limits.image.max_side, " must be >= 1"));

@@ -149,12 +149,17 @@ absl::StatusOr<ExportedEpisode> ExportEpisode(v1::DemonstrationService::Stub& de
   }
   csv += "\n";
   int64_t read = 0;
-  if (e.step_count() > 0) {
+  // A long episode may outlast the server's --max_read_seconds (or this
+  // call's own deadline): DEADLINE_EXCEEDED after some progress reads on
+  // from the next step.
+  while (read < e.step_count()) {
+    const int64_t before = read;
     grpc::ClientContext context;
     context.set_deadline(In(std::chrono::seconds(1800)));
     v1::ReadStepsRequest request;
     request.set_episode_id(e.episode_id());
-    request.set_limit(e.step_count());
+    request.set_start_index(read);
+    request.set_limit(e.step_count() - read);
     std::unique_ptr<grpc::ClientReader<v1::Step>> reader = demos.ReadSteps(&context, request);
     v1::Step step;
     while (reader->Read(&step)) {
@@ -180,7 +185,10 @@ absl::StatusOr<ExportedEpisode> ExportEpisode(v1::DemonstrationService::Stub& de
       csv += "\n";
       ++read;
     }
-    RETURN_IF_ERROR(FromGrpcStatus(reader->Finish()));
+    const grpc::Status status = reader->Finish();
+    if (status.error_code() == grpc::StatusCode::DEADLINE_EXCEEDED && read > before) continue;
+    RETURN_IF_ERROR(FromGrpcStatus(status));
+    if (read == before) break;  // no more steps than these
   }
   if (read != e.step_count()) {
     return absl::InternalError(

@@ -1,10 +1,11 @@
 #include "server/service/demonstration_service.h"
 
 #include <algorithm>
-
 #include <deque>
 #include <thread>
 #include <vector>
+
+#include <grpcpp/alarm.h>
 
 #include "absl/strings/str_cat.h"
 #include "common/log.h"
@@ -251,12 +252,23 @@ namespace {
 // that a long episode never sits in memory whole. A chunk is at most kChunk
 // steps and at most max_bytes of observations (but at least one step): with
 // large frames, a client that stops reading pins a few frames, not 64.
+// The stream lasts max_duration at most: a client still reading then gets
+// DEADLINE_EXCEEDED with the index to read on from at its next message. One
+// that stopped reading (a write that never completes) is cancelled by an
+// alarm a grace period later (max_duration, at most 10 s), which a reader
+// that is only slow never meets.
 class ReadStepsReactor final : public grpc::ServerWriteReactor<v1::Step> {
  public:
   static constexpr int64_t kChunk = 64;
 
-  ReadStepsReactor(storage::Store* store, const v1::ReadStepsRequest& request, int64_t max_bytes)
-      : store_(store), request_(request), max_bytes_(max_bytes), next_(request.start_index()) {
+  ReadStepsReactor(grpc::CallbackServerContext* context, storage::Store* store, const v1::ReadStepsRequest& request,
+                   int64_t max_bytes, absl::Duration max_duration)
+      : store_(store),
+        request_(request),
+        max_bytes_(max_bytes),
+        max_duration_(max_duration),
+        deadline_(absl::Now() + max_duration),
+        next_(request.start_index()) {
     if (request.start_index() < 0) {
       Finish(ToGrpcStatus(absl::InvalidArgumentError(
           absl::StrCat("start_index: ", request.start_index(), " is negative"))));
@@ -273,6 +285,15 @@ class ReadStepsReactor final : public grpc::ServerWriteReactor<v1::Step> {
       return;
     }
     remaining_ = request.limit() == 0 ? INT64_MAX : request.limit();
+    // The alarm holds the context through `clock_`, which OnDone clears:
+    // the context is gone after OnDone, the alarm's callback may run later.
+    clock_->context = context;
+    const absl::Duration grace = std::min(max_duration_, absl::Seconds(10));
+    alarm_.Set(absl::ToChronoTime(deadline_ + grace), [clock = clock_](bool fired) {
+      if (!fired) return;
+      absl::MutexLock lock(&clock->mu);
+      if (clock->context != nullptr) clock->context->TryCancel();
+    });
     NextWrite();
   }
 
@@ -280,10 +301,29 @@ class ReadStepsReactor final : public grpc::ServerWriteReactor<v1::Step> {
     if (!ok) return Finish(grpc::Status(grpc::StatusCode::CANCELLED, "client went away"));
     NextWrite();
   }
-  void OnDone() override { delete this; }
+  void OnDone() override {
+    {
+      absl::MutexLock lock(&clock_->mu);
+      clock_->context = nullptr;
+    }
+    alarm_.Cancel();
+    delete this;
+  }
 
  private:
+  struct Clock {
+    absl::Mutex mu;
+    grpc::CallbackServerContext* context ABSL_GUARDED_BY(mu) = nullptr;
+  };
+
   void NextWrite() {
+    if (absl::Now() >= deadline_) {
+      return Finish(grpc::Status(
+          grpc::StatusCode::DEADLINE_EXCEEDED,
+          absl::StrCat("ReadSteps of episode '", request_.episode_id(), "' lasted longer than --max_read_seconds=",
+                       absl::ToInt64Seconds(max_duration_), "; the steps before index ", next_,
+                       " were sent: read on with start_index=", next_)));
+    }
     if (position_ == chunk_.size()) {
       chunk_.clear();
       position_ = 0;
@@ -308,6 +348,10 @@ class ReadStepsReactor final : public grpc::ServerWriteReactor<v1::Step> {
   storage::Store* const store_;
   const v1::ReadStepsRequest request_;
   const int64_t max_bytes_;
+  const absl::Duration max_duration_;
+  const absl::Time deadline_;
+  const std::shared_ptr<Clock> clock_ = std::make_shared<Clock>();
+  grpc::Alarm alarm_;
   int64_t next_;
   int64_t remaining_ = 0;
   bool exhausted_ = false;
@@ -498,7 +542,8 @@ grpc::ServerWriteReactor<v1::Step>* DemonstrationServiceImpl::ReadSteps(
       return Refuse<v1::Step>(s);
     }
   }
-  return new ReadStepsReactor(store_, *request, options_.read_ahead_bytes_per_stream);
+  return new ReadStepsReactor(context, store_, *request, options_.read_ahead_bytes_per_stream,
+                              options_.max_read_duration);
 }
 
 grpc::ServerUnaryReactor* DemonstrationServiceImpl::DeleteEpisode(

@@ -37,6 +37,12 @@ struct DemonstrationServiceOptions {
   // client (at least one step's): bounds what a reader that stops reading
   // pins, whatever the frame size.
   int64_t read_ahead_bytes_per_stream = 8 << 20;
+  // How long one ReadSteps stream may last (--max_read_seconds). Past it the
+  // stream ends with DEADLINE_EXCEEDED naming the flag and the start_index
+  // to read on from; a client that stopped reading is cancelled a grace
+  // period later (this long again, at most 10 s), so it pins its read-ahead
+  // for that long at most.
+  absl::Duration max_read_duration = absl::Hours(1);
   // The largest Record request (the server's --max_message_bytes); also
   // reported by GetServerInfo so that clients can size their receive limit.
   int64_t max_message_bytes = 16 << 20;

@@ -381,12 +381,22 @@ absl::Status RecordSession::ApplyStart(const v1::EpisodeStart& start) {
     store_->AfterQueuedWrites(AfterWrite(it->second, nullptr));
     return absl::OkStatus();
   }
+  if (open_unended_ >= limits_.max_open_episodes_per_stream) {
+    return absl::ResourceExhaustedError(absl::StrCat(
+        "start of episode '", start.episode_id(), "': this stream already has ", open_unended_,
+        " episodes started and not ended (--max_open_episodes_per_stream=", limits_.max_open_episodes_per_stream,
+        "); end one first"));
+  }
   absl::StatusOr<EpisodeRegistry::Opened> opened = registry_->Open(
       start, [this](std::shared_ptr<EpisodeState> state) { return AfterWrite(std::move(state), nullptr); });
   if (!opened.ok()) {
     return Annotate(opened.status(), absl::StrCat("start of episode '", start.episode_id(), "'"));
   }
   if (!opened->created) store_->AfterQueuedWrites(AfterWrite(opened->state, nullptr));
+  {
+    absl::MutexLock lock(&opened->state->mu);
+    if (!opened->state->end_accepted) ++open_unended_;
+  }
   open_[start.episode_id()] = opened->state;
   return absl::OkStatus();
 }
@@ -617,6 +627,7 @@ absl::Status RecordSession::ApplyEnd(const v1::EpisodeEnd& end) {
     duplicate = state->end_accepted;
     state->end_accepted = true;
   }
+  if (!duplicate) open_unended_ = std::max(0, open_unended_ - 1);
   if (duplicate) {
     store_->AfterQueuedWrites(AfterWrite(state, nullptr));
     return absl::OkStatus();

@@ -67,6 +67,10 @@ struct RecordLimits {
   // Steps one episode may hold (--max_episode_steps); a step beyond it is
   // RESOURCE_EXHAUSTED naming the flag. At most storage::kMaxStepIndex + 1.
   int64_t max_episode_steps = int64_t{1} << 24;
+  // Episodes one stream may have started and not ended at once
+  // (--max_open_episodes_per_stream): each holds its validation state (a
+  // hash per step) while open. One more start is RESOURCE_EXHAUSTED.
+  int max_open_episodes_per_stream = 64;
   int max_feature_dim = 65536;
   int max_labels = 64;
   int max_label_bytes = 1024;
@@ -191,6 +195,9 @@ class RecordSession : public std::enable_shared_from_this<RecordSession> {
   bool closed_ ABSL_GUARDED_BY(apply_mu_) = false;
   // Episodes started on this stream.
   absl::flat_hash_map<std::string, std::shared_ptr<EpisodeState>> open_ ABSL_GUARDED_BY(apply_mu_);
+  // Episodes in open_ whose end this stream has not sent (nor had stored
+  // when it started them).
+  int open_unended_ ABSL_GUARDED_BY(apply_mu_) = 0;
 };
 
 // Field checks shared with unary RPCs.

@@ -1,7 +1,8 @@
 // The server's limits, each against a real server started with a small
 // value: steps per episode, frame side (checked from the header, before
 // decoding), Record streams in all and per client address, jobs queued or
-// running. Exceeding one
+// running, episodes open on one stream, how long a ReadSteps stream lasts.
+// Exceeding one
 // gets RESOURCE_EXHAUSTED or INVALID_ARGUMENT naming the flag and its value,
 // and what was stored before stays; a bad limit stops the server at start,
 // naming the flag.
@@ -13,6 +14,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "client/lib/synthetic.h"
+#include "metaadapt/v1/ops.grpc.pb.h"
 #include "metaadapt/v1/training.grpc.pb.h"
 #include "tests/integration/integration_util.h"
 #include "tests/testing/server_process.h"
@@ -27,7 +29,7 @@ class LimitsTest : public LiveServerTest {
  protected:
   LimitsTest()
       : LiveServerTest("metaadapt-limits", {"--max_episode_steps=5", "--max_frame_side=32",
-                                            "--max_record_streams_per_peer=2"}) {}
+                                            "--max_record_streams_per_peer=2", "--max_open_episodes_per_stream=2"}) {}
   void SetUp() override {
     LiveServerTest::SetUp();
     ASSERT_TRUE(CreateTask(*demos_, "train", v1::SPLIT_TRAIN).ok());
@@ -86,6 +88,111 @@ TEST_F(LimitsTest, AThirdStreamFromOnePeerIsRefusedUntilOneCloses) {
   while (a->Read(&ack)) {
   }
   EXPECT_TRUE(a->Finish().ok());
+}
+
+TEST_F(LimitsTest, AThirdEpisodeOpenOnOneStreamIsRefusedAndAnEndMakesRoom) {
+  const StreamResult refused = RunStream(
+      *demos_, {StartRequest("o1", "train"), AsRequest(FeatureStep("o1", 0)), StartRequest("o2", "train"),
+                AsRequest(FeatureStep("o2", 0)), StartRequest("o3", "train")});
+  EXPECT_EQ(refused.status.error_code(), grpc::StatusCode::RESOURCE_EXHAUSTED);
+  EXPECT_THAT(refused.status.error_message(),
+              HasSubstr("start of episode 'o3': this stream already has 2 episodes started and not ended "
+                        "(--max_open_episodes_per_stream=2)"));
+  EXPECT_EQ(Stored("o1"), 1);
+  EXPECT_EQ(Stored("o2"), 1);
+  // Ending one makes room on the same stream; so does a start of an episode
+  // that is already ended (a client asking where it stands).
+  const StreamResult ok = RunStream(
+      *demos_, {StartRequest("o1", "train"), StartRequest("o2", "train"), EndRequest("o1", 1),
+                StartRequest("o3", "train"), AsRequest(FeatureStep("o3", 0)), EndRequest("o3", 1),
+                StartRequest("o1", "train"), StartRequest("o4", "train"), EndRequest("o4", 0)});
+  EXPECT_TRUE(ok.status.ok()) << ok.status.error_message();
+  EXPECT_EQ(Stored("o3"), 1);
+}
+
+// --max_read_seconds=1: a reader still reading is told where to read on;
+// one that stopped reading is cancelled, so its stream does not stay open.
+class ReadDeadlineTest : public LiveServerTest {
+ protected:
+  ReadDeadlineTest() : LiveServerTest("metaadapt-read-deadline", {"--max_read_seconds=1"}) {}
+  void SetUp() override {
+    LiveServerTest::SetUp();
+    ASSERT_TRUE(CreateTask(*demos_, "train", v1::SPLIT_TRAIN).ok());
+    std::vector<v1::RecordRequest> requests = {StartRequest("big", "train")};
+    for (int i = 0; i < kSteps; ++i) requests.push_back(AsRequest(FeatureStep("big", i, 8192)));  // 32 KiB each
+    requests.push_back(EndRequest("big", kSteps));
+    ASSERT_TRUE(RunStream(*demos_, requests, 60).status.ok());
+  }
+  int64_t InFlightReads() {
+    auto ops = v1::OpsService::NewStub(channel_);
+    grpc::ClientContext context;
+    v1::GetMetricsResponse metrics;
+    EXPECT_TRUE(ops->GetMetrics(&context, v1::GetMetricsRequest(), &metrics).ok());
+    for (const v1::MethodMetrics& m : metrics.methods()) {
+      if (m.method() == "/metaadapt.v1.DemonstrationService/ReadSteps") return m.in_flight();
+    }
+    return 0;
+  }
+  // No BDP probing: the flow-control window stays at 64 KiB, so the server
+  // is at most a few steps ahead of what the test has read (otherwise the
+  // whole episode would sit in the client's buffers within the second).
+  std::unique_ptr<v1::DemonstrationService::Stub> SmallWindowStub() {
+    grpc::ChannelArguments args;
+    args.SetInt(GRPC_ARG_HTTP2_BDP_PROBE, 0);
+    return v1::DemonstrationService::NewStub(
+        grpc::CreateCustomChannel(server_->address(), grpc::InsecureChannelCredentials(), args));
+  }
+  static constexpr int kSteps = 200;
+};
+
+TEST_F(ReadDeadlineTest, ASlowReaderGetsDeadlineExceededWithTheIndexToReadOnFrom) {
+  auto stub = SmallWindowStub();
+  grpc::ClientContext context;
+  v1::ReadStepsRequest request;
+  request.set_episode_id("big");
+  auto reader = stub->ReadSteps(&context, request);
+  v1::Step step;
+  int64_t received = 0;
+  for (; received < kSteps && reader->Read(&step); ++received) {
+    ASSERT_EQ(step.index(), received);
+    std::this_thread::sleep_for(std::chrono::milliseconds(20));  // 200 steps: 4 s
+  }
+  const grpc::Status status = reader->Finish();
+  EXPECT_EQ(status.error_code(), grpc::StatusCode::DEADLINE_EXCEEDED) << status.error_message();
+  EXPECT_THAT(status.error_message(), HasSubstr("lasted longer than --max_read_seconds=1"));
+  EXPECT_THAT(status.error_message(), HasSubstr(absl::StrCat("read on with start_index=", received)));
+  ASSERT_GT(received, 10);
+  ASSERT_LT(received, kSteps);
+  // Reading on from there gives the rest.
+  grpc::ClientContext rest_context;
+  request.set_start_index(received);
+  auto rest = demos_->ReadSteps(&rest_context, request);
+  int64_t next = received;
+  while (rest->Read(&step)) EXPECT_EQ(step.index(), next++);
+  EXPECT_TRUE(rest->Finish().ok());
+  EXPECT_EQ(next, kSteps);
+}
+
+TEST_F(ReadDeadlineTest, AReaderThatStopsReadingIsCancelledAtTheDeadline) {
+  auto stub = SmallWindowStub();
+  grpc::ClientContext context;
+  v1::ReadStepsRequest request;
+  request.set_episode_id("big");
+  auto reader = stub->ReadSteps(&context, request);
+  v1::Step step;
+  ASSERT_TRUE(reader->Read(&step));
+  EXPECT_EQ(InFlightReads(), 1);
+  // Bounded: the alarm fires after 1 s.
+  int64_t in_flight = 1;
+  for (int i = 0; i < 100 && in_flight != 0; ++i) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(50));
+    in_flight = InFlightReads();
+  }
+  EXPECT_EQ(in_flight, 0);
+  int64_t received = 1;
+  while (reader->Read(&step)) ++received;
+  EXPECT_FALSE(reader->Finish().ok());
+  EXPECT_LT(received, kSteps);
 }
 
 TEST(LimitsTotalTest, StreamsBeyondMaxRecordStreamsAreRefused) {
@@ -180,7 +287,9 @@ TEST(LimitsTotalTest, ABadLimitStopsTheServerAtStartNamingTheFlag) {
            {"--max_frame_side=0", "--max_frame_side: 0 must be >= 1"},
            {"--max_record_streams=0", "--max_record_streams: 0 must be >= 1"},
            {"--max_record_streams_per_peer=-1", "--max_record_streams_per_peer: -1 must be >= 1"},
-           {"--max_jobs=0", "--max_jobs: 0 must be >= 1"}}) {
+           {"--max_jobs=0", "--max_jobs: 0 must be >= 1"},
+           {"--max_open_episodes_per_stream=0", "--max_open_episodes_per_stream: 0 must be >= 1"},
+           {"--max_read_seconds=0", "--max_read_seconds: 0 must be >= 1"}}) {
     ServerProcess server(METAADAPT_SERVER_BINARY, dir + "/db.sqlite", {flag});
     EXPECT_FALSE(server.Start().ok()) << flag;
     EXPECT_THAT(server.ReadLog(), HasSubstr(expected)) << flag;
