@@ -38,6 +38,10 @@ ABSL_FLAG(int, max_jobs, 16, "training, adaptation and world-model jobs queued o
 ABSL_FLAG(int, max_record_streams_per_peer, 32, "Record streams open at once from one client address");
 ABSL_FLAG(int, max_open_episodes_per_stream, 64,
           "episodes one Record stream may have started and not yet ended at once");
+ABSL_FLAG(int, keepalive_s, 60, "ping every connection this often (HTTP/2 keepalive)");
+ABSL_FLAG(int, keepalive_timeout_s, 20, "close a connection whose ping is unanswered this long, with its streams");
+ABSL_FLAG(int, keepalive_min_client_interval_s, 10,
+          "the shortest interval between a client's pings the server accepts (more often: too_many_pings)");
 ABSL_FLAG(int, max_read_seconds, 3600,
           "how long one ReadSteps stream may last; past it, DEADLINE_EXCEEDED with the start_index to read on from");
 ABSL_FLAG(std::string, backup_dir, "", "where OpsService.Backup writes its copies (empty: Backup is refused)");
@@ -172,6 +176,9 @@ int main(int argc, char** argv) {
   options.demonstrations.limits.image.max_side = absl::GetFlag(FLAGS_max_frame_side);
   options.demonstrations.max_record_streams = absl::GetFlag(FLAGS_max_record_streams);
   options.jobs.max_jobs = absl::GetFlag(FLAGS_max_jobs);
+  options.keepalive = absl::Seconds(absl::GetFlag(FLAGS_keepalive_s));
+  options.keepalive_timeout = absl::Seconds(absl::GetFlag(FLAGS_keepalive_timeout_s));
+  options.keepalive_min_client_interval = absl::Seconds(absl::GetFlag(FLAGS_keepalive_min_client_interval_s));
   options.demonstrations.max_record_streams_per_peer = absl::GetFlag(FLAGS_max_record_streams_per_peer);
   options.demonstrations.read_ahead_bytes_per_stream = absl::GetFlag(FLAGS_read_ahead_bytes);
   options.demonstrations.max_read_duration = absl::Seconds(absl::GetFlag(FLAGS_max_read_seconds));

@@ -102,6 +102,13 @@ absl::Status ServerOptions::Validate() const {
     return absl::InvalidArgumentError(absl::StrCat("--max_episode_steps: ", demonstrations.limits.max_episode_steps,
                                                    " is outside 1..", storage::kMaxStepIndex + 1));
   }
+  for (const auto& [flag, value] : {std::pair<const char*, absl::Duration>{"--keepalive_s", keepalive},
+                                    {"--keepalive_timeout_s", keepalive_timeout},
+                                    {"--keepalive_min_client_interval_s", keepalive_min_client_interval}}) {
+    if (value < absl::Seconds(1)) {
+      return absl::InvalidArgumentError(absl::StrCat(flag, ": ", absl::ToInt64Seconds(value), " must be >= 1"));
+    }
+  }
   if (demonstrations.max_read_duration < absl::Seconds(1)) {
     return absl::InvalidArgumentError(absl::StrCat("--max_read_seconds: ",
                                                    absl::ToInt64Seconds(demonstrations.max_read_duration),
@@ -266,6 +273,15 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
   // updates between two batches.
   builder.AddChannelArgument(GRPC_ARG_HTTP2_STREAM_LOOKAHEAD_BYTES, 8 << 20);
   builder.SetMaxSendMessageSize(options.max_message_bytes);
+  builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_TIME_MS, static_cast<int>(absl::ToInt64Milliseconds(options.keepalive)));
+  builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_TIMEOUT_MS,
+                             static_cast<int>(absl::ToInt64Milliseconds(options.keepalive_timeout)));
+  builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_PERMIT_WITHOUT_CALLS, 1);
+  // gRPC stops pinging after two pings without data by default: a link that
+  // dies during a quiet spell would never be found.
+  builder.AddChannelArgument(GRPC_ARG_HTTP2_MAX_PINGS_WITHOUT_DATA, 0);
+  builder.AddChannelArgument(GRPC_ARG_HTTP2_MIN_RECV_PING_INTERVAL_WITHOUT_DATA_MS,
+                             static_cast<int>(absl::ToInt64Milliseconds(options.keepalive_min_client_interval)));
   builder.RegisterService(server->demonstrations_.get());
   builder.RegisterService(server->training_.get());
   builder.RegisterService(server->models_.get());

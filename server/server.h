@@ -45,6 +45,17 @@ struct ServerOptions {
   std::string port_file;
   // How long shutdown waits for open streams to commit and close.
   absl::Duration shutdown_grace = absl::Seconds(10);
+  // HTTP/2 keepalive (--keepalive_s, --keepalive_timeout_s): the server
+  // pings every connection, busy or idle, this often, and closes one whose
+  // ping goes unanswered for the timeout, with its streams. A robot whose
+  // link died without a FIN or RST (out of radio range) holds its Record
+  // streams, and so its --max_record_streams_per_peer slots, no longer than
+  // the sum. Clients may ping as often as keepalive_min_client_interval
+  // (--keepalive_min_client_interval_s); faster pings get the connection
+  // closed (gRPC's too_many_pings).
+  absl::Duration keepalive = absl::Seconds(60);
+  absl::Duration keepalive_timeout = absl::Seconds(20);
+  absl::Duration keepalive_min_client_interval = absl::Seconds(10);
   service::DemonstrationServiceOptions demonstrations;
   int max_batch_ops = 512;
   // Training and adaptation jobs running at once, and the helper threads

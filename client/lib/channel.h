@@ -34,6 +34,14 @@ struct ChannelOptions {
   std::string token;
   // How long the GetServerInfo call may take, connecting included.
   absl::Duration timeout = absl::Seconds(10);
+  // HTTP/2 keepalive while a call is open: a ping this often, and the
+  // connection is given up (its calls fail UNAVAILABLE, a Recorder
+  // reconnects) when one goes unanswered for keepalive_timeout. Without it
+  // a link that dies silently leaves a stream waiting for acks until TCP
+  // gives up, many minutes later. The server accepts pings every 10 s by
+  // default (--keepalive_min_client_interval_s); 0 turns them off.
+  absl::Duration keepalive = absl::Seconds(20);
+  absl::Duration keepalive_timeout = absl::Seconds(10);
 };
 
 // A client's TLS files: the CA bundle that signed the server's certificate,

@@ -71,6 +71,8 @@ Recorder::Recorder(RecorderOptions options) : options_(std::move(options)) {
   ChannelOptions channel;
   channel.credentials = options_.credentials;
   channel.token = options_.token;
+  channel.keepalive = options_.keepalive;
+  channel.keepalive_timeout = options_.keepalive_timeout;
   channel_ = MakeChannel(options_.target, channel, args);
   stub_ = v1::DemonstrationService::NewStub(channel_);
 }

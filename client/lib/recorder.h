@@ -81,6 +81,11 @@ struct RecorderOptions {
   absl::Duration max_backoff = absl::Seconds(2);
   // Give up (fail with UNAVAILABLE) after this long without a working stream.
   absl::Duration reconnect_deadline = absl::Seconds(60);
+  // HTTP/2 keepalive on the stream (ChannelOptions): a link that dies
+  // silently is found within keepalive + keepalive_timeout, and the
+  // Recorder reconnects.
+  absl::Duration keepalive = absl::Seconds(20);
+  absl::Duration keepalive_timeout = absl::Seconds(10);
   // Empty path: messages are held in memory only.
   SpoolOptions spool;
   // Called for every ack with the episode's committed progress, on the

@@ -13,12 +13,14 @@
 #include <gtest/gtest.h>
 
 #include "absl/strings/str_cat.h"
+#include "client/lib/recorder.h"
 #include "client/lib/synthetic.h"
 #include "metaadapt/v1/ops.grpc.pb.h"
 #include "metaadapt/v1/training.grpc.pb.h"
 #include "tests/integration/integration_util.h"
 #include "tests/testing/server_process.h"
 #include "tests/testing/status_matchers.h"
+#include "tests/testing/tcp_proxy.h"
 
 namespace metaadapt::testing {
 namespace {
@@ -195,6 +197,87 @@ TEST_F(ReadDeadlineTest, AReaderThatStopsReadingIsCancelledAtTheDeadline) {
   EXPECT_LT(received, kSteps);
 }
 
+// Keepalive through a proxy that stops relaying without closing anything
+// (a link out of radio range). With the server pinging every second, it
+// closes the dead client's stream; with the server at its default (60 s)
+// and the Recorder pinging every second, the Recorder gives up the dead
+// connection and reconnects. Each side is tested with the other's pings
+// out of the way.
+class KeepaliveTest : public LiveServerTest {
+ protected:
+  explicit KeepaliveTest(std::vector<std::string> flags) : LiveServerTest("metaadapt-keepalive", std::move(flags)) {}
+  void SetUp() override {
+    LiveServerTest::SetUp();
+    ASSERT_TRUE(CreateTask(*demos_, "train", v1::SPLIT_TRAIN).ok());
+    ASSERT_OK_AND_ASSIGN(proxy_, TcpProxy::Start(server_->port()));
+  }
+  // Record streams open on the server (read over a direct connection).
+  int64_t OpenRecordStreams() {
+    auto ops = v1::OpsService::NewStub(channel_);
+    grpc::ClientContext context;
+    v1::GetMetricsResponse metrics;
+    EXPECT_TRUE(ops->GetMetrics(&context, v1::GetMetricsRequest(), &metrics).ok());
+    for (const v1::MethodMetrics& m : metrics.methods()) {
+      if (m.method() == "/metaadapt.v1.DemonstrationService/Record") return m.in_flight();
+    }
+    return 0;
+  }
+  int64_t Stored(const std::string& id) { return static_cast<int64_t>(ReadAll(*demos_, id).size()); }
+  std::unique_ptr<TcpProxy> proxy_;
+};
+
+class ServerKeepaliveTest : public KeepaliveTest {
+ protected:
+  ServerKeepaliveTest() : KeepaliveTest({"--keepalive_s=1", "--keepalive_timeout_s=1"}) {}
+};
+class ClientKeepaliveTest : public KeepaliveTest {
+ protected:
+  ClientKeepaliveTest() : KeepaliveTest({"--keepalive_min_client_interval_s=1"}) {}
+};
+
+TEST_F(ServerKeepaliveTest, TheServerClosesTheStreamOfAClientWhoseLinkDiedSilently) {
+  // A plain channel, without client keepalive: only the server's pings can
+  // find the dead link.
+  auto stub = MakeStub(proxy_->address());
+  grpc::ClientContext context;
+  auto stream = stub->Record(&context);
+  v1::RecordAck ack;
+  ASSERT_TRUE(stream->Write(StartRequest("silent", "train")) && stream->Read(&ack));
+  ASSERT_EQ(OpenRecordStreams(), 1);
+  proxy_->Freeze(true);
+  // Bounded: a ping every second, unanswered for one.
+  int64_t open = 1;
+  for (int i = 0; i < 100 && open != 0; ++i) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(50));
+    open = OpenRecordStreams();
+  }
+  EXPECT_EQ(open, 0);
+  context.TryCancel();
+  (void)stream->Finish();
+}
+
+TEST_F(ClientKeepaliveTest, ARecorderGivesUpADeadConnectionAndReconnects) {
+  client::RecorderOptions options;
+  options.target = proxy_->address();
+  options.keepalive = absl::Seconds(1);
+  options.keepalive_timeout = absl::Seconds(1);
+  ASSERT_OK_AND_ASSIGN(std::unique_ptr<client::Recorder> recorder, client::Recorder::Create(options));
+  ASSERT_OK(recorder->StartEpisode(StartRequest("resumed", "train").start()));
+  for (int i = 0; i < 20; ++i) ASSERT_OK(recorder->AddStep(FeatureStep("resumed", i)));
+  ASSERT_OK(recorder->Flush(absl::Seconds(20)));
+  proxy_->Freeze(true);
+  for (int i = 20; i < 40; ++i) ASSERT_OK(recorder->AddStep(FeatureStep("resumed", i)));
+  // Long enough for a ping and its timeout (2 s), and for the server's own.
+  std::this_thread::sleep_for(std::chrono::seconds(3));
+  proxy_->Freeze(false);
+  ASSERT_OK(recorder->EndEpisode("resumed"));
+  ASSERT_OK(recorder->Flush(absl::Seconds(20)));
+  // The frozen connection was given up, not resumed when relaying went on.
+  EXPECT_GE(recorder->reconnects(), 1);
+  EXPECT_EQ(Stored("resumed"), 40);
+  ASSERT_OK(recorder->Close());
+}
+
 TEST(LimitsTotalTest, StreamsBeyondMaxRecordStreamsAreRefused) {
   const std::string dir = MakeTempDir("metaadapt-limits-total");
   ServerProcess server(METAADAPT_SERVER_BINARY, dir + "/db.sqlite", {"--max_record_streams=1"});
@@ -289,7 +372,9 @@ TEST(LimitsTotalTest, ABadLimitStopsTheServerAtStartNamingTheFlag) {
            {"--max_record_streams_per_peer=-1", "--max_record_streams_per_peer: -1 must be >= 1"},
            {"--max_jobs=0", "--max_jobs: 0 must be >= 1"},
            {"--max_open_episodes_per_stream=0", "--max_open_episodes_per_stream: 0 must be >= 1"},
-           {"--max_read_seconds=0", "--max_read_seconds: 0 must be >= 1"}}) {
+           {"--max_read_seconds=0", "--max_read_seconds: 0 must be >= 1"},
+           {"--keepalive_s=0", "--keepalive_s: 0 must be >= 1"},
+           {"--keepalive_timeout_s=0", "--keepalive_timeout_s: 0 must be >= 1"}}) {
     ServerProcess server(METAADAPT_SERVER_BINARY, dir + "/db.sqlite", {flag});
     EXPECT_FALSE(server.Start().ok()) << flag;
     EXPECT_THAT(server.ReadLog(), HasSubstr(expected)) << flag;

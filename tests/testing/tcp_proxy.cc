@@ -107,10 +107,11 @@ void TcpProxy::Loop() {
   std::vector<Pair> pairs;
   int cuts_done = 0;
   while (!stop_.load()) {
+    const bool frozen = frozen_.load();
     std::vector<pollfd> fds;
     fds.push_back({listen_fd_, POLLIN, 0});
     fds.push_back({wake_fds_[0], POLLIN, 0});
-    for (const Pair& p : pairs) {
+    for (const Pair& p : frozen ? std::vector<Pair>() : pairs) {
       fds.push_back({p.a, POLLIN, 0});
       fds.push_back({p.b, POLLIN, 0});
     }
@@ -133,7 +134,7 @@ void TcpProxy::Loop() {
       continue;
     }
     std::vector<Pair> alive;
-    for (size_t i = 0; i < pairs.size(); ++i) {
+    for (size_t i = 0; !frozen && i < pairs.size(); ++i) {
       const pollfd& fa = fds[2 + 2 * i];
       const pollfd& fb = fds[3 + 2 * i];
       bool ok = true;
@@ -146,7 +147,7 @@ void TcpProxy::Loop() {
         Reset(pairs[i].b);
       }
     }
-    pairs.swap(alive);
+    if (!frozen) pairs.swap(alive);
     if (fds[0].revents & POLLIN) {
       const int client = ::accept(listen_fd_, nullptr, nullptr);
       if (client >= 0) {

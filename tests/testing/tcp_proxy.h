@@ -1,7 +1,9 @@
 // A loopback TCP proxy for tests: clients connect to port(), traffic is
 // relayed to 127.0.0.1:target_port, and CutAll() resets every relayed
 // connection at once, as a dropped network link would. New connections are
-// accepted afterwards, so a client can reconnect.
+// accepted afterwards, so a client can reconnect. Freeze(true) stops
+// relaying without closing anything, as a link that drops every packet
+// would (only keepalive pings can tell).
 //
 // Thread safety: CutAll and the accessors may be called from any thread;
 // one internal thread relays (poll loop).
@@ -29,6 +31,9 @@ class TcpProxy {
   // Also change where new connections go (after a server restart).
   void SetTarget(int target_port) { target_port_.store(target_port); }
   int connections_accepted() const { return accepted_.load(); }
+  // While frozen, no byte is relayed either way (connections are still
+  // accepted, and held); unfrozen, relaying goes on where it stopped.
+  void Freeze(bool frozen) { frozen_.store(frozen); }
 
  private:
   TcpProxy() = default;
@@ -38,6 +43,7 @@ class TcpProxy {
   int port_ = 0;
   std::atomic<int> target_port_{0};
   std::atomic<bool> stop_{false};
+  std::atomic<bool> frozen_{false};
   std::atomic<int> accepted_{0};
   std::atomic<int> cut_requests_{0};
   int wake_fds_[2] = {-1, -1};
