@@ -40,3 +40,13 @@ target_link_libraries(robot_bench PRIVATE metaadapt::robot metaadapt::testing me
 add_dependencies(robot_bench metaadapt-server)
 add_test(NAME robot_bench_smoke COMMAND robot_bench --smoke)
 set_tests_properties(robot_bench_smoke PROPERTIES TIMEOUT 120)
+
+# Load: 16 simulator-like clients for 60 s with readers and an Adapt job
+# running, against the clients alone in the same run (p50/p99 ack latency,
+# server memory). The smoke run checks correctness only: no error, every
+# step stored once, the job still running.
+add_executable(load_bench load_bench.cc)
+target_link_libraries(load_bench PRIVATE metaadapt::client_lib metaadapt::testing metaadapt::warnings)
+add_dependencies(load_bench metaadapt-server)
+add_test(NAME load_bench_smoke COMMAND load_bench --clients=4 --seconds=4 --check)
+set_tests_properties(load_bench_smoke PROPERTIES TIMEOUT 180)

@@ -9,6 +9,7 @@
 
 #include <algorithm>
 #include <chrono>
+#include <cmath>
 #include <cstdio>
 #include <optional>
 #include <string>
@@ -21,6 +22,14 @@ inline double Median(std::vector<double> values) {
   std::sort(values.begin(), values.end());
   const size_t n = values.size();
   return n % 2 == 1 ? values[n / 2] : 0.5 * (values[n / 2 - 1] + values[n / 2]);
+}
+
+// The q-quantile (0 < q <= 1) by the nearest-rank method; 0 if empty.
+inline double Percentile(std::vector<double> values, double q) {
+  if (values.empty()) return 0.0;
+  std::sort(values.begin(), values.end());
+  const size_t rank = std::clamp<size_t>(static_cast<size_t>(std::ceil(q * values.size())), 1, values.size());
+  return values[rank - 1];
 }
 
 inline double Seconds(std::chrono::steady_clock::duration d) {

@@ -70,12 +70,7 @@ using Clock = std::chrono::steady_clock;
 
 double Ms(Clock::duration d) { return std::chrono::duration<double, std::milli>(d).count(); }
 
-double Pct(std::vector<double> values, double q) {
-  if (values.empty()) return 0.0;
-  std::sort(values.begin(), values.end());
-  const size_t rank = std::clamp<size_t>(static_cast<size_t>(std::ceil(q * values.size())), 1, values.size());
-  return values[rank - 1];
-}
+double Pct(const std::vector<double>& values, double q) { return Percentile(values, q); }
 
 // ------------------------------------------------ 1. frame-to-action
 
