@@ -1,6 +1,8 @@
 #include "common/thread_pool.h"
 
 #include <pthread.h>
+#include <sys/resource.h>
+#include <unistd.h>
 
 #include <algorithm>
 #include <atomic>
@@ -8,11 +10,16 @@
 
 namespace metaadapt {
 
-ThreadPool::ThreadPool(int threads, std::string name) {
+ThreadPool::ThreadPool(int threads, std::string name, int nice) {
   threads = std::max(1, threads);
   workers_.reserve(threads);
   for (int i = 0; i < threads; ++i) {
-    workers_.emplace_back([this] { WorkerLoop(); });
+    workers_.emplace_back([this, nice] {
+      // On Linux, PRIO_PROCESS with a thread id sets that thread's nice
+      // value alone. Failure (a sandbox that forbids it) leaves the default.
+      if (nice != 0) (void)::setpriority(PRIO_PROCESS, static_cast<id_t>(::gettid()), nice);
+      WorkerLoop();
+    });
     pthread_setname_np(workers_.back().native_handle(), name.substr(0, 15).c_str());
   }
 }

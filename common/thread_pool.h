@@ -26,8 +26,11 @@ namespace metaadapt {
 
 class ThreadPool {
  public:
-  // threads >= 1 workers, named `name` (visible in top -H and gdb).
-  explicit ThreadPool(int threads, std::string name = "metaadapt-pool");
+  // threads >= 1 workers, named `name` (visible in top -H and gdb). nice:
+  // each worker's scheduling niceness (Linux sets it per thread; 0 leaves
+  // it as inherited, a positive value lets latency-bound threads go first,
+  // as batch work should).
+  explicit ThreadPool(int threads, std::string name = "metaadapt-pool", int nice = 0);
   ~ThreadPool();
   ThreadPool(const ThreadPool&) = delete;
   ThreadPool& operator=(const ThreadPool&) = delete;

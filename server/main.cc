@@ -34,6 +34,8 @@ ABSL_FLAG(std::string, metrics_listen, "",
 ABSL_FLAG(int64_t, max_episode_steps, int64_t{1} << 24, "steps one episode may hold (at most 16777216)");
 ABSL_FLAG(int, max_frame_side, 4096, "largest frame width or height accepted, checked from the header before decoding");
 ABSL_FLAG(int, max_record_streams, 256, "Record streams open at once");
+ABSL_FLAG(int, job_nice, 10,
+          "scheduling niceness of the job threads (0 to 19): batch work yields to ingest and acks");
 ABSL_FLAG(int, max_jobs, 16, "training, adaptation and world-model jobs queued or running at once");
 ABSL_FLAG(int, max_record_streams_per_peer, 32, "Record streams open at once from one client address");
 ABSL_FLAG(int, max_open_episodes_per_stream, 64,
@@ -176,6 +178,7 @@ int main(int argc, char** argv) {
   options.demonstrations.limits.image.max_side = absl::GetFlag(FLAGS_max_frame_side);
   options.demonstrations.max_record_streams = absl::GetFlag(FLAGS_max_record_streams);
   options.jobs.max_jobs = absl::GetFlag(FLAGS_max_jobs);
+  options.jobs.nice = absl::GetFlag(FLAGS_job_nice);
   options.keepalive = absl::Seconds(absl::GetFlag(FLAGS_keepalive_s));
   options.keepalive_timeout = absl::Seconds(absl::GetFlag(FLAGS_keepalive_timeout_s));
   options.keepalive_min_client_interval = absl::Seconds(absl::GetFlag(FLAGS_keepalive_min_client_interval_s));

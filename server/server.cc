@@ -141,6 +141,9 @@ absl::Status ServerOptions::Validate() const {
     return absl::InvalidArgumentError(
         absl::StrCat("--job_threads: ", jobs.compute_threads, " must be >= 0"));
   }
+  if (jobs.nice < 0 || jobs.nice > 19) {
+    return absl::InvalidArgumentError(absl::StrCat("--job_nice: ", jobs.nice, " is outside 0..19"));
+  }
   if (max_message_bytes < 1024) {
     return absl::InvalidArgumentError(
         absl::StrCat("--max_message_bytes: ", max_message_bytes, " is below the minimum of 1024"));

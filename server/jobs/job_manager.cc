@@ -52,9 +52,9 @@ const char* JobIdPrefix(v1::JobKind kind) {
 JobManager::JobManager(storage::Store* store, JobManagerOptions options)
     : store_(store), table_(store), options_(options) {
   if (options_.compute_threads > 0) {
-    compute_ = std::make_unique<ThreadPool>(options_.compute_threads, "job-compute");
+    compute_ = std::make_unique<ThreadPool>(options_.compute_threads, "job-compute", options_.nice);
   }
-  workers_ = std::make_unique<ThreadPool>(std::max(1, options_.workers), "job-worker");
+  workers_ = std::make_unique<ThreadPool>(std::max(1, options_.workers), "job-worker", options_.nice);
 }
 
 JobManager::~JobManager() { Shutdown(); }

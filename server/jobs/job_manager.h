@@ -65,6 +65,11 @@ struct JobManagerOptions {
   // Jobs queued or running at once (--max_jobs); one more is refused with
   // RESOURCE_EXHAUSTED naming the flag.
   int max_jobs = 16;
+  // Niceness of the job threads (--job_nice): training and adaptation are
+  // batch work, and on a machine they share with ingest they must not
+  // delay the acks robots wait for (load_bench: at nice 0, an Adapt job on
+  // 2 cores took p99 ack latency from 25 ms to over a second).
+  int nice = 10;
 };
 
 class JobManager {

@@ -70,7 +70,7 @@ absl::StatusOr<StatesTarget> ResolveStatesTarget(storage::Store& store, WorldMod
 }
 
 StateCache::StateCache(storage::Store* store, WorldModelStore* models)
-    : store_(store), states_(store), models_(models), background_(1, "metaadapt-states") {}
+    : store_(store), states_(store), models_(models), background_(1, "metaadapt-states", /*nice=*/10) {}
 
 StateCache::~StateCache() = default;  // background_'s destructor drains it
 

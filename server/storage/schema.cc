@@ -145,7 +145,18 @@ CREATE TABLE tokens(
 );
 )sql";
 
-constexpr std::array<const char*, 5> kMigrations = {kSchemaV1, kSchemaV2, kSchemaV3, kSchemaV4, kSchemaV5};
+// Version 6: the labelled steps of each episode, as a covering index
+// (expert_action in it, so that the count needs no row). Episode
+// listings and GetStats count them per episode and task; without it the
+// count reads every step row (a page each with a 64x64 frame): 0.6 to 1 s
+// on 100k steps, held as a read transaction that keeps the WAL from being
+// checkpointed, while the plain step count reads the primary key's index.
+constexpr char kSchemaV6[] = R"sql(
+CREATE INDEX steps_labelled ON steps(episode_id, expert_action) WHERE expert_action IS NOT NULL;
+)sql";
+
+constexpr std::array<const char*, 6> kMigrations = {kSchemaV1, kSchemaV2, kSchemaV3,
+                                                    kSchemaV4, kSchemaV5, kSchemaV6};
 
 }  // namespace
 

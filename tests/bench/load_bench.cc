@@ -13,6 +13,7 @@
 // once. Target: p99 under 50 ms with the load, memory flat.
 //
 //   load_bench [--clients=16] [--seconds=60] [--fps=50] [--readers=2] [--check]
+//              [--server_flag=--job_nice=0 ...]
 //
 // --check exits 1 on any error, a lost or doubled step, or an Adapt job that
 // did not keep running (never on a latency: ctest's smoke run uses it).
@@ -51,6 +52,7 @@ struct Flags {
   int readers = 2;
   int episode_steps = 1000;  // 20 s at 50 Hz, a car-racing episode
   bool check = false;
+  std::vector<std::string> server_flags;  // --server_flag=..., passed on
 };
 
 double Ms(Clock::duration d) { return std::chrono::duration<double, std::milli>(d).count(); }
@@ -276,7 +278,9 @@ v1::JobState JobState(v1::TrainingService::Stub& training, const std::string& id
 
 int Main(const Flags& f) {
   const std::string root = testing::MakeTempDir("metaadapt-load-bench");
-  testing::ServerProcess server(METAADAPT_SERVER_BINARY, root + "/db.sqlite", {"--job_threads=1"});
+  std::vector<std::string> server_flags = {"--job_threads=1"};
+  server_flags.insert(server_flags.end(), f.server_flags.begin(), f.server_flags.end());
+  testing::ServerProcess server(METAADAPT_SERVER_BINARY, root + "/db.sqlite", server_flags);
   if (!server.Start().ok()) {
     std::fprintf(stderr, "load_bench: the server did not start: %s\n", server.ReadLog().c_str());
     return 1;
@@ -407,10 +411,14 @@ int main(int argc, char** argv) {
       f.fps = std::atoi(a + 6);
     } else if (std::strncmp(a, "--readers=", 10) == 0) {
       f.readers = std::atoi(a + 10);
+    } else if (std::strncmp(a, "--server_flag=", 14) == 0) {
+      f.server_flags.emplace_back(a + 14);
     } else if (std::strcmp(a, "--check") == 0) {
       f.check = true;
     } else {
-      std::fprintf(stderr, "usage: load_bench [--clients=16] [--seconds=60] [--fps=50] [--readers=2] [--check]\n");
+      std::fprintf(stderr,
+                   "usage: load_bench [--clients=16] [--seconds=60] [--fps=50] [--readers=2] [--check] "
+                   "[--server_flag=FLAG ...]\n");
       return 2;
     }
   }

@@ -282,6 +282,29 @@ const std::vector<Seed>& Seeds() {
          EXPECT_EQ(query("SELECT revoke_time_ns FROM tokens WHERE id = '0123456789ab'"), 21);
          EXPECT_EQ(query("SELECT length(hash) FROM tokens WHERE name = 'seed-robot'"), 4);
        }},
+      // Version 6: labelled and unlabelled steps, counted through the
+      // partial index of labelled steps, which the count's plan must use
+      // (without it the count reads every step row, frames and all).
+      {[](Database& db) {
+         return db.Exec(
+             "INSERT INTO tasks(id, name, split, action_count, labels, create_time_ns) "
+             "VALUES(9, 'seed-labels', 1, 5, x'', 22);"
+             "INSERT INTO episodes(id, episode_key, task_id, trial, source, policy_version, "
+             "labels, start_time_ns) VALUES(12, 'seed-labels-episode', 9, 0, 1, 0, x'', 23);"
+             "INSERT INTO steps(episode_id, idx, timestamp_ns, expert_action, agent_action, "
+             "expert_in_control, content_hash, obs_kind, obs_width, obs_height, obs) VALUES"
+             "(12, 0, 1, 2, NULL, 0, 1, 2, 0, 0, x'00'), (12, 1, 2, NULL, 3, 0, 2, 2, 0, 0, x'00'),"
+             "(12, 2, 3, 0, NULL, 1, 3, 2, 0, 0, x'00');");
+       },
+       [](Database& db) {
+         constexpr char kCount[] =
+             "SELECT COUNT(*) FROM steps s WHERE s.episode_id = 12 AND s.expert_action IS NOT NULL";
+         EXPECT_EQ(db.QueryInt(kCount).value_or(-1000), 2);
+         ASSERT_OK_AND_ASSIGN(StatementLease plan, db.Prepare(absl::StrCat("EXPLAIN QUERY PLAN ", kCount)));
+         ASSERT_OK_AND_ASSIGN(bool row, plan->Step());
+         ASSERT_TRUE(row);
+         EXPECT_THAT(std::string(plan->ColumnText(3)), HasSubstr("USING COVERING INDEX steps_labelled"));
+       }},
   };
   return *seeds;
 }
