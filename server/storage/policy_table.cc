@@ -1,5 +1,6 @@
 #include "server/storage/policy_table.h"
 
+#include <cmath>
 #include <cstring>
 
 #include "absl/strings/str_cat.h"
@@ -125,6 +126,41 @@ absl::StatusOr<std::vector<v1::Policy>> PolicyTable::List(const std::string& tas
   return policies;
 }
 
+absl::StatusOr<ImportanceWeightsRecord> DecodeImportanceWeights(const std::string& task,
+                                                                const ImportanceWeightsColumns& columns) {
+  const std::string what = absl::StrCat("importance weights of task '", task, "'");
+  if (!v1::WeightSharing_IsValid(static_cast<int>(columns.sharing)) ||
+      columns.sharing == v1::WEIGHT_SHARING_UNSPECIFIED || columns.sharing != static_cast<int>(columns.sharing)) {
+    return absl::DataLossError(absl::StrCat(what, ": sharing ", columns.sharing, " is not a known value"));
+  }
+  ImportanceWeightsRecord w;
+  w.task = task;
+  w.sharing = static_cast<v1::WeightSharing>(columns.sharing);
+  ASSIGN_OR_RETURN(w.logit_keys, FromBlob<int64_t>(columns.logit_keys, what + ", logit_keys"));
+  ASSIGN_OR_RETURN(w.logits, FromBlob<float>(columns.logits, what + ", logits"));
+  ASSIGN_OR_RETURN(w.row_keys, FromBlob<int64_t>(columns.row_keys, what + ", row_keys"));
+  ASSIGN_OR_RETURN(w.row_logits, FromBlob<float>(columns.row_logits, what + ", row_logits"));
+  ASSIGN_OR_RETURN(w.row_weights, FromBlob<float>(columns.row_weights, what + ", row_weights"));
+  const size_t rows = w.row_keys.size();
+  if (w.row_logits.size() != rows || w.row_weights.size() != rows || w.logits.size() != w.logit_keys.size()) {
+    return absl::DataLossError(absl::StrCat(what, ": blobs of disagreeing lengths (", w.logit_keys.size(),
+                                            " logit keys, ", w.logits.size(), " logits, ", rows, " rows, ",
+                                            w.row_logits.size(), " row logits, ", w.row_weights.size(),
+                                            " row weights)"));
+  }
+  for (float p : w.logits) {
+    if (!std::isfinite(p)) return absl::DataLossError(absl::StrCat(what, ": a logit is not finite"));
+  }
+  for (size_t i = 0; i < rows; ++i) {
+    if (!std::isfinite(w.row_logits[i])) return absl::DataLossError(absl::StrCat(what, ": a row logit is not finite"));
+    if (!(w.row_weights[i] >= 0.0f && w.row_weights[i] <= 1.0f)) {
+      return absl::DataLossError(absl::StrCat(what, ": row ", i, "'s weight ", w.row_weights[i],
+                                              " is outside [0, 1]"));
+    }
+  }
+  return w;
+}
+
 absl::StatusOr<std::optional<ImportanceWeightsRecord>> PolicyTable::GetWeights(const std::string& task) {
   std::optional<ImportanceWeightsRecord> out;
   RETURN_IF_ERROR(Read([&](Database& db) -> absl::Status {
@@ -134,21 +170,17 @@ absl::StatusOr<std::optional<ImportanceWeightsRecord>> PolicyTable::GetWeights(c
     q->BindText(1, task);
     ASSIGN_OR_RETURN(bool found, q->Step());
     if (!found) return absl::OkStatus();
-    ImportanceWeightsRecord& w = out.emplace();
-    w.task = task;
+    ImportanceWeightsColumns columns;
+    columns.sharing = q->ColumnInt(2);
+    columns.logit_keys = q->ColumnBlob(3);
+    columns.logits = q->ColumnBlob(4);
+    columns.row_keys = q->ColumnBlob(5);
+    columns.row_logits = q->ColumnBlob(6);
+    columns.row_weights = q->ColumnBlob(7);
+    ASSIGN_OR_RETURN(ImportanceWeightsRecord w, DecodeImportanceWeights(task, columns));
     w.job_id = std::string(q->ColumnText(0));
     w.policy_version = q->ColumnInt(1);
-    w.sharing = static_cast<v1::WeightSharing>(q->ColumnInt(2));
-    w.logit_keys = FromBlob<int64_t>(q->ColumnBlob(3));
-    w.logits = FromBlob<float>(q->ColumnBlob(4));
-    w.row_keys = FromBlob<int64_t>(q->ColumnBlob(5));
-    w.row_logits = FromBlob<float>(q->ColumnBlob(6));
-    w.row_weights = FromBlob<float>(q->ColumnBlob(7));
-    const size_t rows = w.row_keys.size();
-    if (w.row_logits.size() != rows || w.row_weights.size() != rows || w.logits.size() != w.logit_keys.size()) {
-      return absl::DataLossError(absl::StrCat("importance weights of task '", task,
-                                              "': blobs of disagreeing lengths"));
-    }
+    out = std::move(w);
     return absl::OkStatus();
   }));
   return out;

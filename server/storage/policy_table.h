@@ -34,6 +34,20 @@ struct ImportanceWeightsRecord {
   std::vector<float> row_weights;   // P per row
 };
 
+// The stored columns of a task's importance weights.
+struct ImportanceWeightsColumns {
+  int64_t sharing = 0;
+  absl::string_view logit_keys, logits, row_keys, row_logits, row_weights;
+};
+
+// The columns decoded and checked: every blob a whole number of values, the
+// lengths agreeing (a logit per logit key, a logit and a weight per row),
+// `sharing` a known value, every logit finite and every weight in [0, 1].
+// DATA_LOSS naming the task and what is wrong. Fuzzed by
+// tests/fuzz/weights_blob_fuzz.cc.
+absl::StatusOr<ImportanceWeightsRecord> DecodeImportanceWeights(const std::string& task,
+                                                                const ImportanceWeightsColumns& columns);
+
 class PolicyTable : public Table {
  public:
   explicit PolicyTable(Store* store) : Table(store) {}

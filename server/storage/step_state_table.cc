@@ -68,7 +68,7 @@ absl::StatusOr<std::vector<CachedState>> StepStateTable::Read(int64_t version, i
       if (!more) break;
       CachedState& row = rows.emplace_back();
       row.index = q->ColumnInt(0);
-      row.state = FromBlob<float>(q->ColumnBlob(1));
+      ASSIGN_OR_RETURN(row.state, FromBlob<float>(q->ColumnBlob(1), "step_states.state"));
     }
     return absl::OkStatus();
   }));

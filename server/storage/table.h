@@ -17,6 +17,9 @@
 #include <vector>
 
 #include "absl/status/status.h"
+#include "absl/status/statusor.h"
+#include "absl/strings/str_cat.h"
+#include "absl/strings/string_view.h"
 #include "server/storage/sqlite.h"
 #include "server/storage/store.h"
 
@@ -50,8 +53,14 @@ template <typename T>
 absl::string_view AsBlob(const std::vector<T>& values) {
   return absl::string_view(reinterpret_cast<const char*>(values.data()), values.size() * sizeof(T));
 }
+// DATA_LOSS naming `what` if the blob is not a whole number of values (a
+// file damaged or written by something else): never a silent truncation.
 template <typename T>
-std::vector<T> FromBlob(absl::string_view blob) {
+absl::StatusOr<std::vector<T>> FromBlob(absl::string_view blob, absl::string_view what) {
+  if (blob.size() % sizeof(T) != 0) {
+    return absl::DataLossError(absl::StrCat(what, ": a blob of ", blob.size(), " bytes is not a whole number of ",
+                                            sizeof(T), "-byte values"));
+  }
   std::vector<T> values(blob.size() / sizeof(T));
   if (!values.empty()) std::memcpy(values.data(), blob.data(), values.size() * sizeof(T));
   return values;
