@@ -188,6 +188,12 @@ absl::StatusOr<ImageShape> ValidatePng(const v1::EncodedImage& image, const Imag
   if (int e = spng_decode_image(ctx.get(), decoded.data(), size, SPNG_FMT_PNG, 0); e != 0) {
     return failed(e);
   }
+  // And the chunks after the image data, through IEND: libspng stops at the
+  // end of the pixels, while OpenCV's libpng (which decodes stored frames
+  // for training and for clients) reads to the end and refuses a damaged
+  // trailing chunk, so a frame accepted here could not be read back
+  // (image_fuzz found one; tests/fuzz/corpus/image_fuzz/png-corrupt-after-idat).
+  if (int e = spng_decode_chunks(ctx.get()); e != 0) return failed(e);
   if (static_cast<int>(ihdr.width) != header.width || static_cast<int>(ihdr.height) != header.height) {
     return absl::InvalidArgumentError(absl::StrCat(
         "observation.image.data: the PNG header declares ", header.width, "x", header.height,

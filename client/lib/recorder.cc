@@ -252,6 +252,10 @@ grpc::Status Recorder::RunStream() {
   grpc::ClientContext context;
   std::unique_ptr<grpc::ClientReaderWriter<v1::RecordRequest, v1::RecordAck>> stream =
       stub_->Record(&context);
+  {
+    absl::MutexLock lock(&mu_);
+    active_context_ = &context;
+  }
   std::thread reader([&] {
     v1::RecordAck ack;
     while (stream->Read(&ack)) HandleAck(ack);
@@ -386,6 +390,10 @@ grpc::Status Recorder::RunStream() {
   }
   reader.join();
   grpc::Status status = stream->Finish();
+  {
+    absl::MutexLock lock(&mu_);
+    active_context_ = nullptr;
+  }
   if (!spool_error.ok()) return spool_error;  // not retried: the spool is unreadable
   if (clean_close) return status;
   return status.ok() ? grpc::Status(grpc::StatusCode::UNAVAILABLE, "stream ended early") : status;
@@ -438,6 +446,7 @@ void Recorder::Run() {
   }
   absl::MutexLock lock(&mu_);
   stopped_ = true;
+  worker_done_ = true;
 }
 
 absl::Status Recorder::Flush(absl::Duration timeout) {
@@ -456,6 +465,7 @@ absl::Status Recorder::Flush(absl::Duration timeout) {
 }
 
 absl::Status Recorder::Close(absl::Duration timeout) {
+  const absl::Time deadline = absl::Now() + timeout;
   absl::Status flushed = Flush(timeout);
   {
     absl::MutexLock lock(&mu_);
@@ -466,6 +476,20 @@ absl::Status Recorder::Close(absl::Duration timeout) {
     // Wake a stream blocked in Await and cut it.
     absl::MutexLock lock(&mu_);
     stream_broken_ = true;
+    if (active_context_ != nullptr) active_context_->TryCancel();
+  }
+  {
+    // Everything is acked: the stream ends when the server sends its
+    // status. One that does not (a link gone silent after the last ack, a
+    // server that never finishes) is cancelled at the deadline, and the
+    // worker then stops: nothing acked is lost by it.
+    absl::MutexLock lock(&mu_);
+    auto done = [this]() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu_) { return worker_done_; };
+    if (worker_.joinable() && !mu_.AwaitWithDeadline(absl::Condition(&done), std::max(deadline, absl::Now() + absl::Seconds(1)))) {
+      stopped_ = true;
+      stream_broken_ = true;
+      if (active_context_ != nullptr) active_context_->TryCancel();
+    }
   }
   if (worker_.joinable()) worker_.join();
   return flushed;

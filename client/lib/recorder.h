@@ -124,7 +124,9 @@ class Recorder {
   // Waits until everything queued is committed. DEADLINE_EXCEEDED on
   // timeout; the recording's error if it failed.
   absl::Status Flush(absl::Duration timeout);
-  // Flush, then close the stream. Further calls fail.
+  // Flush, then close the stream; returns within about `timeout` whatever
+  // the server or the link does: a stream whose end has not come by then
+  // (everything acked, but no status) is cancelled. Further calls fail.
   absl::Status Close(absl::Duration timeout = absl::Seconds(30));
 
   EpisodeProgress Progress(const std::string& episode_id) const;
@@ -196,6 +198,10 @@ class Recorder {
   bool closing_ ABSL_GUARDED_BY(mu_) = false;
   bool urgent_ ABSL_GUARDED_BY(mu_) = false;  // send without lingering
   bool stopped_ ABSL_GUARDED_BY(mu_) = false;
+  bool worker_done_ ABSL_GUARDED_BY(mu_) = false;  // Run has returned
+  // The current stream's context, so that Close can cancel a stream whose
+  // end the server does not send (null between streams).
+  grpc::ClientContext* active_context_ ABSL_GUARDED_BY(mu_) = nullptr;
   absl::Status error_ ABSL_GUARDED_BY(mu_);
   int reconnects_ ABSL_GUARDED_BY(mu_) = 0;
   // Acks that moved an episode's committed progress on, since Create: a

@@ -93,6 +93,19 @@ TEST(ObservationTest, EncodedPngStoresRedAsRedForOtherDecoders) {
   EXPECT_EQ(bgr.at<cv::Vec3b>(0, 0), cv::Vec3b(0, 0, 255));  // B, G, R
 }
 
+// The pixels decode, but the chunk after them is damaged: OpenCV's libpng,
+// which reads stored frames back for training and for clients, refuses the
+// file, so validation must too (found by tests/fuzz/image_fuzz).
+TEST(ObservationTest, APngWhoseTrailingChunkIsDamagedIsRefusedAsItCouldNotBeReadBack) {
+  ASSERT_OK_AND_ASSIGN(std::string png, EncodePngRgb(TestRgb(5, 4)));
+  ASSERT_EQ(png.substr(png.size() - 8, 4), "IEND");
+  png.replace(png.size() - 8, 4, "\xb8\xba\xb1\xbb");  // not a chunk type
+  const v1::EncodedImage image = Image(v1::IMAGE_ENCODING_PNG, png);
+  EXPECT_FALSE(DecodeImageRgb(image).ok());
+  EXPECT_THAT(ValidateImage(image), StatusIs(absl::StatusCode::kInvalidArgument,
+                                             HasSubstr("observation.image.data: does not decode as PNG")));
+}
+
 TEST(ObservationTest, ValidPngReportsItsShape) {
   ASSERT_OK_AND_ASSIGN(const ImageShape shape,
                        ValidateImage(Image(v1::IMAGE_ENCODING_PNG, TestPng(17, 9), 17, 9)));

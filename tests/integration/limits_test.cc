@@ -7,6 +7,7 @@
 // and what was stored before stays; a bad limit stops the server at start,
 // naming the flag.
 #include <filesystem>
+#include <future>
 #include <thread>
 
 #include <gmock/gmock.h>
@@ -276,6 +277,29 @@ TEST_F(ClientKeepaliveTest, ARecorderGivesUpADeadConnectionAndReconnects) {
   EXPECT_GE(recorder->reconnects(), 1);
   EXPECT_EQ(Stored("resumed"), 40);
   ASSERT_OK(recorder->Close());
+}
+
+// Everything acked, then the link goes silent before the server's status
+// arrives (no keepalive to notice): Close returns at its timeout instead of
+// waiting for a status that cannot come. Found by load_bench, where a
+// Close waited for minutes.
+TEST_F(ClientKeepaliveTest, CloseReturnsAtItsTimeoutWhenTheStreamsEndNeverComes) {
+  client::RecorderOptions options;
+  options.target = proxy_->address();
+  options.keepalive = absl::ZeroDuration();
+  ASSERT_OK_AND_ASSIGN(std::unique_ptr<client::Recorder> recorder, client::Recorder::Create(options));
+  ASSERT_OK(recorder->StartEpisode(StartRequest("quiet", "train").start()));
+  for (int i = 0; i < 10; ++i) ASSERT_OK(recorder->AddStep(FeatureStep("quiet", i)));
+  ASSERT_OK(recorder->EndEpisode("quiet"));
+  ASSERT_OK(recorder->Flush(absl::Seconds(20)));
+  proxy_->Freeze(true);
+  std::future<absl::Status> closed =
+      std::async(std::launch::async, [&] { return recorder->Close(absl::Seconds(1)); });
+  const bool returned = closed.wait_for(std::chrono::seconds(10)) == std::future_status::ready;
+  proxy_->Freeze(false);  // lets a Close that hung finish, so that the test ends either way
+  EXPECT_TRUE(returned) << "Close(1 s) did not return within 10 s";
+  EXPECT_OK(closed.get());  // everything was acked
+  EXPECT_EQ(Stored("quiet"), 10);
 }
 
 TEST(LimitsTotalTest, StreamsBeyondMaxRecordStreamsAreRefused) {
