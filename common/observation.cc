@@ -10,6 +10,7 @@
 #include <opencv2/imgproc.hpp>
 
 #include "absl/strings/str_cat.h"
+#include "absl/strings/string_view.h"
 #include "common/status.h"
 
 namespace metaadapt {
@@ -194,6 +195,12 @@ absl::StatusOr<ImageShape> ValidatePng(const v1::EncodedImage& image, const Imag
   // trailing chunk, so a frame accepted here could not be read back
   // (image_fuzz found one; tests/fuzz/corpus/image_fuzz/png-corrupt-after-idat).
   if (int e = spng_decode_chunks(ctx.get()); e != 0) return failed(e);
+  // libspng takes an IEND whose CRC is cut off; libpng needs all of it. IEND
+  // carries no data, so its CRC is always AE 42 60 82.
+  if (absl::string_view(data).find(absl::string_view("IEND\xae\x42\x60\x82", 8)) == absl::string_view::npos) {
+    return absl::InvalidArgumentError(
+        "observation.image.data: does not decode as PNG (no complete IEND chunk: the file is cut short)");
+  }
   if (static_cast<int>(ihdr.width) != header.width || static_cast<int>(ihdr.height) != header.height) {
     return absl::InvalidArgumentError(absl::StrCat(
         "observation.image.data: the PNG header declares ", header.width, "x", header.height,

@@ -106,6 +106,15 @@ TEST(ObservationTest, APngWhoseTrailingChunkIsDamagedIsRefusedAsItCouldNotBeRead
                                              HasSubstr("observation.image.data: does not decode as PNG")));
 }
 
+// Cut inside IEND's CRC: libspng takes it, libpng does not (image_fuzz).
+TEST(ObservationTest, APngCutShortInItsLastChunkIsRefused) {
+  ASSERT_OK_AND_ASSIGN(std::string png, EncodePngRgb(TestRgb(5, 4)));
+  png.resize(png.size() - 3);
+  const v1::EncodedImage image = Image(v1::IMAGE_ENCODING_PNG, png);
+  EXPECT_FALSE(DecodeImageRgb(image).ok());
+  EXPECT_THAT(ValidateImage(image), StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("cut short")));
+}
+
 TEST(ObservationTest, ValidPngReportsItsShape) {
   ASSERT_OK_AND_ASSIGN(const ImageShape shape,
                        ValidateImage(Image(v1::IMAGE_ENCODING_PNG, TestPng(17, 9), 17, 9)));
