@@ -5,3 +5,8 @@ cd "$(dirname "$0")/.."
 deploy/install_deps.sh
 deploy/build.sh release
 ctest --test-dir build/release --output-on-failure -j "${METAADAPT_JOBS:-2}" --timeout 600
+# The fuzz targets under libFuzzer with ASan and UBSan (clang-14, build/fuzz):
+# the kept inputs, then a fixed-seed run of each. METAADAPT_SKIP_FUZZ=1 skips.
+if [ "${METAADAPT_SKIP_FUZZ:-0}" != 1 ]; then
+  deploy/fuzz.sh
+fi
