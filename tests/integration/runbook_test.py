@@ -39,7 +39,7 @@ BEGIN, END = "<!-- runbook:begin -->", "<!-- runbook:end -->"
 # rates and means (a double that happens to be whole prints as an integer,
 # so fractional masking alone would not catch it), ids, versions, secrets.
 MASKED_KEYS = re.compile(
-    r'"(\w*(?:Time|TimeNs|Ns|Bytes|Seconds|SecondsLeft|Version)|\w*Per[A-Z]\w*|mean\w*|version|jobId|tokenId|bearer|'
+    r'"(\w*(?:Time|TimeNs|Ns|Bytes|Seconds|SecondsLeft|Version)|\w*Per[A-Z]\w*|mean\w*|version|bytes|jobId|tokenId|bearer|'
     r'iteration|effectiveSampleSize|pages|\w*Transactions\w*)": ("(?:[^"\\]|\\.)*"|-?[0-9][0-9.eE+-]*)')
 # Values in free text.
 MASKS = [
