@@ -71,4 +71,16 @@ int SyntheticRuleLabel(int rule, const std::vector<float>& x, int actions) {
   return best;
 }
 
+v1::Step SyntheticRuleStep(const std::string& episode_id, int64_t index, int rule, std::mt19937& rng, int dim) {
+  std::normal_distribution<float> n(0, 1);
+  std::vector<float> x(dim);
+  for (float& v : x) v = n(rng);
+  v1::Step step;
+  step.set_episode_id(episode_id);
+  step.set_index(index);
+  step.mutable_observation()->mutable_features()->mutable_values()->Assign(x.begin(), x.end());
+  step.set_expert_action(SyntheticRuleLabel(rule, x));
+  return step;
+}
+
 }  // namespace metaadapt::client

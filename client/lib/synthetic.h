@@ -6,6 +6,7 @@
 #define METAADAPT_CLIENT_LIB_SYNTHETIC_H_
 
 #include <cstdint>
+#include <random>
 #include <string>
 #include <vector>
 
@@ -31,6 +32,10 @@ v1::Step SyntheticPngStep(const std::string& episode_id, uint64_t seed, int64_t 
 // matrix (seeded by the rule). Rules overlap in their inputs and differ in
 // their labels: tasks made from different rules look alike and disagree.
 int SyntheticRuleLabel(int rule, const std::vector<float>& x, int actions = 5);
+
+// A ready-to-send feature step for such a task: x of `dim` standard normal
+// values drawn from rng, labelled by rule `rule`.
+v1::Step SyntheticRuleStep(const std::string& episode_id, int64_t index, int rule, std::mt19937& rng, int dim = 8);
 
 }  // namespace metaadapt::client
 

@@ -225,7 +225,6 @@ absl::Status AdaptDemo(const Target& target) {
   options.token = target.channel.token;
   ASSIGN_OR_RETURN(std::unique_ptr<client::Recorder> recorder, client::Recorder::Create(options));
   std::mt19937 rng(42);
-  std::normal_distribution<float> n(0, 1);
   auto record = [&](const std::string& task, int rule, int steps) -> absl::Status {
     v1::EpisodeStart start;
     start.set_episode_id(task + "-ep");
@@ -233,14 +232,7 @@ absl::Status AdaptDemo(const Target& target) {
     start.set_source(v1::SOURCE_EXPERT);
     RETURN_IF_ERROR(recorder->StartEpisode(start));
     for (int i = 0; i < steps; ++i) {
-      std::vector<float> x(8);
-      for (float& v : x) v = n(rng);
-      v1::Step step;
-      step.set_episode_id(start.episode_id());
-      step.set_index(i);
-      for (float v : x) step.mutable_observation()->mutable_features()->add_values(v);
-      step.set_expert_action(client::SyntheticRuleLabel(rule, x));
-      RETURN_IF_ERROR(recorder->AddStep(std::move(step)));
+      RETURN_IF_ERROR(recorder->AddStep(client::SyntheticRuleStep(start.episode_id(), i, rule, rng)));
     }
     return recorder->EndEpisode(start.episode_id());
   };

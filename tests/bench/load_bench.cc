@@ -214,23 +214,13 @@ std::string StartAdapt(const std::string& address) {
   options.target = address;
   auto recorder = client::Recorder::Create(options).value();
   std::mt19937 rng(42);
-  std::normal_distribution<float> n(0, 1);
   auto record = [&](const std::string& task, int rule, int steps) {
     v1::EpisodeStart start;
     start.set_episode_id(task + "-ep");
     start.set_task(task);
     start.set_source(v1::SOURCE_EXPERT);
     (void)recorder->StartEpisode(start);
-    for (int i = 0; i < steps; ++i) {
-      std::vector<float> x(8);
-      for (float& v : x) v = n(rng);
-      v1::Step step;
-      step.set_episode_id(start.episode_id());
-      step.set_index(i);
-      for (float v : x) step.mutable_observation()->mutable_features()->add_values(v);
-      step.set_expert_action(client::SyntheticRuleLabel(rule, x));
-      (void)recorder->AddStep(std::move(step));
-    }
+    for (int i = 0; i < steps; ++i) (void)recorder->AddStep(client::SyntheticRuleStep(start.episode_id(), i, rule, rng));
     (void)recorder->EndEpisode(start.episode_id());
   };
   record("rule-0", 0, 2000);

@@ -28,6 +28,19 @@ namespace {
 
 using ::testing::HasSubstr;
 
+// Calls of DemonstrationService/`method` open on the server now (its
+// metrics, read over `channel`).
+int64_t InFlight(const std::shared_ptr<grpc::Channel>& channel, const std::string& method) {
+  auto ops = v1::OpsService::NewStub(channel);
+  grpc::ClientContext context;
+  v1::GetMetricsResponse metrics;
+  EXPECT_TRUE(ops->GetMetrics(&context, v1::GetMetricsRequest(), &metrics).ok());
+  for (const v1::MethodMetrics& m : metrics.methods()) {
+    if (m.method() == "/metaadapt.v1.DemonstrationService/" + method) return m.in_flight();
+  }
+  return 0;
+}
+
 class LimitsTest : public LiveServerTest {
  protected:
   LimitsTest()
@@ -126,16 +139,7 @@ class ReadDeadlineTest : public LiveServerTest {
     requests.push_back(EndRequest("big", kSteps));
     ASSERT_TRUE(RunStream(*demos_, requests, 60).status.ok());
   }
-  int64_t InFlightReads() {
-    auto ops = v1::OpsService::NewStub(channel_);
-    grpc::ClientContext context;
-    v1::GetMetricsResponse metrics;
-    EXPECT_TRUE(ops->GetMetrics(&context, v1::GetMetricsRequest(), &metrics).ok());
-    for (const v1::MethodMetrics& m : metrics.methods()) {
-      if (m.method() == "/metaadapt.v1.DemonstrationService/ReadSteps") return m.in_flight();
-    }
-    return 0;
-  }
+  int64_t InFlightReads() { return InFlight(channel_, "ReadSteps"); }
   // No BDP probing: the flow-control window stays at 64 KiB, so the server
   // is at most a few steps ahead of what the test has read (otherwise the
   // whole episode would sit in the client's buffers within the second).
@@ -213,16 +217,7 @@ class KeepaliveTest : public LiveServerTest {
     ASSERT_OK_AND_ASSIGN(proxy_, TcpProxy::Start(server_->port()));
   }
   // Record streams open on the server (read over a direct connection).
-  int64_t OpenRecordStreams() {
-    auto ops = v1::OpsService::NewStub(channel_);
-    grpc::ClientContext context;
-    v1::GetMetricsResponse metrics;
-    EXPECT_TRUE(ops->GetMetrics(&context, v1::GetMetricsRequest(), &metrics).ok());
-    for (const v1::MethodMetrics& m : metrics.methods()) {
-      if (m.method() == "/metaadapt.v1.DemonstrationService/Record") return m.in_flight();
-    }
-    return 0;
-  }
+  int64_t OpenRecordStreams() { return InFlight(channel_, "Record"); }
   int64_t Stored(const std::string& id) { return static_cast<int64_t>(ReadAll(*demos_, id).size()); }
   std::unique_ptr<TcpProxy> proxy_;
 };
