@@ -288,7 +288,14 @@ int Main(const Flags& f) {
   if (baseline.episodes.empty()) return 1;
 
   const std::string job = StartAdapt(server.address());
-  const bool adapt_started = !job.empty() && JobState(*training, job) == v1::JOB_STATE_RUNNING;
+  // A job is queued until a worker takes it (at nice 10, a moment later on
+  // a busy machine): wait for it to run, bounded.
+  v1::JobState state = job.empty() ? v1::JOB_STATE_UNSPECIFIED : JobState(*training, job);
+  for (int i = 0; i < 200 && state == v1::JOB_STATE_QUEUED; ++i) {
+    std::this_thread::sleep_for(std::chrono::milliseconds(25));
+    state = JobState(*training, job);
+  }
+  const bool adapt_started = state == v1::JOB_STATE_RUNNING;
   if (!adapt_started) std::fprintf(stderr, "load_bench: the Adapt job did not start; the server's log:\n%s\n", server.ReadLog().c_str());
   std::atomic<bool> stop{false};
   std::atomic<int> reader_errors{0};
