@@ -27,7 +27,8 @@
 // task's data always gives the same bytes: export, import into another
 // server, export again gives an identical folder.
 //
-// Import validates the whole folder before it writes anything, creates the
+// Import validates the whole folder (all but the frames' contents, which
+// the server checks as they arrive) before it writes anything, creates the
 // task if it is missing (and refuses one whose split or action count
 // differ), then records each episode through a Recorder: an interrupted
 // import run again resumes, and episodes already stored whole are skipped.
