@@ -4,7 +4,9 @@
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
 
+#include <atomic>
 #include <filesystem>
+#include <mutex>
 #include <thread>
 
 #include <google/protobuf/descriptor.pb.h>
@@ -13,12 +15,16 @@
 #include <opencv2/imgproc.hpp>
 
 #include "absl/strings/match.h"
+#include "absl/strings/str_cat.h"
+#include "absl/synchronization/mutex.h"
 #include "client/lib/recorder.h"
 #include "client/lib/synthetic.h"
+#include "common/grpc_status.h"
 #include "common/observation.h"
 #include "grpc/health/v1/health.grpc.pb.h"
 #include "grpc/reflection/v1/reflection.grpc.pb.h"
 #include "grpc/reflection/v1alpha/reflection.grpc.pb.h"
+#include "metaadapt/v1/ops.grpc.pb.h"
 #include "tests/integration/integration_util.h"
 #include "tests/testing/server_process.h"
 #include "tests/testing/status_matchers.h"
@@ -479,6 +485,103 @@ TEST_F(RecordTest, ListEpisodesFiltersByTaskAndCounts) {
   request.set_task("nope");
   EXPECT_THAT(demos_->ListEpisodes(&unknown_context, request, &response),
               StatusIs(absl::StatusCode::kNotFound, HasSubstr("nope")));
+}
+
+// Many streams at once, each on its own connection, each ending with the
+// client's half-close: every one must get its status, and the server must
+// count none open afterwards. Two ways to close: at once after the last
+// write (the half-close arrives while requests are still in flight and the
+// server's read may be paused), and after every ack (as the Recorder does).
+// Once under load a stream was seen that the server never finished after
+// the half-close; this is the bounded, in-suite form of that load.
+TEST_F(RecordTest, ConcurrentStreamsAllFinishAfterTheClientsHalfClose) {
+  constexpr int kClients = 16;
+  constexpr int kRounds = 12;
+  constexpr int kSteps = 24;
+  std::atomic<int> finished_ok{0};
+  std::mutex failures_mu;
+  std::vector<std::string> failures;
+  std::vector<std::thread> clients;
+  for (int c = 0; c < kClients; ++c) {
+    clients.emplace_back([&, c] {
+      grpc::ChannelArguments args;
+      args.SetInt("metaadapt.test.connection", c);  // a connection of its own
+      auto stub = v1::DemonstrationService::NewStub(
+          grpc::CreateCustomChannel(server_->address(), grpc::InsecureChannelCredentials(), args));
+      for (int round = 0; round < kRounds; ++round) {
+        const std::string id = absl::StrCat("c", c, "-r", round);
+        std::vector<v1::RecordRequest> requests = {StartRequest(id, "train")};
+        for (int i = 0; i < kSteps; ++i) requests.push_back(AsRequest(FeatureStep(id, i)));
+        requests.push_back(EndRequest(id, kSteps));
+        grpc::ClientContext context;
+        context.set_deadline(In(30));
+        auto stream = stub->Record(&context);
+        std::vector<v1::RecordAck> acks;
+        std::string failure;
+        if (round % 2 == 0) {
+          for (const v1::RecordRequest& r : requests) {
+            if (!stream->Write(r)) break;
+          }
+          stream->WritesDone();
+          v1::RecordAck ack;
+          while (stream->Read(&ack)) acks.push_back(ack);
+        } else {
+          // Half-close only once the end is acked, reading on another thread.
+          absl::Mutex mu;
+          bool ended = false, gone = false;
+          std::thread reader([&] {
+            v1::RecordAck ack;
+            while (stream->Read(&ack)) {
+              absl::MutexLock lock(&mu);
+              acks.push_back(ack);
+              if (ack.ended()) ended = true;
+            }
+            absl::MutexLock lock(&mu);
+            gone = true;
+          });
+          for (const v1::RecordRequest& r : requests) {
+            if (!stream->Write(r)) break;
+          }
+          {
+            absl::MutexLock lock(&mu);
+            mu.AwaitWithTimeout(absl::Condition(+[](bool* b) { return *b; }, &ended), absl::Seconds(20));
+            if (!ended) failure = "the end was not acked within 20 s";
+          }
+          stream->WritesDone();
+          reader.join();
+          (void)gone;
+        }
+        const grpc::Status status = stream->Finish();
+        if (!status.ok()) {
+          failure = absl::StrCat("status ", static_cast<int>(status.error_code()), ": ", status.error_message());
+        } else if (CommittedSteps(acks, id) != kSteps || acks.empty() || !acks.back().ended()) {
+          failure = absl::StrCat("acks say ", CommittedSteps(acks, id), " steps committed");
+        }
+        if (failure.empty()) {
+          finished_ok.fetch_add(1);
+        } else {
+          std::lock_guard<std::mutex> lock(failures_mu);
+          failures.push_back(absl::StrCat(id, ": ", failure));
+        }
+      }
+    });
+  }
+  for (std::thread& t : clients) t.join();
+  EXPECT_THAT(failures, ::testing::IsEmpty());
+  EXPECT_EQ(finished_ok.load(), kClients * kRounds);
+
+  // The server unregisters a stream just after its status goes out.
+  auto ops = v1::OpsService::NewStub(channel_);
+  int64_t open = -1;
+  for (int attempt = 0; attempt < 100 && open != 0; ++attempt) {
+    grpc::ClientContext context;
+    context.set_deadline(In(10));
+    v1::GetMetricsResponse metrics;
+    ASSERT_OK(FromGrpcStatus(ops->GetMetrics(&context, v1::GetMetricsRequest(), &metrics)));
+    open = metrics.open_record_streams();
+    if (open != 0) std::this_thread::sleep_for(std::chrono::milliseconds(50));
+  }
+  EXPECT_EQ(open, 0) << "streams the server still counts open";
 }
 
 }  // namespace
