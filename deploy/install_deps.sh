@@ -14,6 +14,17 @@ packages=(
   python3-protobuf python3-grpcio python3-prometheus-client python3-yaml binutils
 )
 
+# METAADAPT_DEPS=server: only what building metaadapt-server needs (the
+# container's build stage): no test, fuzz, benchmark or plotting packages.
+if [ "${METAADAPT_DEPS:-all}" = server ]; then
+  packages=(
+    build-essential cmake pkg-config
+    libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler grpc-proto
+    libeigen3-dev libopencv-dev libabsl-dev libsqlite3-dev libspng-dev libssl-dev
+    libcpp-httplib-dev nlohmann-json3-dev
+  )
+fi
+
 missing=()
 for p in "${packages[@]}"; do
   if ! dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed"; then
