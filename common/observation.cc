@@ -329,7 +329,9 @@ absl::Status ValidateFeatures(const v1::FeatureVector& features) {
 std::string PackFeatures(std::span<const float> values) {
   static_assert(sizeof(float) == 4);
   std::string blob(values.size() * 4, '\0');
-  std::memcpy(blob.data(), values.data(), blob.size());  // little-endian hosts only
+  // An empty span may have a null data(), which memcpy must not be given
+  // even for 0 bytes (UBSan: nonnull argument).
+  if (!blob.empty()) std::memcpy(blob.data(), values.data(), blob.size());  // little-endian hosts only
   return blob;
 }
 
@@ -339,7 +341,7 @@ absl::StatusOr<std::vector<float>> UnpackFeatures(absl::string_view blob) {
         absl::StrCat("feature blob of ", blob.size(), " bytes is not a whole number of floats"));
   }
   std::vector<float> values(blob.size() / 4);
-  std::memcpy(values.data(), blob.data(), blob.size());
+  if (!values.empty()) std::memcpy(values.data(), blob.data(), blob.size());  // as in PackFeatures
   return values;
 }
 

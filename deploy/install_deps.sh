@@ -12,6 +12,7 @@ packages=(
   clang-14
   python3-matplotlib
   python3-protobuf python3-grpcio python3-prometheus-client python3-yaml binutils
+  dpkg-dev
 )
 
 # METAADAPT_DEPS=server: only what building metaadapt-server needs (the

@@ -85,8 +85,22 @@ tests=(sqlite_test schema_test store_test record_session_test server_test traini
 cmake --preset tsan > /dev/null
 cmake --build build/tsan -j "$jobs" --target "${tests[@]}"
 export LD_LIBRARY_PATH="$prefix/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
-# Any report fails the test; tests/tsan.supp lists what is suppressed and why.
-export TSAN_OPTIONS="halt_on_error=1:second_deadlock_stack=1:history_size=4:suppressions=$root/tests/tsan.supp"
+# Any report fails the test; tests/sanitizers/tsan.supp lists what is suppressed and why.
+export TSAN_OPTIONS="halt_on_error=1:second_deadlock_stack=1:history_size=4:suppressions=$root/tests/sanitizers/tsan.supp"
+# The set-up itself: a lock must be seen, a race must be found.
+check=build/tsan/tsan_selfcheck
+g++ -std=c++20 -O1 -g -fsanitize=thread -U__SANITIZE_THREAD__ -D_GLIBCXX_TSAN=1 \
+  tests/sanitizers/tsan_selfcheck.cc -o "$check" $(pkg-config --cflags --libs absl_synchronization)
+if ! "$check" locked > /dev/null; then
+  echo "ThreadSanitizer set-up: a counter guarded by absl::Mutex reported a race; absl is not the instrumented one" >&2
+  exit 1
+fi
+if TSAN_OPTIONS="halt_on_error=1" "$check" unlocked > /dev/null 2>&1; then
+  echo "ThreadSanitizer set-up: an unguarded counter reported no race" >&2
+  exit 1
+fi
+echo "ThreadSanitizer set-up: absl::Mutex is seen, and a race is found"
+
 failed=()
 for t in "${tests[@]}"; do
   echo "== $t"

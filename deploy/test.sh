@@ -10,3 +10,10 @@ ctest --test-dir build/release --output-on-failure -j "${METAADAPT_JOBS:-2}" --t
 if [ "${METAADAPT_SKIP_FUZZ:-0}" != 1 ]; then
   deploy/fuzz.sh
 fi
+# The server and store tests under ThreadSanitizer, against Debian's Abseil
+# rebuilt with -fsanitize=thread (deploy/sanitize.sh says why; build/tsan,
+# build/tsan-absl). METAADAPT_SKIP_TSAN=1 skips. The whole suite under ASan
+# and UBSan is deploy/sanitize.sh asan, run by hand (about 30 minutes).
+if [ "${METAADAPT_SKIP_TSAN:-0}" != 1 ]; then
+  deploy/sanitize.sh tsan
+fi

@@ -114,12 +114,26 @@ class DeployTest(unittest.TestCase):
                             subprocess.run(["readelf", "-d", SERVER], stdout=subprocess.PIPE, text=True).stdout)
         self.assertGreater(len(needed), 5)
         base = {"libc6", "libstdc++6", "libgcc-s1"}  # in every Debian image
+        # What apt installs with the listed packages: a library a listed one
+        # depends on comes with it (a sanitizer build links zlib and re2
+        # directly, a release build through gRPC).
+        closure = set(packages)
+        depends = subprocess.run(
+            ["apt-cache", "depends", "--recurse", "--no-recommends", "--no-suggests", "--no-conflicts",
+             "--no-breaks", "--no-replaces", "--no-enhances", *sorted(packages)],
+            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True).stdout
+        closure |= set(re.findall(r"Depends: <?([a-z0-9+.\-]+)", depends))
+        closure |= {p.split(":")[0] for p in re.findall(r"^([a-z0-9+.\-:]+)$", depends, re.M)}
         missing = {}
         for lib in needed:
+            # The runtime of an asan or tsan build of the server; the
+            # container builds a release one.
+            if re.match(r"lib(asan|ubsan|tsan|lsan)\.so", lib):
+                continue
             found = subprocess.run(["dpkg", "-S", f"*/{lib}"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                                    text=True).stdout
             owners = {line.split(":")[0] for line in found.splitlines() if line}
-            if not owners & (packages | base):
+            if not owners & (closure | base):
                 missing[lib] = sorted(owners)
         self.assertEqual(missing, {}, "libraries whose package the runtime stage does not install")
 

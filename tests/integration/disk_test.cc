@@ -84,11 +84,17 @@ class DiskTest : public ::testing::Test {
 TEST_F(DiskTest, AFullDiskRefusesTheStepItCannotStoreKeepsWhatWasAckedAndResumesWithSpace) {
   ASSERT_NO_FATAL_FAILURE(StartServer());
   ASSERT_TRUE(CreateTask(*demos_, "train", v1::SPLIT_TRAIN).ok());
-  // A megabyte of ballast, removed later to make room.
+  // Half the disk as ballast, removed later to make room. Freeing must
+  // make room for a checkpoint: SQLite copies the WAL's pages into the
+  // database file, which grows by up to the WAL's size while the WAL still
+  // holds them. With a megabyte of ballast the steps' ~6 MiB could sit in
+  // the WAL when the disk filled, and the freed megabyte went to a
+  // checkpoint that could not finish (seen under ASan, whose slower writer
+  // checkpoints at other moments). Half the disk is always enough.
   {
     std::ofstream ballast(mount_ + "/ballast", std::ios::binary);
     const std::string mib(1 << 20, 'x');
-    ballast << mib;
+    for (int i = 0; i < 4; ++i) ballast << mib;
     ASSERT_TRUE(ballast.good());
   }
   std::mt19937 rng(7);
