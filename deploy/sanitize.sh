@@ -47,7 +47,6 @@ tsan)
 esac
 
 version=$(dpkg-query -W -f='${Version}' libabsl-dev)
-upstream=${version%%-*}
 absl="$root/build/tsan-absl"
 prefix="$absl/prefix-$version"
 if [ ! -f "$prefix/.complete" ]; then
@@ -104,7 +103,9 @@ echo "ThreadSanitizer set-up: absl::Mutex is seen, and a race is found"
 failed=()
 for t in "${tests[@]}"; do
   echo "== $t"
-  if ! (cd build/tsan/tests/server && "./$t" --gtest_brief=1); then failed+=("$t"); fi
+  # Bounded like ctest's runs (tests/CMakeLists.txt: 300 s a test; these
+  # binaries run their tests in one process, about 5 to 20 times slower).
+  if ! (cd build/tsan/tests/server && timeout 900 "./$t" --gtest_brief=1); then failed+=("$t"); fi
 done
 if [ ${#failed[@]} -gt 0 ]; then
   echo "ThreadSanitizer: failed: ${failed[*]}" >&2
