@@ -10,10 +10,19 @@
 #include <algorithm>
 #include <cstddef>
 #include <cstdint>
+#include <cstdio>
+#include <cstdlib>
 #include <cstring>
 #include <string>
 
 namespace metaadapt::fuzz {
+
+// Ends the run on a broken invariant: libFuzzer (or the regression driver)
+// reports the abort together with the input that caused it.
+[[noreturn]] inline void Fail(const char* target, const std::string& what) {
+  std::fprintf(stderr, "%s: %s\n", target, what.c_str());
+  std::abort();
+}
 
 class FuzzInput {
  public:

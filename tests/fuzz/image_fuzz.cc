@@ -15,10 +15,7 @@
 
 namespace {
 
-[[noreturn]] void Fail(const char* what) {
-  std::fprintf(stderr, "image_fuzz: %s\n", what);
-  std::abort();
-}
+[[noreturn]] void Fail(const std::string& what) { metaadapt::fuzz::Fail("image_fuzz", what); }
 
 }  // namespace
 

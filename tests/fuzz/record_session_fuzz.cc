@@ -28,10 +28,7 @@ namespace v1 = metaadapt::v1;
 namespace storage = metaadapt::storage;
 namespace service = metaadapt::service;
 
-[[noreturn]] void Fail(const std::string& what) {
-  std::fprintf(stderr, "record_session_fuzz: %s\n", what.c_str());
-  std::abort();
-}
+[[noreturn]] void Fail(const std::string& what) { metaadapt::fuzz::Fail("record_session_fuzz", what); }
 
 class LastAcks : public service::RecordSession::Sink {
  public:

@@ -13,10 +13,7 @@
 
 namespace {
 
-[[noreturn]] void Fail(const char* what) {
-  std::fprintf(stderr, "weights_blob_fuzz: %s\n", what);
-  std::abort();
-}
+[[noreturn]] void Fail(const std::string& what) { metaadapt::fuzz::Fail("weights_blob_fuzz", what); }
 
 }  // namespace
 

@@ -14,6 +14,7 @@
 
 #include "common/world_model/world_model.h"
 #include "tests/fuzz/fuzz_input.h"
+#include "tests/world_model/model_testing.h"
 
 namespace {
 
@@ -21,22 +22,13 @@ using metaadapt::fuzz::FuzzInput;
 namespace v1 = metaadapt::v1;
 namespace wm = metaadapt::world_model;
 
-[[noreturn]] void Fail(const char* what) {
-  std::fprintf(stderr, "world_model_fuzz: %s\n", what);
-  std::abort();
-}
+[[noreturn]] void Fail(const std::string& what) { metaadapt::fuzz::Fail("world_model_fuzz", what); }
 
 // 3 x 16 x 16 frames, encoder 4, 8 channels, latent 3, an LSTM of 7: a
-// valid model of a few thousand parameters (as tests/world_model's MicroVae).
+// valid model of a few thousand parameters (tests/world_model's MicroVae).
 const v1::WorldModel& SmallModel() {
   static const v1::WorldModel* model = [] {
-    wm::VaeArchitecture vae;
-    vae.input = {3, 16, 16};
-    vae.encoder_channels = {4, 8};
-    vae.latent = 3;
-    vae.decoder_dense = 6;
-    vae.decoder_channels = {4, 3};
-    vae.decoder_kernels = {5, 8};
+    const wm::VaeArchitecture vae = wm::MicroVae();
     const wm::MdnRnnArchitecture mdn{vae.latent, 5, 7, 2};
     absl::StatusOr<wm::WorldModel> created = wm::WorldModel::Create(vae, mdn, wm::DefaultPreprocessing(16, 16));
     if (!created.ok()) Fail("the small model does not build");

@@ -528,7 +528,7 @@ TEST_F(RecordTest, ConcurrentStreamsAllFinishAfterTheClientsHalfClose) {
         } else {
           // Half-close only once the end is acked, reading on another thread.
           absl::Mutex mu;
-          bool ended = false, gone = false;
+          bool ended = false;
           std::thread reader([&] {
             v1::RecordAck ack;
             while (stream->Read(&ack)) {
@@ -536,8 +536,6 @@ TEST_F(RecordTest, ConcurrentStreamsAllFinishAfterTheClientsHalfClose) {
               acks.push_back(ack);
               if (ack.ended()) ended = true;
             }
-            absl::MutexLock lock(&mu);
-            gone = true;
           });
           for (const v1::RecordRequest& r : requests) {
             if (!stream->Write(r)) break;
@@ -549,7 +547,6 @@ TEST_F(RecordTest, ConcurrentStreamsAllFinishAfterTheClientsHalfClose) {
           }
           stream->WritesDone();
           reader.join();
-          (void)gone;
         }
         const grpc::Status status = stream->Finish();
         if (!status.ok()) {
