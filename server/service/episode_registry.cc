@@ -141,7 +141,9 @@ void EpisodeRegistry::Delete(const std::string& episode_id,
     }
     {
       absl::MutexLock state_lock(&state->mu);
-      state->poisoned = true;  // any stream still holding it must not write
+      // Any stream still holding it must not write.
+      state->poison = absl::UnavailableError(absl::StrCat(
+          "episode '", state->start.episode_id(), "' was deleted while a stream wrote it; a new start records it anew"));
     }
     v1::DeleteEpisodeResponse response;
     response.set_deleted_steps(counts->first);

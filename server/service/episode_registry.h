@@ -50,8 +50,12 @@ struct EpisodeState {
   bool ended ABSL_GUARDED_BY(mu) = false;  // EpisodeEnd committed
   int open_streams ABSL_GUARDED_BY(mu) = 0;
   bool deleting ABSL_GUARDED_BY(mu) = false;
-  // A queued write failed: accepted state no longer matches the file.
-  bool poisoned ABSL_GUARDED_BY(mu) = false;
+  // Not OK once a queued write failed or the episode was deleted: the
+  // accepted state no longer matches the file. It is the failure as the
+  // stream that queued the write reports it, so that any request the
+  // episode refuses after it names the same cause with the same code,
+  // whichever of the two ends the stream first.
+  absl::Status poison ABSL_GUARDED_BY(mu);
 
   v1::RecordAck Ack() ABSL_EXCLUSIVE_LOCKS_REQUIRED(mu);
 };

@@ -304,12 +304,14 @@ storage::Store::Done RecordSession::AfterWrite(std::shared_ptr<EpisodeState> sta
 void RecordSession::Completed(const std::shared_ptr<EpisodeState>& state, const absl::Status& status,
                               const std::function<void(EpisodeState&)>& commit) {
   v1::RecordAck ack;
+  const absl::Status failure =
+      status.ok() ? absl::OkStatus() : WriteFailure(state->start.episode_id(), status);
   {
     absl::MutexLock lock(&state->mu);
     if (status.ok()) {
       if (commit) commit(*state);
-    } else {
-      state->poisoned = true;
+    } else if (state->poison.ok()) {
+      state->poison = failure;
     }
     ack = state->Ack();
   }
@@ -321,7 +323,7 @@ void RecordSession::Completed(const std::shared_ptr<EpisodeState>& state, const 
     if (status.ok()) {
       sink_->OnAck(ack);
     } else {
-      sink_->OnFailed(WriteFailure(state->start.episode_id(), status));
+      sink_->OnFailed(failure);
     }
   }
   pending_.fetch_sub(1);
@@ -460,10 +462,7 @@ absl::Status RecordSession::ApplyStep(const v1::Step& step, const Checked& check
         "'): start a new episode"));
   }
   absl::MutexLock lock(&state->mu);
-  if (state->poisoned) {
-    return absl::UnavailableError(
-        absl::StrCat(where(), ": the episode was deleted or a write failed; reconnect and resume"));
-  }
+  if (!state->poison.ok()) return Annotate(state->poison, where());
   const int64_t accepted = static_cast<int64_t>(state->hashes.size());
   if (index < accepted) {
     if (state->hashes[index] != checked.hash) {
@@ -591,10 +590,7 @@ absl::Status RecordSession::ApplyOverride(const v1::OverrideEvent& event) {
               "' precedes its START at step ", state->overrides.back().step_index()));
         }
       }
-      if (state->poisoned) {
-        return absl::UnavailableError(absl::StrCat("override_event: episode '", id,
-                                                   "' was deleted or a write failed"));
-      }
+      if (!state->poison.ok()) return Annotate(state->poison, "override_event");
       state->overrides.push_back(event);
     }
   }
@@ -620,10 +616,7 @@ absl::Status RecordSession::ApplyEnd(const v1::EpisodeEnd& end) {
                                                      "' has ", accepted, " steps, the end says ",
                                                      end.step_count()));
     }
-    if (state->poisoned) {
-      return absl::UnavailableError(absl::StrCat("end: episode '", end.episode_id(),
-                                                 "' was deleted or a write failed"));
-    }
+    if (!state->poison.ok()) return Annotate(state->poison, "end");
     duplicate = state->end_accepted;
     state->end_accepted = true;
   }

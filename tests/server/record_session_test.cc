@@ -12,6 +12,7 @@
 #include <gtest/gtest.h>
 
 #include "common/thread_pool.h"
+#include "server/storage/sqlite.h"
 #include "tests/testing/server_process.h"
 #include "tests/testing/status_matchers.h"
 
@@ -344,6 +345,35 @@ TEST_F(RecordSessionTest, DeleteWaitsUntilNoStreamWritesTheEpisode) {
   ASSERT_OK(result);
   EXPECT_EQ(result->deleted_steps(), 1);
   EXPECT_THAT(store_->GetEpisode("e"), StatusIs(absl::StatusCode::kNotFound, HasSubstr("'e'")));
+}
+
+// A write that fails poisons its episode, and the stream ends with the
+// failure. A request that the stream applies before that failure reaches
+// it is refused with the same cause and code, so that the stream's status
+// names the cause whichever comes first (seen in DiskTest: a full disk
+// ended a stream as UNAVAILABLE "deleted or a write failed" instead of
+// RESOURCE_EXHAUSTED).
+TEST_F(RecordSessionTest, RequestsAfterAFailedWriteAreRefusedWithItsCause) {
+  ASSERT_OK(session_->Handle(Start("e", "t")));
+  ASSERT_OK(session_->Handle(Step("e", 0)));
+  Drain();
+  {
+    auto db = storage::Database::Open(dir_ + "/db.sqlite", storage::OpenOptions());
+    ASSERT_OK(db);
+    ASSERT_OK((*db)->Exec("CREATE TRIGGER refuse_step BEFORE INSERT ON steps WHEN NEW.idx = 1 "
+                          "BEGIN SELECT RAISE(ABORT, 'refused by the test'); END"));
+  }
+  ASSERT_OK(session_->Handle(Step("e", 1)));  // accepted; its write fails
+  EXPECT_FALSE(store_->Flush().ok());
+  const absl::Status failure = sink_.failure();
+  ASSERT_THAT(failure, StatusIs(absl::StatusCode::kUnavailable,
+                                AllOf(HasSubstr("episode 'e': write failed"), HasSubstr("refused by the test"))));
+  EXPECT_THAT(session_->Handle(Step("e", 2)),
+              StatusIs(failure.code(), AllOf(HasSubstr("step 2 of episode 'e'"), HasSubstr(failure.message()))));
+  EXPECT_THAT(session_->Handle(Override("e", 1, v1::OverrideEvent::KIND_START)),
+              StatusIs(failure.code(), HasSubstr(failure.message())));
+  EXPECT_THAT(session_->Handle(End("e", 2)), StatusIs(failure.code(), HasSubstr(failure.message())));
+  EXPECT_EQ(store_->ReadSteps("e", 0, 10, true)->size(), 1u);
 }
 
 // The asynchronous sequencer on a real pool: requests prevalidate on four
