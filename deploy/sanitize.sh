@@ -80,7 +80,7 @@ if [ ! -f "$prefix/.complete" ]; then
 fi
 
 tests=(sqlite_test schema_test store_test record_session_test server_test training_jobs_test
-       tables_test reactors_test jobs_core_test)
+       tables_test reactors_test jobs_core_test checkpoint_test)
 cmake --preset tsan > /dev/null
 cmake --build build/tsan -j "$jobs" --target "${tests[@]}"
 export LD_LIBRARY_PATH="$prefix/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"

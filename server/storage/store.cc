@@ -1,5 +1,6 @@
 #include "server/storage/store.h"
 
+#include <sqlite3.h>
 #include <sys/stat.h>
 
 #include <chrono>
@@ -110,9 +111,128 @@ absl::Status Store::Init() {
       tasks_[record.task.name()] = std::move(record);
     }
   }
+  if (options_.background_checkpoint) {
+    absl::StatusOr<std::unique_ptr<Database>> checkpointer = Database::Open(options_.path, open);
+    if (!checkpointer.ok()) return Annotate(checkpointer.status(), what);
+    checkpoint_db_ = *std::move(checkpointer);
+    // Replaces SQLite's automatic checkpoint on the writer connection (which
+    // is itself a wal hook): from here on only the checkpointer folds the
+    // WAL back.
+    sqlite3_wal_hook(writer_db_->raw(), &Store::OnWalCommit, this);
+    checkpoint_thread_ = std::thread([this] { CheckpointerLoop(); });
+  } else {
+    sqlite3_wal_autocheckpoint(writer_db_->raw(), options_.checkpoint_wal_pages);
+  }
   start_time_ns_ = NowNs();
   writer_thread_ = std::thread([this] { WriterLoop(); });
   return absl::OkStatus();
+}
+
+int Store::OnWalCommit(void* arg, sqlite3* /*db*/, const char* /*schema*/, int wal_pages) {
+  Store* store = static_cast<Store*>(arg);
+  const bool restarted = wal_pages < store->wal_frames_;
+  store->wal_frames_ = wal_pages;
+  absl::MutexLock lock(&store->checkpoint_mu_);
+  if (restarted) {
+    ++store->wal_generation_;
+    store->checkpoint_copied_frames_ = 0;
+  }
+  if (wal_pages - store->checkpoint_copied_frames_ >= store->options_.checkpoint_wal_pages) {
+    store->checkpoint_wanted_ = true;
+  }
+  return SQLITE_OK;
+}
+
+void Store::MaybeCheckpointTail() {
+  if (checkpoint_db_ == nullptr || wal_frames_ < options_.wal_cap_pages) return;
+  // After a failure (the disk full), at most once a second, so that it
+  // does not slow every batch; the checkpointer reports failures.
+  const int64_t began = NowNs();
+  if (began < retry_tail_checkpoint_ns_) return;
+  {
+    // Let the running checkpoint finish (its copy is most of the work)
+    // and start no other until ours is done: a checkpoint beside ours
+    // would make it SQLITE_BUSY.
+    absl::MutexLock lock(&checkpoint_mu_);
+    tail_pending_ = true;
+    checkpoint_mu_.Await(absl::Condition(
+        +[](bool* running) { return !*running; }, &checkpoint_running_));
+  }
+  int wal_frames = 0;
+  int copied_frames = 0;
+  const int rc = sqlite3_wal_checkpoint_v2(writer_db_->raw(), nullptr, SQLITE_CHECKPOINT_PASSIVE, &wal_frames,
+                                           &copied_frames);
+  {
+    absl::MutexLock lock(&checkpoint_mu_);
+    tail_pending_ = false;
+  }
+  if (rc != SQLITE_OK) {
+    retry_tail_checkpoint_ns_ = began + 1'000'000'000;
+    return;
+  }
+  absl::MutexLock lock(&stats_mu_);
+  tail_checkpoint_ms_.Observe(static_cast<double>(NowNs() - began) / 1e6);
+}
+
+void Store::CheckpointerLoop() {
+  // After a checkpoint that could not copy the whole WAL (a reader's
+  // snapshot still needs its end, or the disk is full), the next commit
+  // may ask again at once; wait this long first rather than spin.
+  constexpr absl::Duration kRetryPause = absl::Milliseconds(100);
+  bool pause = false;
+  bool failing = false;
+  while (true) {
+    int64_t generation = 0;
+    {
+      absl::MutexLock lock(&checkpoint_mu_);
+      if (pause) {
+        checkpoint_mu_.AwaitWithTimeout(absl::Condition(&checkpoint_stopping_), kRetryPause);
+      }
+      checkpoint_mu_.Await(absl::Condition(
+          +[](Store* s) ABSL_EXCLUSIVE_LOCKS_REQUIRED(s->checkpoint_mu_) {
+            return (s->checkpoint_wanted_ && !s->tail_pending_) || s->checkpoint_stopping_;
+          },
+          this));
+      if (checkpoint_stopping_) return;
+      checkpoint_wanted_ = false;
+      checkpoint_running_ = true;
+      generation = wal_generation_;
+    }
+    // PASSIVE: copies what no reader still needs, without taking the write
+    // lock, so the writer keeps committing to the WAL meanwhile.
+    const int64_t began = NowNs();
+    int wal_frames = 0;
+    int copied_frames = 0;
+    const int rc = sqlite3_wal_checkpoint_v2(checkpoint_db_->raw(), nullptr, SQLITE_CHECKPOINT_PASSIVE,
+                                             &wal_frames, &copied_frames);
+    const double ms = static_cast<double>(NowNs() - began) / 1e6;
+    pause = rc != SQLITE_OK || copied_frames < wal_frames;
+    {
+      absl::MutexLock lock(&checkpoint_mu_);
+      checkpoint_running_ = false;
+      // Frame numbers count from the WAL's start: from before a restart
+      // they say nothing.
+      if (rc == SQLITE_OK && generation == wal_generation_) checkpoint_copied_frames_ = copied_frames;
+    }
+    if (rc == SQLITE_BUSY) continue;  // the writer's or the destructor's checkpoint runs: not a failure
+    if (rc != SQLITE_OK) {
+      {
+        absl::MutexLock lock(&stats_mu_);
+        ++checkpoint_failures_;
+      }
+      // Commits keep asking while it fails: say it once per run of failures.
+      if (!failing) {
+        METAADAPT_LOG(WARNING) << "checkpoint of '" << options_.path << "' failed, will retry: "
+                               << SqliteStatus(rc, checkpoint_db_->raw(), "wal_checkpoint");
+      }
+      failing = true;
+      continue;
+    }
+    if (failing) METAADAPT_LOG(INFO) << "checkpoint of '" << options_.path << "' succeeds again";
+    failing = false;
+    absl::MutexLock lock(&stats_mu_);
+    checkpoint_ms_.Observe(ms);
+  }
 }
 
 Store::Store(StoreOptions options) : options_(std::move(options)) {}
@@ -123,6 +243,14 @@ Store::~Store() {
     stopping_ = true;
   }
   if (writer_thread_.joinable()) writer_thread_.join();
+  if (checkpoint_thread_.joinable()) {
+    {
+      absl::MutexLock lock(&checkpoint_mu_);
+      checkpoint_stopping_ = true;
+    }
+    checkpoint_thread_.join();
+  }
+  checkpoint_db_.reset();
   {
     absl::MutexLock lock(&readers_mu_);
     idle_readers_.clear();
@@ -170,6 +298,7 @@ void Store::WriterLoop() {
         queue_.pop_front();
       }
     }
+    MaybeCheckpointTail();
     ApplyBatch(batch);
     batch.clear();
   }
@@ -241,6 +370,9 @@ WriterStats Store::writer_stats() const {
   absl::MutexLock lock(&stats_mu_);
   stats.batch_steps = batch_steps_;
   stats.commit_ms = commit_ms_;
+  stats.checkpoint_ms = checkpoint_ms_;
+  stats.checkpoint_failures = checkpoint_failures_;
+  stats.tail_checkpoint_ms = tail_checkpoint_ms_;
   stats.committed_steps = committed_steps_;
   stats.transactions = transactions_;
   stats.step_transactions = step_transactions_;

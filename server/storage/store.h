@@ -12,6 +12,19 @@
 //   must be quick and must not call back into the Store's blocking methods.
 //   If one op of a batch fails, the batch is rolled back and its ops are
 //   replayed one transaction each, so that a bad op cannot take others down.
+//   Checkpoints (copying the WAL back into the database file, with its
+//   fsync) run on a checkpointer thread with its own connection, each
+//   time the WAL has grown by checkpoint_wal_pages, not in a writer's
+//   commit: SQLite's automatic checkpoint would run inside the commit that
+//   crosses its threshold, and every client's acks would wait for the
+//   database file's flush. SQLite starts the WAL over only when a writer
+//   begins with every frame copied back, which a checkpoint running beside
+//   a writer that never pauses does not leave. So when the WAL reaches
+//   wal_cap_pages, the writer lets the running checkpoint finish and copies
+//   the rest itself before its next batch: the WAL's file and the readers'
+//   index of it stay bounded, and ingest waits for one flush per cap's
+//   worth of WAL rather than one per threshold's. In any pause of ingest
+//   longer than a checkpoint, the WAL starts over without that.
 //
 // All public methods are thread safe.
 #ifndef METAADAPT_SERVER_STORAGE_STORE_H_
@@ -37,6 +50,8 @@
 #include "server/storage/file_lock.h"
 #include "server/storage/types.h"
 
+struct sqlite3;
+
 namespace metaadapt::storage {
 
 class Database;
@@ -51,6 +66,17 @@ struct StoreOptions {
   Synchronous synchronous = Synchronous::kNormal;
   // Upper bound on write ops per transaction.
   int max_batch_ops = 512;
+  // WAL growth, in pages, since the last checkpoint at which a commit wakes
+  // the checkpointer thread (SQLite's automatic checkpoint uses the same
+  // default, 1000 pages).
+  int checkpoint_wal_pages = 1000;
+  // WAL size, in pages, at which the writer makes sure that the WAL starts
+  // over (see above): 64 MiB of 4 KiB pages.
+  int wal_cap_pages = 16000;
+  // false: no checkpointer thread; SQLite checkpoints inside the commit
+  // that crosses checkpoint_wal_pages, on the writer thread. Only the
+  // benchmark's baseline and the tests turn this off.
+  bool background_checkpoint = true;
 };
 
 // A task as stored, with its row id.
@@ -142,6 +168,16 @@ struct WriterStats {
   // (begin to commit, every transaction), in milliseconds.
   Histogram batch_steps{Histogram::PowersOfTwo(1024)};
   Histogram commit_ms{Histogram::LatencyMsBounds()};
+  // Checkpoints the checkpointer thread ran and their time each, in
+  // milliseconds; those that failed (for example SQLITE_FULL: a checkpoint
+  // needs free space for what it copies). Empty with background_checkpoint
+  // off.
+  Histogram checkpoint_ms{Histogram::LatencyMsBounds()};
+  int64_t checkpoint_failures = 0;
+  // The writer's own checkpoints of the WAL's tail (see above), and their
+  // time each, in milliseconds: the checkpoints that a write queued
+  // meanwhile waits for.
+  Histogram tail_checkpoint_ms{Histogram::LatencyMsBounds()};
 };
 
 class Store {
@@ -247,12 +283,38 @@ class Store {
   // Applies ops in one transaction; on failure, one transaction per op.
   void ApplyBatch(std::vector<WriteOp>& batch);
   void RecordCommit(int64_t steps, double ms);
+  // sqlite3_wal_hook's callback on the writer connection, after each commit
+  // (writer thread): wakes the checkpointer once the WAL holds
+  // checkpoint_wal_pages. Installing it turns SQLite's automatic
+  // checkpoint off on that connection.
+  static int OnWalCommit(void* store, sqlite3* db, const char* schema, int wal_pages);
+  void CheckpointerLoop();
+  // Writer thread, before a batch: copies the WAL's tail once the WAL has
+  // reached wal_cap_pages.
+  void MaybeCheckpointTail();
   absl::StatusOr<v1::Episode> EpisodeFromRow(Statement& row);
 
   const StoreOptions options_;
   std::optional<FileLock> lock_;  // held from Init until the connections close
   std::unique_ptr<Database> writer_db_;  // writer thread only
   std::thread writer_thread_;
+  std::unique_ptr<Database> checkpoint_db_;  // checkpointer thread only
+  std::thread checkpoint_thread_;
+  absl::Mutex checkpoint_mu_;  // guards the checkpointer's wake-up and stop
+  bool checkpoint_wanted_ ABSL_GUARDED_BY(checkpoint_mu_) = false;
+  bool checkpoint_stopping_ ABSL_GUARDED_BY(checkpoint_mu_) = false;
+  bool checkpoint_running_ ABSL_GUARDED_BY(checkpoint_mu_) = false;
+  // The writer waits to copy the tail: start no checkpoint.
+  bool tail_pending_ ABSL_GUARDED_BY(checkpoint_mu_) = false;
+  // Frames of the WAL the checkpointer has copied back, and how many times
+  // the WAL has started over (frame numbers count from its start).
+  int checkpoint_copied_frames_ ABSL_GUARDED_BY(checkpoint_mu_) = 0;
+  int64_t wal_generation_ ABSL_GUARDED_BY(checkpoint_mu_) = 0;
+  // Writer thread only: the WAL's size after the last commit, in frames
+  // (pages), and the time before which the writer does not try its own
+  // checkpoint again after one failed.
+  int wal_frames_ = 0;
+  int64_t retry_tail_checkpoint_ns_ = 0;
   std::atomic<int64_t> next_episode_id_{1};
 
   mutable absl::Mutex queue_mu_;  // guards the write queue and the stop flag
@@ -274,6 +336,9 @@ class Store {
   int64_t step_transactions_ ABSL_GUARDED_BY(stats_mu_) = 0;
   Histogram batch_steps_ ABSL_GUARDED_BY(stats_mu_){Histogram::PowersOfTwo(1024)};
   Histogram commit_ms_ ABSL_GUARDED_BY(stats_mu_){Histogram::LatencyMsBounds()};
+  Histogram checkpoint_ms_ ABSL_GUARDED_BY(stats_mu_){Histogram::LatencyMsBounds()};
+  int64_t checkpoint_failures_ ABSL_GUARDED_BY(stats_mu_) = 0;
+  Histogram tail_checkpoint_ms_ ABSL_GUARDED_BY(stats_mu_){Histogram::LatencyMsBounds()};
   absl::Status first_write_error_ ABSL_GUARDED_BY(stats_mu_);  // for Flush
   // Steps committed per wall-clock second, for the last kRateSeconds seconds.
   static constexpr int kRateSeconds = 64;

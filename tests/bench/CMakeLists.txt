@@ -50,3 +50,12 @@ target_link_libraries(load_bench PRIVATE metaadapt::client_lib metaadapt::testin
 add_dependencies(load_bench metaadapt-server)
 add_test(NAME load_bench_smoke COMMAND load_bench --clients=4 --seconds=4 --check)
 set_tests_properties(load_bench_smoke PROPERTIES TIMEOUT 180)
+
+# Checkpoints on the Store's own thread against SQLite's automatic
+# checkpoint inside a commit (the baseline), in the same run: the ack
+# latency of 16 simulator-like clients, optionally with a slow disk flush.
+add_executable(checkpoint_bench checkpoint_bench.cc)
+target_link_libraries(checkpoint_bench PRIVATE metaadapt::client_lib metaadapt::server_lib
+                      metaadapt::testing metaadapt::warnings)
+add_test(NAME checkpoint_bench_smoke COMMAND checkpoint_bench --seconds=1 --clients=2 --reps=1 --sync_delay_ms=5)
+set_tests_properties(checkpoint_bench_smoke PROPERTIES TIMEOUT 60)

@@ -36,6 +36,7 @@
 #include "client/lib/recorder.h"
 #include "client/lib/synthetic.h"
 #include "metaadapt/v1/demonstration.grpc.pb.h"
+#include "metaadapt/v1/ops.grpc.pb.h"
 #include "metaadapt/v1/training.grpc.pb.h"
 #include "tests/bench/bench_util.h"
 #include "tests/testing/server_process.h"
@@ -384,6 +385,21 @@ int Main(const Flags& f) {
   std::printf("steps: %lld sent, %lld stored, %lld episodes not exactly as sent; client errors %d\n",
               static_cast<long long>(sent), static_cast<long long>(stored), static_cast<long long>(lost),
               baseline.errors + load.errors);
+  {
+    // The server's side of the latency: its longest write transaction and
+    // its checkpoints (on their own thread, and the writer's tail ones).
+    auto ops = v1::OpsService::NewStub(channel);
+    grpc::ClientContext context;
+    v1::GetMetricsResponse m;
+    if (ops->GetMetrics(&context, v1::GetMetricsRequest(), &m).ok()) {
+      std::printf("server: write transactions %lld, p99 %.1f ms, max %.1f ms; checkpoints %lld, p99 %.1f ms, max %.1f "
+                  "ms, %lld failed; writer's tail checkpoints %lld, max %.1f ms\n",
+                  static_cast<long long>(m.writer_commit_ms().count()), m.writer_commit_ms().p99(),
+                  m.writer_commit_ms().max(), static_cast<long long>(m.checkpoint_ms().count()), m.checkpoint_ms().p99(),
+                  m.checkpoint_ms().max(), static_cast<long long>(m.checkpoint_failures()),
+                  static_cast<long long>(m.tail_checkpoint_ms().count()), m.tail_checkpoint_ms().max());
+    }
+  }
   (void)server.Stop();
   std::filesystem::remove_all(root);
   if (!f.check) return 0;

@@ -8,3 +8,4 @@ metaadapt_test(training_jobs_test SOURCES training_jobs_test.cc LIBS metaadapt::
 metaadapt_test(tables_test SOURCES tables_test.cc LIBS metaadapt::server_lib)
 metaadapt_test(reactors_test SOURCES reactors_test.cc LIBS metaadapt::server_lib)
 metaadapt_test(jobs_core_test SOURCES jobs_core_test.cc LIBS metaadapt::server_lib)
+metaadapt_test(checkpoint_test SOURCES checkpoint_test.cc LIBS metaadapt::server_lib)
