@@ -89,7 +89,7 @@ v1::GetMetricsResponse BuildMetrics(storage::Store& store, jobs::JobManager& job
   out.set_write_transactions(writer.transactions);
   *out.mutable_checkpoint_ms() = ToProto(writer.checkpoint_ms);
   out.set_checkpoint_failures(writer.checkpoint_failures);
-  *out.mutable_tail_checkpoint_ms() = ToProto(writer.tail_checkpoint_ms);
+  *out.mutable_restart_checkpoint_ms() = ToProto(writer.restart_checkpoint_ms);
   out.set_open_record_streams(rpc.InFlight(kRecordMethod));
   // Jobs by kind: counts by state, and the run times of those that ended.
   std::map<v1::JobKind, std::pair<std::map<std::string, int64_t>, Histogram>> kinds;
@@ -154,9 +154,9 @@ std::string RenderPrometheus(const v1::GetMetricsResponse& m) {
   t.Sample("metaadapt_writer_transactions_total", "", static_cast<double>(m.write_transactions()));
   t.Family("metaadapt_checkpoint_seconds", "histogram", "Time per checkpoint of the write-ahead log.");
   t.HistogramSamples("metaadapt_checkpoint_seconds", "", m.checkpoint_ms(), 1e-3);
-  t.Family("metaadapt_checkpoint_tail_seconds", "histogram",
-           "Time per checkpoint of the WAL's tail, run by the writer between transactions.");
-  t.HistogramSamples("metaadapt_checkpoint_tail_seconds", "", m.tail_checkpoint_ms(), 1e-3);
+  t.Family("metaadapt_checkpoint_restart_seconds", "histogram",
+           "Time per checkpoint that restarts the WAL at its cap (ingest waits for these).");
+  t.HistogramSamples("metaadapt_checkpoint_restart_seconds", "", m.restart_checkpoint_ms(), 1e-3);
   t.Family("metaadapt_checkpoint_failures_total", "counter", "Checkpoints that failed (each is retried).");
   t.Sample("metaadapt_checkpoint_failures_total", "", static_cast<double>(m.checkpoint_failures()));
   t.Family("metaadapt_record_streams_open", "gauge", "Record streams open now.");

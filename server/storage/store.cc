@@ -140,38 +140,8 @@ int Store::OnWalCommit(void* arg, sqlite3* /*db*/, const char* /*schema*/, int w
   if (wal_pages - store->checkpoint_copied_frames_ >= store->options_.checkpoint_wal_pages) {
     store->checkpoint_wanted_ = true;
   }
+  if (wal_pages >= store->options_.wal_cap_pages) store->checkpoint_wanted_ = store->restart_wanted_ = true;
   return SQLITE_OK;
-}
-
-void Store::MaybeCheckpointTail() {
-  if (checkpoint_db_ == nullptr || wal_frames_ < options_.wal_cap_pages) return;
-  // After a failure (the disk full), at most once a second, so that it
-  // does not slow every batch; the checkpointer reports failures.
-  const int64_t began = NowNs();
-  if (began < retry_tail_checkpoint_ns_) return;
-  {
-    // Let the running checkpoint finish (its copy is most of the work)
-    // and start no other until ours is done: a checkpoint beside ours
-    // would make it SQLITE_BUSY.
-    absl::MutexLock lock(&checkpoint_mu_);
-    tail_pending_ = true;
-    checkpoint_mu_.Await(absl::Condition(
-        +[](bool* running) { return !*running; }, &checkpoint_running_));
-  }
-  int wal_frames = 0;
-  int copied_frames = 0;
-  const int rc = sqlite3_wal_checkpoint_v2(writer_db_->raw(), nullptr, SQLITE_CHECKPOINT_PASSIVE, &wal_frames,
-                                           &copied_frames);
-  {
-    absl::MutexLock lock(&checkpoint_mu_);
-    tail_pending_ = false;
-  }
-  if (rc != SQLITE_OK) {
-    retry_tail_checkpoint_ns_ = began + 1'000'000'000;
-    return;
-  }
-  absl::MutexLock lock(&stats_mu_);
-  tail_checkpoint_ms_.Observe(static_cast<double>(NowNs() - began) / 1e6);
 }
 
 void Store::CheckpointerLoop() {
@@ -179,10 +149,19 @@ void Store::CheckpointerLoop() {
   // snapshot still needs its end, or the disk is full), the next commit
   // may ask again at once; wait this long first rather than spin.
   constexpr absl::Duration kRetryPause = absl::Milliseconds(100);
+  // A RESTART holds the writer while it waits for readers to leave the WAL:
+  // it waits at most kRestartWaitMs (the connection's busy timeout, which
+  // only RESTART uses), and after one that gave up (a long read, such as a
+  // training job's), the next comes kRestartBackoff later.
+  constexpr int kRestartWaitMs = 100;
+  constexpr int64_t kRestartBackoffNs = 5'000'000'000;
+  sqlite3_busy_timeout(checkpoint_db_->raw(), kRestartWaitMs);
+  int64_t next_restart_ns = 0;
   bool pause = false;
   bool failing = false;
   while (true) {
     int64_t generation = 0;
+    bool restart = false;
     {
       absl::MutexLock lock(&checkpoint_mu_);
       if (pause) {
@@ -190,31 +169,60 @@ void Store::CheckpointerLoop() {
       }
       checkpoint_mu_.Await(absl::Condition(
           +[](Store* s) ABSL_EXCLUSIVE_LOCKS_REQUIRED(s->checkpoint_mu_) {
-            return (s->checkpoint_wanted_ && !s->tail_pending_) || s->checkpoint_stopping_;
+            return s->checkpoint_wanted_ || s->checkpoint_stopping_;
           },
           this));
       if (checkpoint_stopping_) return;
       checkpoint_wanted_ = false;
-      checkpoint_running_ = true;
+      restart = restart_wanted_ && NowNs() >= next_restart_ns;
+      if (restart) {
+        restart_wanted_ = false;
+        // The writer stops before its next batch: SQLite's busy handler
+        // polls for the write lock, and a writer that never pauses would
+        // leave it no moment to take it.
+        restart_pending_ = true;
+      }
       generation = wal_generation_;
     }
-    // PASSIVE: copies what no reader still needs, without taking the write
-    // lock, so the writer keeps committing to the WAL meanwhile.
+    // PASSIVE copies what no reader still needs, without the write lock:
+    // the writer keeps committing meanwhile. RESTART, at the cap, takes
+    // the write lock (waiting for the writer's transaction), copies the
+    // rest, and waits for the readers to leave the WAL, so that the
+    // writer's next transaction starts it over: what ingest waits for.
     const int64_t began = NowNs();
     int wal_frames = 0;
     int copied_frames = 0;
-    const int rc = sqlite3_wal_checkpoint_v2(checkpoint_db_->raw(), nullptr, SQLITE_CHECKPOINT_PASSIVE,
+    const int rc = sqlite3_wal_checkpoint_v2(checkpoint_db_->raw(), nullptr,
+                                             restart ? SQLITE_CHECKPOINT_RESTART : SQLITE_CHECKPOINT_PASSIVE,
                                              &wal_frames, &copied_frames);
+    // A PASSIVE checkpoint that the writer overtook (it committed during the
+    // copy) does not flush the database file; SQLite leaves that to the one
+    // that catches up, which at the cap is the RESTART, holding the writer.
+    // Flush here instead, beside the writer, so that the RESTART finds
+    // little left to flush.
+    if (rc == SQLITE_OK && !restart && copied_frames > 0 && copied_frames < wal_frames) {
+      sqlite3_file* file = nullptr;
+      if (sqlite3_file_control(checkpoint_db_->raw(), "main", SQLITE_FCNTL_FILE_POINTER, &file) == SQLITE_OK &&
+          file != nullptr && file->pMethods != nullptr) {
+        (void)file->pMethods->xSync(file, options_.synchronous == Synchronous::kFull ? SQLITE_SYNC_FULL
+                                                                                      : SQLITE_SYNC_NORMAL);
+      }
+    }
     const double ms = static_cast<double>(NowNs() - began) / 1e6;
     pause = rc != SQLITE_OK || copied_frames < wal_frames;
     {
       absl::MutexLock lock(&checkpoint_mu_);
-      checkpoint_running_ = false;
+      if (restart) restart_pending_ = false;
       // Frame numbers count from the WAL's start: from before a restart
       // they say nothing.
       if (rc == SQLITE_OK && generation == wal_generation_) checkpoint_copied_frames_ = copied_frames;
+      // Not done (a reader stayed past the wait): again, after the backoff.
+      if (restart && (rc != SQLITE_OK || copied_frames < wal_frames)) {
+        restart_wanted_ = true;
+        next_restart_ns = NowNs() + kRestartBackoffNs;
+      }
     }
-    if (rc == SQLITE_BUSY) continue;  // the writer's or the destructor's checkpoint runs: not a failure
+    if (rc == SQLITE_BUSY) continue;  // the destructor's checkpoint runs, or a reader stayed: not a failure
     if (rc != SQLITE_OK) {
       {
         absl::MutexLock lock(&stats_mu_);
@@ -231,7 +239,7 @@ void Store::CheckpointerLoop() {
     if (failing) METAADAPT_LOG(INFO) << "checkpoint of '" << options_.path << "' succeeds again";
     failing = false;
     absl::MutexLock lock(&stats_mu_);
-    checkpoint_ms_.Observe(ms);
+    (restart ? restart_checkpoint_ms_ : checkpoint_ms_).Observe(ms);
   }
 }
 
@@ -298,7 +306,11 @@ void Store::WriterLoop() {
         queue_.pop_front();
       }
     }
-    MaybeCheckpointTail();
+    {
+      // A RESTART checkpoint runs (see store.h): let it take the write lock.
+      absl::MutexLock lock(&checkpoint_mu_);
+      checkpoint_mu_.Await(absl::Condition(+[](bool* pending) { return !*pending; }, &restart_pending_));
+    }
     ApplyBatch(batch);
     batch.clear();
   }
@@ -372,7 +384,7 @@ WriterStats Store::writer_stats() const {
   stats.commit_ms = commit_ms_;
   stats.checkpoint_ms = checkpoint_ms_;
   stats.checkpoint_failures = checkpoint_failures_;
-  stats.tail_checkpoint_ms = tail_checkpoint_ms_;
+  stats.restart_checkpoint_ms = restart_checkpoint_ms_;
   stats.committed_steps = committed_steps_;
   stats.transactions = transactions_;
   stats.step_transactions = step_transactions_;

@@ -17,14 +17,19 @@
 //   time the WAL has grown by checkpoint_wal_pages, not in a writer's
 //   commit: SQLite's automatic checkpoint would run inside the commit that
 //   crosses its threshold, and every client's acks would wait for the
-//   database file's flush. SQLite starts the WAL over only when a writer
-//   begins with every frame copied back, which a checkpoint running beside
-//   a writer that never pauses does not leave. So when the WAL reaches
-//   wal_cap_pages, the writer lets the running checkpoint finish and copies
-//   the rest itself before its next batch: the WAL's file and the readers'
-//   index of it stay bounded, and ingest waits for one flush per cap's
-//   worth of WAL rather than one per threshold's. In any pause of ingest
-//   longer than a checkpoint, the WAL starts over without that.
+//   database file's flush. These are PASSIVE: the writer goes on
+//   committing. SQLite starts the WAL over only when a writer begins with
+//   every frame copied back and no reader still in the WAL, which a busy
+//   writer and busy readers never leave, with either kind of checkpoint:
+//   the WAL would grow with everything written. So once it reaches
+//   wal_cap_pages, the checkpointer runs one RESTART checkpoint, which
+//   holds the writer (it waits before its next batch) while it copies and
+//   flushes what is left (little: the PASSIVE ones copied the rest, and the
+//   checkpointer flushed it) and waits up to 100 ms for the readers to
+//   leave the WAL: ingest waits for one such checkpoint per cap's worth of
+//   WAL. A reader that stays longer (a long read, such as a training
+//   job's) makes it give up, and the next comes 5 s later; meanwhile the
+//   WAL grows past the cap.
 //
 // All public methods are thread safe.
 #ifndef METAADAPT_SERVER_STORAGE_STORE_H_
@@ -70,8 +75,8 @@ struct StoreOptions {
   // the checkpointer thread (SQLite's automatic checkpoint uses the same
   // default, 1000 pages).
   int checkpoint_wal_pages = 1000;
-  // WAL size, in pages, at which the writer makes sure that the WAL starts
-  // over (see above): 64 MiB of 4 KiB pages.
+  // WAL size, in pages, at which the checkpointer makes the WAL start over
+  // (see above): 64 MiB of 4 KiB pages.
   int wal_cap_pages = 16000;
   // false: no checkpointer thread; SQLite checkpoints inside the commit
   // that crosses checkpoint_wal_pages, on the writer thread. Only the
@@ -174,10 +179,9 @@ struct WriterStats {
   // off.
   Histogram checkpoint_ms{Histogram::LatencyMsBounds()};
   int64_t checkpoint_failures = 0;
-  // The writer's own checkpoints of the WAL's tail (see above), and their
-  // time each, in milliseconds: the checkpoints that a write queued
-  // meanwhile waits for.
-  Histogram tail_checkpoint_ms{Histogram::LatencyMsBounds()};
+  // The RESTART checkpoints at the cap (see above), and their time each,
+  // in milliseconds: the checkpoints that ingest waits for.
+  Histogram restart_checkpoint_ms{Histogram::LatencyMsBounds()};
 };
 
 class Store {
@@ -289,9 +293,6 @@ class Store {
   // checkpoint off on that connection.
   static int OnWalCommit(void* store, sqlite3* db, const char* schema, int wal_pages);
   void CheckpointerLoop();
-  // Writer thread, before a batch: copies the WAL's tail once the WAL has
-  // reached wal_cap_pages.
-  void MaybeCheckpointTail();
   absl::StatusOr<v1::Episode> EpisodeFromRow(Statement& row);
 
   const StoreOptions options_;
@@ -303,18 +304,17 @@ class Store {
   absl::Mutex checkpoint_mu_;  // guards the checkpointer's wake-up and stop
   bool checkpoint_wanted_ ABSL_GUARDED_BY(checkpoint_mu_) = false;
   bool checkpoint_stopping_ ABSL_GUARDED_BY(checkpoint_mu_) = false;
-  bool checkpoint_running_ ABSL_GUARDED_BY(checkpoint_mu_) = false;
-  // The writer waits to copy the tail: start no checkpoint.
-  bool tail_pending_ ABSL_GUARDED_BY(checkpoint_mu_) = false;
+  // The WAL reached the cap: the next checkpoint is a RESTART.
+  bool restart_wanted_ ABSL_GUARDED_BY(checkpoint_mu_) = false;
+  // A RESTART runs: the writer waits before its next batch.
+  bool restart_pending_ ABSL_GUARDED_BY(checkpoint_mu_) = false;
   // Frames of the WAL the checkpointer has copied back, and how many times
   // the WAL has started over (frame numbers count from its start).
   int checkpoint_copied_frames_ ABSL_GUARDED_BY(checkpoint_mu_) = 0;
   int64_t wal_generation_ ABSL_GUARDED_BY(checkpoint_mu_) = 0;
-  // Writer thread only: the WAL's size after the last commit, in frames
-  // (pages), and the time before which the writer does not try its own
-  // checkpoint again after one failed.
+  // Writer thread only (the wal hook): the WAL's size after the last
+  // commit, in frames (pages).
   int wal_frames_ = 0;
-  int64_t retry_tail_checkpoint_ns_ = 0;
   std::atomic<int64_t> next_episode_id_{1};
 
   mutable absl::Mutex queue_mu_;  // guards the write queue and the stop flag
@@ -338,7 +338,7 @@ class Store {
   Histogram commit_ms_ ABSL_GUARDED_BY(stats_mu_){Histogram::LatencyMsBounds()};
   Histogram checkpoint_ms_ ABSL_GUARDED_BY(stats_mu_){Histogram::LatencyMsBounds()};
   int64_t checkpoint_failures_ ABSL_GUARDED_BY(stats_mu_) = 0;
-  Histogram tail_checkpoint_ms_ ABSL_GUARDED_BY(stats_mu_){Histogram::LatencyMsBounds()};
+  Histogram restart_checkpoint_ms_ ABSL_GUARDED_BY(stats_mu_){Histogram::LatencyMsBounds()};
   absl::Status first_write_error_ ABSL_GUARDED_BY(stats_mu_);  // for Flush
   // Steps committed per wall-clock second, for the last kRateSeconds seconds.
   static constexpr int kRateSeconds = 64;

@@ -9,9 +9,10 @@
 // callback (the commit: what a Record ack waits for). `--readers` threads
 // read finished episodes back meanwhile (their snapshots hold checkpoints
 // back, as the server's readers do). Printed for both: ack p50, p99, p99.9
-// and max, the longest transaction, the checkpoints and the writer's own
-// tail checkpoints, and the WAL's high-water mark; then the ratios. Medians
-// over `--reps` interleaved runs of each.
+// and max, the longest transaction, the checkpoints beside the writer and
+// the RESTART checkpoints at the WAL's cap (which hold it), and the WAL's
+// high-water mark; then the ratios. Medians over `--reps` interleaved runs
+// of each.
 //
 // `--sync_delay_ms=N` makes every flush of the database file take N ms more
 // (tests/testing/sync_gate_vfs.h): a slow or busy disk, where the
@@ -59,8 +60,8 @@ struct Result {
   double commit_max_ms = 0;
   int64_t checkpoints = 0;
   double checkpoint_max_ms = 0;
-  int64_t tails = 0;
-  double tail_max_ms = 0;
+  int64_t restarts = 0;
+  double restart_max_ms = 0;
   int64_t wal_bytes = 0;
   int64_t read_rounds = 0;
   int errors = 0;
@@ -181,8 +182,8 @@ Result RunOnce(const Config& config, bool background, const std::vector<std::str
   result.commit_max_ms = stats.commit_ms.max();
   result.checkpoints = stats.checkpoint_ms.count();
   result.checkpoint_max_ms = stats.checkpoint_ms.max();
-  result.tails = stats.tail_checkpoint_ms.count();
-  result.tail_max_ms = stats.tail_checkpoint_ms.max();
+  result.restarts = stats.restart_checkpoint_ms.count();
+  result.restart_max_ms = stats.restart_checkpoint_ms.max();
   result.read_rounds = rounds.load();
   result.errors = errors.load();
   return result;
@@ -214,7 +215,7 @@ int Main(const Config& config) {
     return Median(v);
   };
   std::printf("\n%-30s %8s %8s %8s %9s %9s %10s %8s %9s %6s %9s %8s\n", "checkpoints", "steps", "p50 ms", "p99 ms",
-              "p99.9 ms", "max ms", "txn max", "ckpts", "ckpt max", "tails", "tail max", "WAL MB");
+              "p99.9 ms", "max ms", "txn max", "ckpts", "ckpt max", "rstrts", "rstrt max", "WAL MB");
   int errors = 0;
   for (const Row& row : rows) {
     for (const Result& r : row.runs) errors += r.errors;
@@ -227,8 +228,8 @@ int Main(const Config& config) {
                 median(row.runs, [](const Result& r) { return r.commit_max_ms; }),
                 median(row.runs, [](const Result& r) { return static_cast<double>(r.checkpoints); }),
                 median(row.runs, [](const Result& r) { return r.checkpoint_max_ms; }),
-                median(row.runs, [](const Result& r) { return static_cast<double>(r.tails); }),
-                median(row.runs, [](const Result& r) { return r.tail_max_ms; }),
+                median(row.runs, [](const Result& r) { return static_cast<double>(r.restarts); }),
+                median(row.runs, [](const Result& r) { return r.restart_max_ms; }),
                 median(row.runs, [](const Result& r) { return r.wal_bytes / 1048576.0; }));
   }
   auto ratio = [&](double q) {

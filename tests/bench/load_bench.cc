@@ -387,17 +387,17 @@ int Main(const Flags& f) {
               baseline.errors + load.errors);
   {
     // The server's side of the latency: its longest write transaction and
-    // its checkpoints (on their own thread, and the writer's tail ones).
+    // its checkpoints (beside the writer, and the restarts that hold it).
     auto ops = v1::OpsService::NewStub(channel);
     grpc::ClientContext context;
     v1::GetMetricsResponse m;
     if (ops->GetMetrics(&context, v1::GetMetricsRequest(), &m).ok()) {
       std::printf("server: write transactions %lld, p99 %.1f ms, max %.1f ms; checkpoints %lld, p99 %.1f ms, max %.1f "
-                  "ms, %lld failed; writer's tail checkpoints %lld, max %.1f ms\n",
+                  "ms, %lld failed; restarts of the WAL at its cap %lld, max %.1f ms\n",
                   static_cast<long long>(m.writer_commit_ms().count()), m.writer_commit_ms().p99(),
                   m.writer_commit_ms().max(), static_cast<long long>(m.checkpoint_ms().count()), m.checkpoint_ms().p99(),
                   m.checkpoint_ms().max(), static_cast<long long>(m.checkpoint_failures()),
-                  static_cast<long long>(m.tail_checkpoint_ms().count()), m.tail_checkpoint_ms().max());
+                  static_cast<long long>(m.restart_checkpoint_ms().count()), m.restart_checkpoint_ms().max());
     }
   }
   (void)server.Stop();

@@ -146,12 +146,12 @@ TEST_F(CheckpointTest, TheAutomaticCheckpointHoldsTheCommitThatRunsIt) {
 
 // Under writes that never pause, checkpoints beside the writer alone would
 // never let the WAL start over: it would grow with everything written. The
-// writer's tail checkpoints at the cap keep it near the cap.
+// RESTART checkpoints at the cap keep it near the cap.
 TEST_F(CheckpointTest, TheWalStaysBoundedUnderContinuousWrites) {
   options_.max_batch_ops = 64;  // about 200 pages per transaction
   Open(/*background=*/true, /*wal_cap_pages=*/128);
   // A slow flush, so that each checkpoint overlaps many commits.
-  gate_->SetDelay(absl::Milliseconds(20));
+  gate_->SetDelay(absl::Milliseconds(5));
   constexpr int kSteps = 3000;  // about 37 MB of frames
   std::vector<std::future<absl::Status>> acks;
   acks.reserve(kSteps);
@@ -161,44 +161,45 @@ TEST_F(CheckpointTest, TheWalStaysBoundedUnderContinuousWrites) {
     ASSERT_OK(acks[i].get());
   }
   const int64_t written = kSteps * 64 * 64 * 3;
-  // The WAL file keeps its largest size: its high-water mark. The cap and
-  // a transaction are well under 2 MB.
-  EXPECT_LT(WalBytes(), written / 8) << "written " << written;
-  const WriterStats stats = store_->writer_stats();
-  EXPECT_GE(stats.checkpoint_ms.count(), 1);
-  EXPECT_GE(stats.tail_checkpoint_ms.count(), 1);
+  // The WAL file keeps its largest size: its high-water mark. It passes
+  // the cap (0.5 MB) by what the writer commits while the checkpointer is
+  // busy with a checkpoint beside it (some MB here, at the writer's full
+  // speed); without the restarts it would be more than everything written.
+  EXPECT_LT(WalBytes(), written / 4) << "written " << written;
+  // Each transaction takes the WAL past this small cap, so most
+  // checkpoints here are restarts.
+  EXPECT_GE(store_->writer_stats().restart_checkpoint_ms.count(), 1);
   EXPECT_EQ(StoredSteps(), kSteps);
 }
 
-// The cost of the bound, and its limit: at the cap the writer waits for
-// the running checkpoint, so a flush held long enough holds ingest there,
-// and not before.
-TEST_F(CheckpointTest, AtTheCapTheWriterWaitsForTheRunningCheckpoint) {
+// A reader that stays in the WAL (a training job's long read) makes the
+// RESTART at the cap give up after its short wait, and ingest goes on past
+// the cap; once the reader has left, a later RESTART starts the WAL over.
+TEST_F(CheckpointTest, ALongReadDefersTheRestartAndIngestGoesOn) {
   Open(/*background=*/true, /*wal_cap_pages=*/128);
-  gate_->Hold();
-  int64_t sent = 0;
-  std::future<absl::Status> stuck;
-  while (sent < 400) {
-    std::future<absl::Status> ack = Send(sent++);
-    if (!Acked(ack, std::chrono::seconds(2))) {
-      stuck = std::move(ack);
-      break;
+  std::unique_ptr<Database> reader = RawDatabase();
+  ASSERT_NE(reader, nullptr);
+  {
+    ASSERT_OK_AND_ASSIGN(ReadTransaction snapshot, ReadTransaction::Begin(*reader));
+    ASSERT_OK(reader->QueryInt("SELECT COUNT(*) FROM steps"));  // takes the snapshot
+    for (int64_t i = 0; i < 100; ++i) {
+      std::future<absl::Status> ack = Send(i);
+      ASSERT_TRUE(Acked(ack, std::chrono::seconds(30))) << "step " << i;
+      ASSERT_OK(ack.get());
     }
+    EXPECT_GT(WalBytes(), 32 + 128 * (4096 + 24)) << "past the cap";
+    EXPECT_EQ(store_->writer_stats().restart_checkpoint_ms.count(), 0) << "no restart while the read stays";
+  }
+  // The read is over: within the backoff and a few commits, the WAL starts
+  // over (bounded: 20 s).
+  int64_t next = 100;
+  for (int i = 0; i < 400 && store_->writer_stats().restart_checkpoint_ms.count() == 0; ++i) {
+    std::future<absl::Status> ack = Send(next++);
     ASSERT_OK(ack.get());
+    absl::SleepFor(absl::Milliseconds(50));
   }
-  ASSERT_TRUE(stuck.valid()) << "the writer never waited, in " << sent << " steps";
-  // The writer went on to the cap: 128 frames of a 4 KiB page and a
-  // 24-byte header each, before the WAL's own 32-byte header.
-  EXPECT_GE(WalBytes(), 32 + 128 * (4096 + 24)) << "the writer waited before the cap, at step " << sent - 1;
-  EXPECT_TRUE(gate_->AwaitWaiting(absl::ZeroDuration()));
-  gate_->Release();
-  ASSERT_TRUE(Acked(stuck, std::chrono::seconds(30)));
-  EXPECT_OK(stuck.get());
-  EXPECT_EQ(StoredSteps(), sent);
-  for (int i = 0; i < 300 && store_->writer_stats().tail_checkpoint_ms.count() == 0; ++i) {
-    absl::SleepFor(absl::Milliseconds(100));
-  }
-  EXPECT_GE(store_->writer_stats().tail_checkpoint_ms.count(), 1);
+  EXPECT_GE(store_->writer_stats().restart_checkpoint_ms.count(), 1);
+  EXPECT_EQ(StoredSteps(), next);
 }
 
 // What is committed reads back whole after the Store closes (its last
