@@ -288,9 +288,10 @@ class Store {
   void ApplyBatch(std::vector<WriteOp>& batch);
   void RecordCommit(int64_t steps, double ms);
   // sqlite3_wal_hook's callback on the writer connection, after each commit
-  // (writer thread): wakes the checkpointer once the WAL holds
-  // checkpoint_wal_pages. Installing it turns SQLite's automatic
-  // checkpoint off on that connection.
+  // (writer thread): wakes the checkpointer once the WAL has grown by
+  // checkpoint_wal_pages since what it last copied, and asks for a RESTART
+  // at wal_cap_pages. Installing it turns SQLite's automatic checkpoint off
+  // on that connection.
   static int OnWalCommit(void* store, sqlite3* db, const char* schema, int wal_pages);
   void CheckpointerLoop();
   absl::StatusOr<v1::Episode> EpisodeFromRow(Statement& row);
