@@ -157,6 +157,32 @@ absl::StatusOr<cv::Mat> DecodeCompressed(const v1::EncodedImage& image, const Im
   return decoded;
 }
 
+// libpng (OpenCV's, which reads stored frames back) refuses a chunk whose
+// type is not four ASCII letters, wherever it is; libspng skips such a
+// chunk after the image data (image_fuzz found one:
+// tests/fuzz/corpus/image_fuzz/png-bad-chunk-type-after-idat). Walks the
+// chunks from the signature to IEND, reading only their headers.
+absl::Status CheckPngChunkTypes(absl::string_view data) {
+  size_t at = 8;
+  for (int chunk = 1; at + 12 <= data.size(); ++chunk) {
+    const auto* p = reinterpret_cast<const unsigned char*>(data.data() + at);
+    const uint32_t length = (uint32_t{p[0]} << 24) | (uint32_t{p[1]} << 16) | (uint32_t{p[2]} << 8) | p[3];
+    for (int i = 4; i < 8; ++i) {
+      const bool letter = (p[i] >= 'A' && p[i] <= 'Z') || (p[i] >= 'a' && p[i] <= 'z');
+      if (!letter) {
+        return absl::InvalidArgumentError(absl::StrCat(
+            "observation.image.data: does not decode as PNG (chunk ", chunk, ", at byte ", at,
+            ", has a type that is not four ASCII letters)"));
+      }
+    }
+    if (std::memcmp(p + 4, "IEND", 4) == 0) return absl::OkStatus();
+    if (length > data.size() - at - 12) break;
+    at += 12 + length;
+  }
+  return absl::InvalidArgumentError(
+      "observation.image.data: does not decode as PNG (no complete IEND chunk: the file is cut short)");
+}
+
 // Validates a PNG the way ValidateImage promises (it decodes, and its
 // header is sane and as declared) with libspng instead of OpenCV's libpng:
 // about twice as fast on small frames (ingest_bench measures both), and its
@@ -195,6 +221,7 @@ absl::StatusOr<ImageShape> ValidatePng(const v1::EncodedImage& image, const Imag
   // trailing chunk, so a frame accepted here could not be read back
   // (image_fuzz found one; tests/fuzz/corpus/image_fuzz/png-corrupt-after-idat).
   if (int e = spng_decode_chunks(ctx.get()); e != 0) return failed(e);
+  RETURN_IF_ERROR(CheckPngChunkTypes(data));
   // libspng takes an IEND whose CRC is cut off; libpng needs all of it. IEND
   // carries no data, so its CRC is always AE 42 60 82.
   if (absl::string_view(data).find(absl::string_view("IEND\xae\x42\x60\x82", 8)) == absl::string_view::npos) {

@@ -106,6 +106,20 @@ TEST(ObservationTest, APngWhoseTrailingChunkIsDamagedIsRefusedAsItCouldNotBeRead
                                              HasSubstr("observation.image.data: does not decode as PNG")));
 }
 
+// A chunk whose type is not four letters, after the pixels: libspng skips
+// it, OpenCV's libpng refuses the file (image_fuzz,
+// tests/fuzz/corpus/image_fuzz/png-bad-chunk-type-after-idat).
+TEST(ObservationTest, APngWithAChunkTypeThatIsNotLettersAfterItsPixelsIsRefused) {
+  ASSERT_OK_AND_ASSIGN(std::string png, EncodePngRgb(TestRgb(5, 4)));
+  ASSERT_EQ(png.substr(png.size() - 8, 4), "IEND");
+  // An empty chunk of type BB 1B 02 03 before IEND.
+  png.insert(png.size() - 12, std::string("\0\0\0\0\xbb\x1b\x02\x03\x04\x05\x06\x3f", 12));
+  const v1::EncodedImage image = Image(v1::IMAGE_ENCODING_PNG, png);
+  EXPECT_FALSE(DecodeImageRgb(image).ok());
+  EXPECT_THAT(ValidateImage(image), StatusIs(absl::StatusCode::kInvalidArgument,
+                                             HasSubstr("has a type that is not four ASCII letters")));
+}
+
 // Cut inside IEND's CRC: libspng takes it, libpng does not (image_fuzz).
 TEST(ObservationTest, APngCutShortInItsLastChunkIsRefused) {
   ASSERT_OK_AND_ASSIGN(std::string png, EncodePngRgb(TestRgb(5, 4)));
