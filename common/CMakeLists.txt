@@ -16,6 +16,16 @@ target_link_libraries(metaadapt_base
   PUBLIC absl::status absl::statusor absl::strings absl::synchronization Threads::Threads
   PRIVATE metaadapt::warnings)
 
+# The learning core (policy, importance weights, adaptation).
+add_subdirectory(learning)
+# The world model (VAE and MDN-RNN, their layers and training).
+add_subdirectory(world_model)
+# The Python extension's build (client/python) stops here: the model code
+# needs neither gRPC nor the observation codecs.
+if(METAADAPT_MODEL_ONLY)
+  return()
+endif()
+
 # absl::Status <-> grpc::Status.
 add_library(metaadapt_grpc_status STATIC grpc_status.cc)
 add_library(metaadapt::grpc_status ALIAS metaadapt_grpc_status)
@@ -34,8 +44,3 @@ add_library(metaadapt_common INTERFACE)
 add_library(metaadapt::common ALIAS metaadapt_common)
 target_link_libraries(metaadapt_common
   INTERFACE metaadapt::base metaadapt::grpc_status metaadapt::observation Eigen3::Eigen)
-
-# The learning core (policy, importance weights, adaptation).
-add_subdirectory(learning)
-# The world model (VAE and MDN-RNN, their layers and training).
-add_subdirectory(world_model)

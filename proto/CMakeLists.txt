@@ -10,15 +10,25 @@ set(METAADAPT_PROTOS
   metaadapt/v1/ops.proto
 )
 
-add_library(metaadapt_proto STATIC ${METAADAPT_PROTOS})
-add_library(metaadapt::proto ALIAS metaadapt_proto)
-target_link_libraries(metaadapt_proto PUBLIC protobuf::libprotobuf gRPC::grpc++)
-target_include_directories(metaadapt_proto PUBLIC ${CMAKE_CURRENT_BINARY_DIR})
-
-protobuf_generate(TARGET metaadapt_proto LANGUAGE cpp
+# The messages alone (libprotobuf): what the model code and the Python
+# extension link, without gRPC.
+add_library(metaadapt_proto_messages STATIC ${METAADAPT_PROTOS})
+add_library(metaadapt::proto_messages ALIAS metaadapt_proto_messages)
+target_link_libraries(metaadapt_proto_messages PUBLIC protobuf::libprotobuf)
+target_include_directories(metaadapt_proto_messages PUBLIC ${CMAKE_CURRENT_BINARY_DIR})
+protobuf_generate(TARGET metaadapt_proto_messages LANGUAGE cpp
   IMPORT_DIRS ${CMAKE_CURRENT_SOURCE_DIR}
   PROTOC_OUT_DIR ${CMAKE_CURRENT_BINARY_DIR})
+if(METAADAPT_MODEL_ONLY)
+  return()
+endif()
+
+# The services' stubs on top of them.
+add_library(metaadapt_proto STATIC)
+add_library(metaadapt::proto ALIAS metaadapt_proto)
+target_link_libraries(metaadapt_proto PUBLIC metaadapt::proto_messages gRPC::grpc++)
 protobuf_generate(TARGET metaadapt_proto LANGUAGE grpc
+  PROTOS ${METAADAPT_PROTOS}
   GENERATE_EXTENSIONS .grpc.pb.h .grpc.pb.cc
   PLUGIN "protoc-gen-grpc=$<TARGET_FILE:gRPC::grpc_cpp_plugin>"
   IMPORT_DIRS ${CMAKE_CURRENT_SOURCE_DIR}

@@ -13,7 +13,9 @@
 //                   ... execute a, or the expert's action b ...
 //                   agent.Observe(executed);   // optional if a was executed
 //
-// Buffers are allocated at Create; Act allocates nothing. Not thread safe:
+// Buffers are allocated at Create; Act allocates nothing. Links the model
+// code alone (no gRPC: the Python extension wraps it; models.h fetches the
+// messages it is made from). Not thread safe:
 // one Agent per control loop. The pool (optional, not owned) parallelises V.
 #ifndef METAADAPT_CLIENT_LIB_AGENT_H_
 #define METAADAPT_CLIENT_LIB_AGENT_H_
@@ -23,7 +25,6 @@
 #include <string>
 #include <vector>
 
-#include <grpcpp/grpcpp.h>
 #include <opencv2/core.hpp>
 
 #include "absl/status/statusor.h"
@@ -31,7 +32,8 @@
 #include "common/learning/standardize.h"
 #include "common/thread_pool.h"
 #include "common/world_model/world_model.h"
-#include "metaadapt/v1/model.grpc.pb.h"
+#include "metaadapt/v1/model.pb.h"
+#include "metaadapt/v1/world_model.pb.h"
 
 namespace metaadapt::client {
 
@@ -82,19 +84,6 @@ class Agent {
   learning::MatrixRM probs_;     // 1 x A
   int pending_action_ = -1;      // the last Act's action until M advanced
 };
-
-// The world model `version` (0: the latest) through ModelService.
-// GetWorldModel, reassembled from its chunks and checked against the size
-// and XXH64 the server sent. sheet_png, if given, receives the
-// reconstruction sheet. Deadline: `timeout_ms`.
-absl::StatusOr<v1::WorldModel> FetchWorldModel(v1::ModelService::Stub& stub, int64_t version,
-                                               std::string* sheet_png = nullptr,
-                                               int64_t timeout_ms = 60000);
-// A task's policy ("" for the global theta*), version 0: the latest;
-// metadata_only leaves the parameters out (provenance only).
-absl::StatusOr<v1::Policy> FetchPolicy(v1::ModelService::Stub& stub, const std::string& task,
-                                       int64_t version, int64_t timeout_ms = 10000,
-                                       bool metadata_only = false);
 
 }  // namespace metaadapt::client
 

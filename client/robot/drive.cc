@@ -16,6 +16,7 @@
 #include "absl/strings/str_format.h"
 #include "absl/synchronization/mutex.h"
 #include "client/lib/agent.h"
+#include "client/lib/models.h"
 #include "client/lib/recorder.h"
 #include "common/grpc_status.h"
 #include "common/status.h"

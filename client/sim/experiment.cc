@@ -27,6 +27,7 @@
 #include "absl/strings/str_join.h"
 #include "absl/time/clock.h"
 #include "client/lib/agent.h"
+#include "client/lib/models.h"
 #include "client/lib/channel.h"
 #include "common/grpc_status.h"
 #include "common/status.h"

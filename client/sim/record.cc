@@ -9,6 +9,7 @@
 #include "absl/strings/str_format.h"
 #include "absl/time/clock.h"
 #include "client/lib/agent.h"
+#include "client/lib/models.h"
 #include "client/lib/channel.h"
 #include "client/sim/policy_driver.h"
 #include "common/observation.h"

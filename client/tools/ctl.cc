@@ -12,6 +12,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/time/clock.h"
 #include "client/lib/agent.h"
+#include "client/lib/models.h"
 #include "client/lib/channel.h"
 #include "client/lib/dataset_folder.h"
 #include "client/lib/recorder.h"

@@ -20,5 +20,5 @@ add_library(metaadapt_world_model STATIC
 add_library(metaadapt::world_model ALIAS metaadapt_world_model)
 target_include_directories(metaadapt_world_model PUBLIC ${PROJECT_SOURCE_DIR})
 target_link_libraries(metaadapt_world_model
-  PUBLIC metaadapt::learning metaadapt::common Eigen3::Eigen absl::status absl::statusor absl::strings
+  PUBLIC metaadapt::learning metaadapt::base metaadapt::proto_messages opencv_core opencv_imgproc Eigen3::Eigen absl::status absl::statusor absl::strings
   PRIVATE metaadapt::warnings)

@@ -35,6 +35,7 @@
 #include "absl/strings/numbers.h"
 #include "absl/strings/str_split.h"
 #include "client/lib/agent.h"
+#include "client/lib/models.h"
 #include "client/lib/channel.h"
 #include "client/lib/spool.h"
 #include "client/robot/live.h"

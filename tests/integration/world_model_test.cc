@@ -14,6 +14,7 @@
 #include <opencv2/imgcodecs.hpp>
 
 #include "client/lib/agent.h"
+#include "client/lib/models.h"
 #include "client/lib/recorder.h"
 #include "client/lib/synthetic.h"
 #include "common/observation.h"
