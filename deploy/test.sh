@@ -5,6 +5,14 @@ cd "$(dirname "$0")/.."
 deploy/install_deps.sh
 deploy/build.sh release
 ctest --test-dir build/release --output-on-failure -j "${METAADAPT_JOBS:-2}" --timeout 600
+# The Python client (client/python): its virtual environment and package
+# (deploy/python.sh, pinned from PyPI), then its tests against real servers
+# of build/release. METAADAPT_SKIP_PYTHON=1 skips.
+if [ "${METAADAPT_SKIP_PYTHON:-0}" != 1 ]; then
+  deploy/python.sh
+  METAADAPT_SERVER="$PWD/build/release/server/metaadapt-server" \
+    timeout 1200 build/venv/bin/python -m pytest -q -p no:cacheprovider client/python/tests
+fi
 # The fuzz targets under libFuzzer with ASan and UBSan (clang-14, build/fuzz):
 # the kept inputs, then a fixed-seed run of each. METAADAPT_SKIP_FUZZ=1 skips.
 if [ "${METAADAPT_SKIP_FUZZ:-0}" != 1 ]; then
