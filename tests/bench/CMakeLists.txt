@@ -8,6 +8,13 @@ target_link_libraries(ingest_bench PRIVATE metaadapt::client_lib metaadapt::serv
 add_dependencies(ingest_bench metaadapt-server)
 add_test(NAME ingest_bench_smoke COMMAND ingest_bench --reps=1 --frames=400)
 
+# The C++ Recorder's committed frames per second on a given server: the
+# baseline of the Python Recorder's (client/python/bench/recorder_bench.py
+# runs both against one server).
+add_executable(recorder_rate recorder_rate.cc)
+target_link_libraries(recorder_rate PRIVATE metaadapt::client_lib absl::flags absl::flags_parse
+                      metaadapt::warnings)
+
 # V training throughput and the agent's per-frame latency, with the PyTorch
 # CPU baseline (vae_torch_bench.py, run as a subprocess) in the same run.
 add_executable(vae_bench vae_bench.cc)

@@ -167,9 +167,9 @@ def test_misuse_is_refused_on_the_client(client):
 def test_a_server_restart_mid_episode_is_resumed(tmp_path):
     """The server process is stopped and started again on the same port and
     database while an episode streams; nothing acknowledged is lost."""
-    from conftest import Server
+    from metaadapt.testing import ServerProcess
 
-    server = Server(tmp_path)
+    server = ServerProcess(tmp_path)
     server.start()
     try:
         client = metaadapt.Client(server.target)
