@@ -56,6 +56,7 @@ target_link_libraries(metaadapt_sim_cli
 add_library(metaadapt_experiment STATIC
   experiment.proto
   experiment.cc
+  gym_simulator.cc
   simulator.cc
 )
 add_library(metaadapt::experiment ALIAS metaadapt_experiment)

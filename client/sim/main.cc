@@ -63,6 +63,12 @@ ABSL_FLAG(std::string, only_test_tasks, "",
           "experiment: run only these of the config's test tasks (comma-separated)");
 ABSL_FLAG(bool, resume, false,
           "experiment: continue the run in --results (after an interruption, or grown by seeds, test tasks or arms)");
+ABSL_FLAG(std::string, simulator, "",
+          "experiment: run the protocol on this simulator instead of the config's: car-racing (this "
+          "program's) or gymnasium-car-racing (Gymnasium's CarRacing-v3 through metaadapt-gym)");
+ABSL_FLAG(std::string, gym_command, "",
+          "experiment on gymnasium-car-racing: the metaadapt-gym executable (default $METAADAPT_GYM, "
+          "else metaadapt-gym on PATH)");
 ABSL_FLAG(std::string, python, "/usr/bin/python3", "experiment: the interpreter that draws the plots (matplotlib)");
 ABSL_FLAG(double, progress_seconds, 2.0, "Print progress every N seconds in long runs (0: never)");
 
@@ -84,7 +90,8 @@ constexpr char kUsage[] =
     "                            was trained on; recorded as agent trial T with expert labels\n"
     "                            and overrides\n"
     "  experiment --server=HOST:PORT --config=FILE [--results=DIR --run_id=ID --python=...\n"
-    "             --only_seeds=1,2 --only_test_tasks=night --resume]\n"
+    "             --only_seeds=1,2 --only_test_tasks=night --resume\n"
+    "             --simulator=gymnasium-car-racing --gym_command=PATH]\n"
     "                            the paper's evaluation protocol end to end (experiment.h);\n"
     "                            configs: client/sim/experiments/{tiny,quick,paper}.textproto\n"
     "  common: --max_steps=N (episode length limit), --tasks=FILE, --progress_seconds=S\n";
@@ -156,8 +163,10 @@ int main(int argc, char** argv) {
          if (!config.ok()) return config.status();
          RETURN_IF_ERROR(metaadapt::sim::RestrictExperiment(absl::GetFlag(FLAGS_only_seeds),
                                                             absl::GetFlag(FLAGS_only_test_tasks), &*config));
+         if (!absl::GetFlag(FLAGS_simulator).empty()) config->set_simulator(absl::GetFlag(FLAGS_simulator));
          metaadapt::sim::SimulatorOptions sim;
          sim.name = config->simulator();
+         sim.gym_command = absl::GetFlag(FLAGS_gym_command);
          sim.tasks_file = config->tasks_file().empty() ? options.tasks_path : config->tasks_file();
          sim.server = options.server;
          sim.channel = options.channel;

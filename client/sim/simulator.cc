@@ -9,6 +9,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "client/sim/cli.h"
+#include "client/sim/gym_simulator.h"
 #include "client/sim/policy_driver.h"
 #include "client/sim/record.h"
 #include "client/sim/rollout.h"
@@ -176,9 +177,10 @@ class CarRacingSimulator : public Simulator {
 }  // namespace
 
 absl::StatusOr<std::unique_ptr<Simulator>> MakeSimulator(const SimulatorOptions& options) {
+  if (options.name == kGymSimulatorName) return MakeGymSimulator(options);
   if (options.name != "car-racing") {
-    return absl::InvalidArgumentError(
-        absl::StrCat("simulator: '", options.name, "' is not known (known: car-racing)"));
+    return absl::InvalidArgumentError(absl::StrCat("simulator: '", options.name, "' is not known (known: car-racing, ",
+                                                   kGymSimulatorName, ")"));
   }
   ASSIGN_OR_RETURN(std::vector<TaskSpec> specs,
                    LoadTaskFile(options.tasks_file.empty() ? DefaultTasksPath() : options.tasks_file));

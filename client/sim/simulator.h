@@ -111,8 +111,12 @@ class Simulator {
 };
 
 struct SimulatorOptions {
-  // "car-racing".
+  // "car-racing" (this library's), or "gymnasium-car-racing" (Gymnasium's
+  // CarRacing-v3 through metaadapt-gym: gym_simulator.h).
   std::string name = "car-racing";
+  // gymnasium-car-racing: the bridge's executable (empty:
+  // DefaultGymCommand(), $METAADAPT_GYM or metaadapt-gym on PATH).
+  std::string gym_command;
   // The simulator's task file (empty: its default).
   std::string tasks_file;
   // metaadapt-server host:port, for recording, and the channel's
