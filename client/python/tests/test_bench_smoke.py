@@ -26,3 +26,10 @@ def test_recorder_bench():
         pytest.fail("build/release/tests/bench/recorder_rate is missing (deploy/build.sh release)")
     out = run("recorder_bench.py", "--reps", "1", "--frames", "50")
     assert "ratio Python / C++:" in out
+
+
+def test_gym_bench():
+    if not os.access(REPO / "build/release/tests/bench/sim_bench", os.X_OK):
+        pytest.fail("build/release/tests/bench/sim_bench is missing (deploy/build.sh release)")
+    out = run("gym_bench.py", "--task", "classic", "--steps", "50", "--reps", "1")
+    assert "metaadapt-sim is" in out and "faster" in out
