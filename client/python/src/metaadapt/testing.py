@@ -34,14 +34,16 @@ def server_binary() -> pathlib.Path:
 
 
 class ServerProcess:
-    """A metaadapt-server on 127.0.0.1 with its SQLite file in `folder`
-    (plaintext: loopback only). start() waits for the port it bound (port 0
-    the first time; the same port after a restart, so clients reconnect)."""
+    """A metaadapt-server on 127.0.0.1 with its SQLite file in `folder`.
+    start() waits for the port it bound (port 0 the first time; the same
+    port after a restart, so clients reconnect). Plaintext (--insecure,
+    loopback only) unless `insecure` is False, when `flags` must give
+    --tls_cert and --tls_key."""
 
     def __init__(self, folder: str | os.PathLike[str], *flags: str, binary: str | None = None,
-                 start_timeout: float = 30.0) -> None:
+                 start_timeout: float = 30.0, insecure: bool = True) -> None:
         self.folder = pathlib.Path(folder)
-        self.flags = flags
+        self.flags = (*flags, "--insecure") if insecure else flags
         self.binary = pathlib.Path(binary) if binary else server_binary()
         self.start_timeout = start_timeout
         self.process: subprocess.Popen[bytes] | None = None
@@ -57,7 +59,7 @@ class ServerProcess:
         with open(self.folder / "server.log", "ab") as log:
             self.process = subprocess.Popen(
                 [str(self.binary), f"--db={self.folder}/db.sqlite", f"--listen=127.0.0.1:{self.port}",
-                 f"--port_file={port_file}", "--insecure", "--job_threads=1", *self.flags],
+                 f"--port_file={port_file}", "--job_threads=1", *self.flags],
                 stdout=log, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + self.start_timeout
         while time.monotonic() < deadline:
@@ -70,6 +72,19 @@ class ServerProcess:
             time.sleep(0.02)
         self.process.kill()
         raise RuntimeError(f"metaadapt-server did not write its port within {self.start_timeout:g} s")
+
+    @property
+    def database(self) -> pathlib.Path:
+        return self.folder / "db.sqlite"
+
+    def create_token(self, role: str = "admin", name: str = "test") -> str:
+        """A bearer token made on the database (`metaadapt-server token
+        create`), before start() or after stop(): the server holds the file."""
+        result = subprocess.run([str(self.binary), "token", "create", f"--role={role}", f"--name={name}",
+                                 f"--db={self.database}"], capture_output=True, text=True, timeout=30)
+        if result.returncode != 0:
+            raise RuntimeError(f"token create failed: {result.stderr.strip()}")
+        return result.stdout.strip()
 
     def stop(self, timeout: float = 20.0) -> None:
         """SIGTERM (a clean shutdown), SIGKILL after timeout."""
