@@ -11,7 +11,16 @@ and 96 x 96 frames:
   rollout     the DAgger rollout loop and scripted drivers
   record      record-expert and trial against metaadapt-server
   cli         the metaadapt-gym command (python -m metaadapt.gym)
+  bridge      metaadapt-gym serve, the experiment runner's simulator
+
+It needs the package's `gym` extra (gymnasium[box2d]).
 """
+
+try:
+    import gymnasium as _gymnasium  # noqa: F401
+except ImportError as e:  # an optional dependency: say which and how
+    raise ImportError("metaadapt.gym needs Gymnasium's box2d environments: "
+                      "pip install './client/python[gym]' (or -r client/python/requirements.txt)") from e
 
 from metaadapt.gym.env import ACTION_NAMES, GYM_ACTION, NUM_ACTIONS, GymTaskEnv, TrueState, mix_seed
 from metaadapt.gym.expert import Expert, ExpertOptions
