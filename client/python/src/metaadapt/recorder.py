@@ -171,6 +171,10 @@ class Recorder:
         self._outbox: collections.deque[_Item] = collections.deque()
         self._next_send = 0
         self._stream_broken = False
+        # Counts streams: a generator of an earlier stream that gRPC has not
+        # yet let go of sees it changed and stops, so it cannot take items of
+        # the current stream's outbox cursor.
+        self._stream_id = 0
         self._closing = False
         self._urgent = False
         self._stopped = False
@@ -448,33 +452,39 @@ class Recorder:
 
     # ------------------------------------------------------------- stream --
 
-    def _requests(self, starts: list[dpb.RecordRequest]) -> Iterator[dpb.RecordRequest]:
-        """The current stream's requests (gRPC's thread iterates it): the
+    def _requests(self, stream_id: int, starts: list[dpb.RecordRequest]) -> Iterator[dpb.RecordRequest]:
+        """Stream `stream_id`'s requests (gRPC's thread iterates it): the
         starts of the open episodes, then, once their acks said what is
         committed, the outbox in order, coalescing consecutive steps into
         StepBatches. Returning half-closes the stream."""
         yield from starts
         cv = self._cv
+
+        def gone() -> bool:
+            return self._stream_broken or self._stream_id != stream_id
+
         if starts:
             with cv:
-                cv.wait_for(lambda: self._stream_broken or all(
+                cv.wait_for(lambda: gone() or all(
                     self._episodes[r.start.episode_id].start_acked for r in starts), 10.0)
+                if gone():
+                    return
                 self._prune_locked()
         while True:
             with cv:
-                cv.wait_for(lambda: self._stream_broken or self._next_send < len(self._outbox)
+                cv.wait_for(lambda: gone() or self._next_send < len(self._outbox)
                             or (self._closing and not self._outbox))
-                if self._stream_broken or self._next_send >= len(self._outbox):
+                if gone() or self._next_send >= len(self._outbox):
                     return  # broken, or closing with everything acked
                 # Linger briefly for a fuller batch when only a few steps wait
                 # and nothing asks for them to go now: each write wakes
                 # threads on both sides, which costs more than the step.
                 def full() -> bool:
-                    return (self._stream_broken or self._urgent or self._closing
+                    return (gone() or self._urgent or self._closing
                             or len(self._outbox) - self._next_send >= self._max_batch_steps // 2)
                 if not full() and self._linger > 0:
                     cv.wait_for(full, self._linger)
-                    if self._stream_broken:
+                    if gone():
                         return
                 self._urgent = False
                 item = self._outbox[self._next_send]
@@ -503,6 +513,7 @@ class Recorder:
         """One stream's life: its final status."""
         with self._cv:
             self._stream_broken = False
+            self._stream_id += 1
             starts = []
             for episode in self._episodes.values():
                 episode.start_acked = False
@@ -511,7 +522,7 @@ class Recorder:
             self._next_send = 0
             if self._stopped:
                 return grpc.StatusCode.CANCELLED, "recorder stopped"
-            call = self._stub.Record(self._requests(starts), metadata=self._client.metadata)
+            call = self._stub.Record(self._requests(self._stream_id, starts), metadata=self._client.metadata)
             self._active_call = call
         code, details = grpc.StatusCode.OK, ""
         try:

@@ -49,7 +49,11 @@ class Bridge:
         self.max_steps = max_steps
         self.out = out
         self._client: Any = None
-        self._agents: dict[tuple[str, int, int], Any] = {}
+        # The last plan's Agent: consecutive plans (a policy's evaluation
+        # episodes, then its trial) mostly share one; each Agent holds its
+        # own world model, so only one is kept.
+        self._agent_key: tuple[str, int, int] | None = None
+        self._agent: Any = None
 
     def send(self, message: dict[str, Any]) -> None:
         self.out.write(json.dumps(message) + "\n")
@@ -89,12 +93,14 @@ class Bridge:
         if policy is None:
             return ExpertDriver(), "expert", 0
         key = (policy["task"], int(policy["version"]), int(plan.get("world_model_version", 0)))
-        if key not in self._agents:
+        if key != self._agent_key:
             from metaadapt import Agent
 
             client = self.client()
-            self._agents[key] = Agent(client.fetch_world_model(key[2]), client.fetch_policy(key[0], key[1]))
-        return PolicyDriver(self._agents[key]), "agent", key[1]
+            self._agent = None  # free the last one's world model first
+            self._agent = Agent(client.fetch_world_model(key[2]), client.fetch_policy(key[0], key[1]))
+            self._agent_key = key
+        return PolicyDriver(self._agent), "agent", key[1]
 
     def run(self, plan: dict[str, Any]) -> list[dict[str, Any]]:
         from metaadapt import errors
@@ -180,15 +186,11 @@ class Bridge:
         if recorder is not None:
             recorder.end_episode(episode_id)
         s = episode.summary
-        self.send({"type": "log", "line": f"{task_label(plan)} {episode_id or '(not recorded)'}: {s.format()}"})
+        self.send({"type": "log", "line": f"{plan['task']} {episode_id or '(not recorded)'}: {s.format()}"})
         return {"episode_id": episode_id, "seed": seed, "steps": s.steps, "agreements": s.agreements,
                 "agent_steps": agent_steps, "agent_step_agreements": agent_agreements,
                 "overrides": s.overrides, "override_steps": override_steps, "action_counts": counts,
                 "corrupted": corrupt, "progress": s.tile_fraction, "reward": s.reward, "xy": xy}
-
-
-def task_label(plan: dict[str, Any]) -> str:
-    return str(plan.get("task", ""))
 
 
 def serve(tasks: list[GymTask], server: str, max_steps: int) -> int:
