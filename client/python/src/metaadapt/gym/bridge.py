@@ -26,7 +26,7 @@ from typing import IO, Any
 import numpy as np
 
 from metaadapt.gym.env import NUM_ACTIONS, GymTaskEnv
-from metaadapt.gym.record import SIMULATOR_LABEL, PolicyDriver
+from metaadapt.gym.record import SIMULATOR_LABEL, PolicyDriver, RecordOptions, record_episode
 from metaadapt.gym.rollout import Driver, ExpertDriver, StepRecord, run_episode
 from metaadapt.gym.supervisor import OverrideEvent, Supervisor
 from metaadapt.gym.tasks import GymTask, find_task
@@ -142,15 +142,6 @@ class Bridge:
                  supervisor: Supervisor | None, recorder: Any, server_task: str, source: str,
                  policy_version: int) -> dict[str, Any]:
         corrupt = bool(plan.get("corrupt_labels"))
-        # Corrupted labels: another action than the expert's, uniform over
-        # the other four, from the plan's seed reseeded per episode.
-        noise = np.random.default_rng(int(plan.get("corruption_seed", 0)) + e)
-        episode_id = ""
-        if recorder is not None:
-            episode_id = f"{plan.get('episode_prefix', '')}{server_task}-s{seed}"
-            recorder.start_episode(server_task, episode_id=episode_id, trial=int(plan.get("trial", 0)),
-                                   source=source, policy_version=policy_version,
-                                   labels={"simulator": SIMULATOR_LABEL, "seed": str(seed)})
         counts = [0] * NUM_ACTIONS
         agent_steps = agent_agreements = 0
         override_steps: list[int] = []
@@ -166,25 +157,30 @@ class Bridge:
             if keep_positions:
                 state = env.true_state()
                 xy.extend((state.x, state.y))
-            if recorder is not None:
-                label = s.expert_action
-                if corrupt:
-                    other = int(noise.integers(NUM_ACTIONS - 1))
-                    label = other + 1 if other >= label else other
-                recorder.add_step(episode_id, s.frame, expert_action=label,
-                                  agent_action=s.agent_action if source == "agent" else None,
-                                  expert_in_control=s.expert_in_control)
 
         def on_override(event: OverrideEvent) -> None:
             if event.kind == "START":
                 override_steps.append(event.step_index)
-            if recorder is not None:
-                recorder.add_override(episode_id, event.kind.lower(), event.step_index, event.reason)
 
-        episode = run_episode(env, seed, driver, supervisor, keep_steps=False, on_step=on_step,
-                              on_override=on_override)
-        if recorder is not None:
-            recorder.end_episode(episode_id)
+        episode_id = ""
+        if recorder is None:
+            episode = run_episode(env, seed, driver, supervisor, keep_steps=False, on_step=on_step,
+                                  on_override=on_override)
+        else:
+            # Corrupted labels: another action than the expert's, uniform over
+            # the other four, from the plan's seed reseeded per episode.
+            noise = np.random.default_rng(int(plan.get("corruption_seed", 0)) + e)
+
+            def relabel(label: int) -> int:
+                other = int(noise.integers(NUM_ACTIONS - 1))
+                return other + 1 if other >= label else other
+
+            episode_id = f"{plan.get('episode_prefix', '')}{server_task}-s{seed}"
+            options = RecordOptions(source=source, trial=int(plan.get("trial", 0)), policy_version=policy_version,
+                                    supervise=supervisor is not None)
+            episode = record_episode(recorder, env, seed, driver, episode_id, options, server_task=server_task,
+                                     record_agent_action=source == "agent", relabel=relabel if corrupt else None,
+                                     on_step=on_step, on_override=on_override)
         s = episode.summary
         self.send({"type": "log", "line": f"{plan['task']} {episode_id or '(not recorded)'}: {s.format()}"})
         return {"episode_id": episode_id, "seed": seed, "steps": s.steps, "agreements": s.agreements,

@@ -25,8 +25,8 @@ from typing import Any, Callable, Protocol, Sequence
 import numpy as np
 
 from metaadapt.gym.env import NUM_ACTIONS, GymTaskEnv, TrueState
-from metaadapt.gym.rollout import Driver, Episode, ExpertDriver, run_episode
-from metaadapt.gym.supervisor import Supervisor
+from metaadapt.gym.rollout import Driver, Episode, ExpertDriver, StepRecord, run_episode
+from metaadapt.gym.supervisor import OverrideEvent, Supervisor
 from metaadapt.gym.tasks import GymTask
 
 SIMULATOR_LABEL = "gymnasium-car-racing-v3"
@@ -107,19 +107,35 @@ class RecordOptions:
 
 
 def record_episode(recorder: RecorderLike, env: GymTaskEnv, seed: int, driver: Driver,
-                   episode_id: str, options: RecordOptions) -> Episode:
-    """Runs one episode under the supervisor and streams it to `recorder`."""
-    task = env.task
+                   episode_id: str, options: RecordOptions, *, server_task: str | None = None,
+                   record_agent_action: bool = True, relabel: Callable[[int], int] | None = None,
+                   on_step: Callable[[StepRecord], None] | None = None,
+                   on_override: Callable[[OverrideEvent], None] | None = None) -> Episode:
+    """Runs one episode (under the supervisor with options.supervise) and
+    streams it to `recorder` as server task `server_task` (default: the
+    env's task). relabel maps the expert's label to the one recorded
+    (corrupted demonstrations); on_step and on_override also see every
+    step and event, after they are queued."""
     recorded = recorder.start_episode(
-        task.name, episode_id=episode_id, trial=options.trial, source=options.source,
+        server_task or env.task.name, episode_id=episode_id, trial=options.trial, source=options.source,
         policy_version=options.policy_version,
         labels={"simulator": SIMULATOR_LABEL, "seed": str(seed)})
-    episode = run_episode(
-        env, seed, driver, Supervisor() if options.supervise else None, keep_steps=False,
-        on_step=lambda s: recorder.add_step(recorded, s.frame, expert_action=s.expert_action,
-                                            agent_action=s.agent_action,
-                                            expert_in_control=s.expert_in_control),
-        on_override=lambda e: recorder.add_override(recorded, e.kind.lower(), e.step_index, e.reason))
+
+    def step(s: StepRecord) -> None:
+        recorder.add_step(recorded, s.frame,
+                          expert_action=relabel(s.expert_action) if relabel else s.expert_action,
+                          agent_action=s.agent_action if record_agent_action else None,
+                          expert_in_control=s.expert_in_control)
+        if on_step is not None:
+            on_step(s)
+
+    def override(e: OverrideEvent) -> None:
+        recorder.add_override(recorded, e.kind.lower(), e.step_index, e.reason)
+        if on_override is not None:
+            on_override(e)
+
+    episode = run_episode(env, seed, driver, Supervisor() if options.supervise else None, keep_steps=False,
+                          on_step=step, on_override=override)
     recorder.end_episode(recorded)
     return episode
 
