@@ -9,7 +9,7 @@ packages=(
   libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev protobuf-compiler grpc-proto
   libeigen3-dev libopencv-dev libabsl-dev libsqlite3-dev sqlite3 libspng-dev libssl-dev openssl
   libgtest-dev libgmock-dev libbenchmark-dev libcpp-httplib-dev nlohmann-json3-dev
-  clang-14
+  clang-14 libclang-rt-14-dev libasan8 libubsan1 libtsan2
   python3-matplotlib
   python3-protobuf python3-grpcio python3-prometheus-client python3-yaml binutils
   dpkg-dev
@@ -42,6 +42,41 @@ else
   export DEBIAN_FRONTEND=noninteractive
   "${sudo_cmd[@]}" apt-get update -qq || true
   "${sudo_cmd[@]}" apt-get install -y -qq --no-install-recommends "${missing[@]}"
+fi
+
+# What the sanitizer stages link against, checked by linking and running a
+# one-line program with each, so that a machine without a runtime fails here,
+# in the first minute, naming the package, and not half an hour later in
+# deploy/fuzz.sh or deploy/sanitize.sh. clang-14 on its own (as apt installs
+# it with --no-install-recommends) has no sanitizer or libFuzzer runtime.
+if [ "${METAADAPT_DEPS:-all}" != server ]; then
+  check_dir="$(mktemp -d)"
+  trap 'rm -rf "$check_dir"' EXIT
+  printf 'int main() { return 0; }\n' > "$check_dir/main.cc"
+  printf '#include <cstddef>\n#include <cstdint>\nextern "C" int LLVMFuzzerTestOneInput(const uint8_t*, size_t) { return 0; }\n' \
+    > "$check_dir/fuzz.cc"
+  # name | package that provides it | compiler and flags | source | how to run it
+  checks=(
+    "libFuzzer with ASan and UBSan (deploy/fuzz.sh)|libclang-rt-14-dev|clang++-14 -fsanitize=fuzzer,address,undefined|fuzz.cc|-runs=1"
+    "ThreadSanitizer (deploy/sanitize.sh tsan)|libtsan2|g++ -fsanitize=thread|main.cc|"
+    "AddressSanitizer and UBSan (deploy/sanitize.sh asan)|libasan8 libubsan1|g++ -fsanitize=address,undefined|main.cc|"
+  )
+  failed=0
+  for c in "${checks[@]}"; do
+    IFS='|' read -r what package compile source run_args <<< "$c"
+    read -r -a cmd <<< "$compile"
+    if ! "${cmd[@]}" "$check_dir/$source" -o "$check_dir/a.out" > "$check_dir/log" 2>&1; then
+      echo "install_deps: $what: '$compile' does not link (is $package installed?):" >&2
+      sed 's/^/  /' "$check_dir/log" | head -5 >&2
+      failed=1
+    elif ! "$check_dir/a.out" $run_args > "$check_dir/log" 2>&1; then
+      echo "install_deps: $what: a program built with '$compile' does not run:" >&2
+      sed 's/^/  /' "$check_dir/log" | tail -5 >&2
+      failed=1
+    fi
+  done
+  if [ "$failed" -ne 0 ]; then exit 1; fi
+  echo "install_deps: sanitizer runtimes link and run (libFuzzer+ASan+UBSan on clang-14, TSan and ASan+UBSan on gcc)"
 fi
 
 # grpcurl, the tool operators use (the runbook test runs it): not a Debian
