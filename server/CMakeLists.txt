@@ -18,6 +18,7 @@ add_library(metaadapt_server_lib STATIC
   jobs/world_model_store.cc
   security/tls.cc
   security/tokens.cc
+  service/access.cc
   service/demonstration_service.cc
   service/episode_registry.cc
   service/record_session.cc

@@ -216,15 +216,19 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
   demonstrations.max_message_bytes = options.max_message_bytes;
   jobs::StateCache* cache = server->state_cache_.get();
   demonstrations.on_episode_ended = [cache](int64_t episode_id) { cache->OnEpisodeEnded(episode_id); };
-  demonstrations.tokens = server->tokens_.get();
+  server->access_ = std::make_unique<service::Access>(server->tokens_.get(), server->store_.get(),
+                                                      server->jobs_.get());
+  demonstrations.access = server->access_.get();
   server->demonstrations_ =
       std::make_unique<service::DemonstrationServiceImpl>(server->store_.get(), demonstrations);
   jobs::TrainingDeps deps{server->store_.get(),        server->states_.get(),
                           server->policies_.get(),     server->world_models_.get(),
-                          server->state_cache_.get(),  server->tokens_.get()};
-  server->training_ = std::make_unique<service::TrainingServiceImpl>(deps, server->jobs_.get());
-  server->models_ = std::make_unique<service::ModelServiceImpl>(deps);
-  server->auth_ = std::make_unique<service::AuthServiceImpl>(server->store_.get(), server->tokens_.get());
+                          server->state_cache_.get()};
+  server->training_ =
+      std::make_unique<service::TrainingServiceImpl>(deps, server->jobs_.get(), server->access_.get());
+  server->models_ = std::make_unique<service::ModelServiceImpl>(deps, server->access_.get());
+  server->auth_ = std::make_unique<service::AuthServiceImpl>(server->store_.get(), server->tokens_.get(),
+                                                             server->access_.get());
 
   grpc::EnableDefaultHealthCheckService(true);
   // Reflection from the build's descriptor set (json_name and comments
@@ -239,7 +243,7 @@ absl::StatusOr<std::unique_ptr<Server>> Server::Start(const ServerOptions& optio
                                                  grpc::reflection::v1alpha::ServerReflection::service_full_name()}));
   server->rpc_metrics_ = std::make_unique<service::RpcMetrics>();
   server->ops_ = std::make_unique<service::OpsServiceImpl>(server->store_.get(), server->jobs_.get(),
-                                                           server->rpc_metrics_.get(), server->tokens_.get(),
+                                                           server->rpc_metrics_.get(), server->access_.get(),
                                                            options.backup_dir);
   server->reflection_v1_ = std::make_unique<service::ReflectionV1>(descriptors);
   server->reflection_v1alpha_ = std::make_unique<service::ReflectionV1Alpha>(descriptors);

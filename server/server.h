@@ -19,6 +19,7 @@
 #include "server/jobs/world_model_store.h"
 #include "server/security/tls.h"
 #include "server/security/tokens.h"
+#include "server/service/access.h"
 #include "server/service/auth_service.h"
 #include "server/service/demonstration_service.h"
 #include "server/service/metrics_http.h"
@@ -126,6 +127,8 @@ class Server {
   int port_ = 0;
   std::string host_;
   std::unique_ptr<storage::Store> store_;
+  // Every service's authorization (service/access.h); destroyed after them.
+  std::unique_ptr<service::Access> access_;
   std::unique_ptr<service::DemonstrationServiceImpl> demonstrations_;
   std::unique_ptr<jobs::FeatureStateSource> states_;
   std::unique_ptr<jobs::PolicyStore> policies_;

@@ -36,8 +36,6 @@ struct TrainingDeps {
   PolicyStore* policies = nullptr;
   WorldModelStore* world_models = nullptr;
   StateCache* state_cache = nullptr;  // world-model states of image steps
-  // Bearer tokens of the services (null: no authorization).
-  const security::TokenRegistry* tokens = nullptr;
 };
 
 // The paper's defaults where a field is zero; INVALID_ARGUMENT naming

@@ -2,7 +2,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "common/status.h"
-#include "server/service/auth.h"
+#include "server/service/access.h"
 #include "server/service/reactors.h"
 
 namespace metaadapt::service {
@@ -10,7 +10,7 @@ namespace metaadapt::service {
 grpc::ServerUnaryReactor* AuthServiceImpl::CreateToken(grpc::CallbackServerContext* context,
                                                        const v1::CreateTokenRequest* request,
                                                        v1::CreateTokenResponse* response) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, tokens_, v1::ROLE_ADMIN, "CreateToken");
+  absl::StatusOr<security::Caller> caller = access_->Check(context, "/metaadapt.v1.AuthService/CreateToken", *request);
   if (!caller.ok()) return FinishNow(context, caller.status());
   std::vector<std::string> tasks;
   for (int i = 0; i < request->tasks_size(); ++i) {
@@ -27,7 +27,7 @@ grpc::ServerUnaryReactor* AuthServiceImpl::CreateToken(grpc::CallbackServerConte
 grpc::ServerUnaryReactor* AuthServiceImpl::ListTokens(grpc::CallbackServerContext* context,
                                                       const v1::ListTokensRequest* request,
                                                       v1::ListTokensResponse* response) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, tokens_, v1::ROLE_ADMIN, "ListTokens");
+  absl::StatusOr<security::Caller> caller = access_->Check(context, "/metaadapt.v1.AuthService/ListTokens", *request);
   if (!caller.ok()) return FinishNow(context, caller.status());
   for (v1::Token& t : tokens_->List()) *response->add_tokens() = std::move(t);
   return FinishNow(context, absl::OkStatus());
@@ -35,7 +35,7 @@ grpc::ServerUnaryReactor* AuthServiceImpl::ListTokens(grpc::CallbackServerContex
 
 grpc::ServerUnaryReactor* AuthServiceImpl::RevokeToken(grpc::CallbackServerContext* context,
                                                        const v1::RevokeTokenRequest* request, v1::Token* response) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, tokens_, v1::ROLE_ADMIN, "RevokeToken");
+  absl::StatusOr<security::Caller> caller = access_->Check(context, "/metaadapt.v1.AuthService/RevokeToken", *request);
   if (!caller.ok()) return FinishNow(context, caller.status());
   absl::StatusOr<v1::Token> revoked = tokens_->Revoke(request->token_id());
   if (revoked.ok()) *response = *std::move(revoked);

@@ -8,15 +8,17 @@
 
 #include "metaadapt/v1/auth.grpc.pb.h"
 #include "server/security/tokens.h"
+#include "server/service/access.h"
 #include "server/storage/store.h"
 
 namespace metaadapt::service {
 
 class AuthServiceImpl final : public v1::AuthService::CallbackService {
  public:
-  // Neither owned. tokens: those the server checks (its `required` decides
+  // None owned. tokens: those the server checks (its `required` decides
   // whether callers need one; without, every caller is an anonymous admin).
-  AuthServiceImpl(storage::Store* store, security::TokenRegistry* tokens) : store_(store), tokens_(tokens) {}
+  AuthServiceImpl(storage::Store* store, security::TokenRegistry* tokens, const Access* access)
+      : store_(store), tokens_(tokens), access_(access) {}
 
   grpc::ServerUnaryReactor* CreateToken(grpc::CallbackServerContext* context, const v1::CreateTokenRequest* request,
                                         v1::CreateTokenResponse* response) override;
@@ -28,6 +30,7 @@ class AuthServiceImpl final : public v1::AuthService::CallbackService {
  private:
   storage::Store* const store_;
   security::TokenRegistry* const tokens_;
+  const Access* const access_;
 };
 
 }  // namespace metaadapt::service

@@ -12,7 +12,7 @@
 #include "common/grpc_status.h"
 #include "common/status.h"
 #include "common/time.h"
-#include "server/service/auth.h"
+#include "server/service/access.h"
 #include "server/service/reactors.h"
 
 namespace metaadapt::service {
@@ -34,11 +34,12 @@ class RecordReactor final : public grpc::ServerBidiReactor<grpc::ByteBuffer, grp
   RecordReactor(DemonstrationServiceImpl* service, grpc::CallbackServerContext* context)
       : service_(service),
         peer_(context->peer()),
-        caller_(Authorize(context, service->options_.tokens, v1::ROLE_ROBOT, "Record")),
+        caller_(service->options_.access->CheckStream(context, "/metaadapt.v1.DemonstrationService/Record")),
         session_(std::make_shared<RecordSession>(service->store_, &service->registry_,
                                                  service->ingest_pool_.get(),
                                                  service->options_.limits)) {
     session_->set_on_episode_ended(service->options_.on_episode_ended);
+    if (caller_.ok()) session_->set_bound_tasks(caller_->tasks);
     session_->SetSink(this);
   }
 
@@ -94,16 +95,11 @@ class RecordReactor final : public grpc::ServerBidiReactor<grpc::ByteBuffer, grp
     }
     // A token revoked while the stream is open stops it at this message;
     // a token bound to tasks records only those.
-    if (absl::Status s = service_->options_.tokens != nullptr ? service_->options_.tokens->StillValid(*caller_)
-                                                               : absl::OkStatus();
-        !s.ok()) {
-      return RefuseLocked(s);
-    }
-    if (request->has_start()) {
-      if (absl::Status s = security::RequireTask(*caller_, request->start().task(), "Record: start.task");
-          !s.ok()) {
-        return RefuseLocked(s);
-      }
+    if (absl::Status s = service_->options_.access->StillValid(*caller_); !s.ok()) return RefuseLocked(s);
+    if (request->has_start() && !Access::Reaches(*caller_, request->start().task())) {
+      return RefuseLocked(absl::PermissionDeniedError(absl::StrCat("Record: start.task: token '", caller_->token_id,
+                                                                   "' is not bound to task '",
+                                                                   request->start().task(), "'")));
     }
     session_->Submit(std::move(request));
     MaybeReadLocked();
@@ -389,7 +385,7 @@ DemonstrationServiceImpl::~DemonstrationServiceImpl() = default;
 grpc::ServerUnaryReactor* DemonstrationServiceImpl::CreateTask(grpc::CallbackServerContext* context,
                                                                const v1::CreateTaskRequest* request,
                                                                v1::Task* response) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, options_.tokens, v1::ROLE_OPERATOR, "CreateTask");
+  absl::StatusOr<security::Caller> caller = options_.access->Check(context, "/metaadapt.v1.DemonstrationService/CreateTask", *request);
   if (!caller.ok()) return FinishNow(context, caller.status());
   if (absl::Status s = ValidateNewTask(request->task(), options_.limits); !s.ok()) {
     return FinishNow(context, s);
@@ -410,7 +406,7 @@ grpc::ServerUnaryReactor* DemonstrationServiceImpl::CreateTask(grpc::CallbackSer
 grpc::ServerUnaryReactor* DemonstrationServiceImpl::GetTask(grpc::CallbackServerContext* context,
                                                             const v1::GetTaskRequest* request,
                                                             v1::Task* response) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, options_.tokens, v1::ROLE_ROBOT, "GetTask");
+  absl::StatusOr<security::Caller> caller = options_.access->Check(context, "/metaadapt.v1.DemonstrationService/GetTask", *request);
   if (!caller.ok()) return FinishNow(context, caller.status());
   if (absl::Status s = ValidateTaskName("name", request->name()); !s.ok()) return FinishNow(context, s);
   absl::StatusOr<storage::TaskRecord> record = store_->FindTask(request->name());
@@ -421,9 +417,11 @@ grpc::ServerUnaryReactor* DemonstrationServiceImpl::GetTask(grpc::CallbackServer
 grpc::ServerUnaryReactor* DemonstrationServiceImpl::ListTasks(grpc::CallbackServerContext* context,
                                                               const v1::ListTasksRequest* request,
                                                               v1::ListTasksResponse* response) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, options_.tokens, v1::ROLE_ROBOT, "ListTasks");
+  absl::StatusOr<security::Caller> caller = options_.access->Check(context, "/metaadapt.v1.DemonstrationService/ListTasks", *request);
   if (!caller.ok()) return FinishNow(context, caller.status());
-  for (v1::Task& task : store_->ListTasks(request->split())) *response->add_tasks() = std::move(task);
+  for (v1::Task& task : store_->ListTasks(request->split())) {
+    if (Access::Reaches(*caller, task.name())) *response->add_tasks() = std::move(task);
+  }
   return FinishNow(context, absl::OkStatus());
 }
 
@@ -483,17 +481,8 @@ void DemonstrationServiceImpl::BeginShutdown(absl::Duration timeout) {
 grpc::ServerUnaryReactor* DemonstrationServiceImpl::ListEpisodes(
     grpc::CallbackServerContext* context, const v1::ListEpisodesRequest* request,
     v1::ListEpisodesResponse* response) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, options_.tokens, v1::ROLE_ROBOT, "ListEpisodes");
+  absl::StatusOr<security::Caller> caller = options_.access->Check(context, "/metaadapt.v1.DemonstrationService/ListEpisodes", *request);
   if (!caller.ok()) return FinishNow(context, caller.status());
-  if (!caller->tasks.empty()) {
-    if (request->task().empty()) {
-      return FinishNow(context, absl::PermissionDeniedError(absl::StrCat(
-          "ListEpisodes: token '", caller->token_id, "' is bound to tasks: name one of them in task")));
-    }
-    if (absl::Status s = security::RequireTask(*caller, request->task(), "ListEpisodes"); !s.ok()) {
-      return FinishNow(context, s);
-    }
-  }
   if (!request->task().empty()) {
     if (absl::Status s = ValidateTaskName("task", request->task()); !s.ok()) {
       return FinishNow(context, s);
@@ -509,16 +498,13 @@ grpc::ServerUnaryReactor* DemonstrationServiceImpl::ListEpisodes(
 grpc::ServerUnaryReactor* DemonstrationServiceImpl::GetEpisode(grpc::CallbackServerContext* context,
                                                                const v1::GetEpisodeRequest* request,
                                                                v1::GetEpisodeResponse* response) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, options_.tokens, v1::ROLE_ROBOT, "GetEpisode");
+  absl::StatusOr<security::Caller> caller = options_.access->Check(context, "/metaadapt.v1.DemonstrationService/GetEpisode", *request);
   if (!caller.ok()) return FinishNow(context, caller.status());
   if (absl::Status s = ValidateEpisodeId("episode_id", request->episode_id()); !s.ok()) {
     return FinishNow(context, s);
   }
   absl::StatusOr<v1::Episode> episode = store_->GetEpisode(request->episode_id());
   if (!episode.ok()) return FinishNow(context, episode.status());
-  if (absl::Status s = security::RequireTask(*caller, episode->task(), "GetEpisode"); !s.ok()) {
-    return FinishNow(context, s);
-  }
   *response->mutable_episode() = *std::move(episode);
   if (request->include_overrides()) {
     absl::StatusOr<std::vector<v1::OverrideEvent>> events = store_->GetOverrides(request->episode_id());
@@ -530,17 +516,10 @@ grpc::ServerUnaryReactor* DemonstrationServiceImpl::GetEpisode(grpc::CallbackSer
 
 grpc::ServerWriteReactor<v1::Step>* DemonstrationServiceImpl::ReadSteps(
     grpc::CallbackServerContext* context, const v1::ReadStepsRequest* request) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, options_.tokens, v1::ROLE_ROBOT, "ReadSteps");
+  absl::StatusOr<security::Caller> caller = options_.access->Check(context, "/metaadapt.v1.DemonstrationService/ReadSteps", *request);
   if (!caller.ok()) return Refuse<v1::Step>(caller.status());
   if (absl::Status s = ValidateEpisodeId("episode_id", request->episode_id()); !s.ok()) {
     return new RefusedWriter<v1::Step>(s);
-  }
-  if (!caller->tasks.empty()) {
-    absl::StatusOr<v1::Episode> episode = store_->GetEpisode(request->episode_id());
-    if (!episode.ok()) return Refuse<v1::Step>(episode.status());
-    if (absl::Status s = security::RequireTask(*caller, episode->task(), "ReadSteps"); !s.ok()) {
-      return Refuse<v1::Step>(s);
-    }
   }
   return new ReadStepsReactor(context, store_, *request, options_.read_ahead_bytes_per_stream,
                               options_.max_read_duration);
@@ -549,7 +528,7 @@ grpc::ServerWriteReactor<v1::Step>* DemonstrationServiceImpl::ReadSteps(
 grpc::ServerUnaryReactor* DemonstrationServiceImpl::DeleteEpisode(
     grpc::CallbackServerContext* context, const v1::DeleteEpisodeRequest* request,
     v1::DeleteEpisodeResponse* response) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, options_.tokens, v1::ROLE_OPERATOR, "DeleteEpisode");
+  absl::StatusOr<security::Caller> caller = options_.access->Check(context, "/metaadapt.v1.DemonstrationService/DeleteEpisode", *request);
   if (!caller.ok()) return FinishNow(context, caller.status());
   if (absl::Status s = ValidateEpisodeId("episode_id", request->episode_id()); !s.ok()) {
     return FinishNow(context, s);
@@ -564,9 +543,9 @@ grpc::ServerUnaryReactor* DemonstrationServiceImpl::DeleteEpisode(
 }
 
 grpc::ServerUnaryReactor* DemonstrationServiceImpl::GetServerInfo(
-    grpc::CallbackServerContext* context, const v1::GetServerInfoRequest* /*request*/,
+    grpc::CallbackServerContext* context, const v1::GetServerInfoRequest* request,
     v1::ServerInfo* response) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, options_.tokens, v1::ROLE_ROBOT, "GetServerInfo");
+  absl::StatusOr<security::Caller> caller = options_.access->Check(context, "/metaadapt.v1.DemonstrationService/GetServerInfo", *request);
   if (!caller.ok()) return FinishNow(context, caller.status());
   response->set_max_message_bytes(options_.max_message_bytes);
   response->set_read_ahead_bytes(options_.read_ahead_bytes_per_stream);
@@ -577,7 +556,7 @@ grpc::ServerUnaryReactor* DemonstrationServiceImpl::GetServerInfo(
 grpc::ServerUnaryReactor* DemonstrationServiceImpl::GetStats(grpc::CallbackServerContext* context,
                                                              const v1::GetStatsRequest* request,
                                                              v1::GetStatsResponse* response) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, options_.tokens, v1::ROLE_OPERATOR, "GetStats");
+  absl::StatusOr<security::Caller> caller = options_.access->Check(context, "/metaadapt.v1.DemonstrationService/GetStats", *request);
   if (!caller.ok()) return FinishNow(context, caller.status());
   absl::StatusOr<v1::GetStatsResponse> stats = store_->Stats();
   if (stats.ok()) *response = *std::move(stats);

@@ -19,7 +19,7 @@
 #include "metaadapt/v1/demonstration.grpc.pb.h"
 #include "common/grpc_status.h"
 #include "common/thread_pool.h"
-#include "server/security/tokens.h"
+#include "server/service/access.h"
 #include "server/service/episode_registry.h"
 #include "server/service/record_session.h"
 #include "server/storage/store.h"
@@ -57,8 +57,8 @@ struct DemonstrationServiceOptions {
   // store's writer thread: must be quick (the server queues the episode's
   // world-model states, server/jobs/state_cache.h).
   std::function<void(int64_t)> on_episode_ended;
-  // Bearer tokens (not owned; null: no authorization).
-  const security::TokenRegistry* tokens = nullptr;
+  // Who may call what (not owned; required).
+  const Access* access = nullptr;
 };
 
 // The generated CallbackService with Record taken raw (ByteBuffer in and

@@ -47,13 +47,19 @@ absl::StatusOr<std::shared_ptr<EpisodeState>> EpisodeRegistry::Find(const std::s
   return FindLocked(episode_id);
 }
 
-absl::Status SameStart(const v1::EpisodeStart& existing, const v1::EpisodeStart& request) {
+absl::Status SameStart(const v1::EpisodeStart& existing, const v1::EpisodeStart& request, bool name_task) {
   auto mismatch = [&](absl::string_view field, auto have, auto want) {
     return absl::AlreadyExistsError(absl::StrCat(
         "start.episode_id: episode '", request.episode_id(), "' already exists with ", field, " ",
         have, "; this start says ", want, " (use a new episode id)"));
   };
   if (existing.task() != request.task()) {
+    // A caller bound to tasks is not told the name of another.
+    if (!name_task) {
+      return absl::AlreadyExistsError(absl::StrCat("start.episode_id: episode '", request.episode_id(),
+                                                   "' already exists with another task; this start says '",
+                                                   request.task(), "' (use a new episode id)"));
+    }
     return mismatch("task", absl::StrCat("'", existing.task(), "'"),
                     absl::StrCat("'", request.task(), "'"));
   }
@@ -74,12 +80,12 @@ absl::Status SameStart(const v1::EpisodeStart& existing, const v1::EpisodeStart&
 }
 
 absl::StatusOr<EpisodeRegistry::Opened> EpisodeRegistry::Open(const v1::EpisodeStart& start,
-                                                              const MakeDone& make_done) {
+                                                              const MakeDone& make_done, bool name_task) {
   ASSIGN_OR_RETURN(storage::TaskRecord task, store_->FindTask(start.task()));
   absl::MutexLock lock(&mu_);
   ASSIGN_OR_RETURN(std::shared_ptr<EpisodeState> state, FindLocked(start.episode_id()));
   if (state != nullptr) {
-    RETURN_IF_ERROR(SameStart(state->start, start));
+    RETURN_IF_ERROR(SameStart(state->start, start, name_task));
     absl::MutexLock state_lock(&state->mu);
     if (state->deleting) {
       return absl::UnavailableError(absl::StrCat(

@@ -64,7 +64,8 @@ struct EpisodeState {
 // task, trial, source, policy version and labels. ALREADY_EXISTS naming the
 // first field that differs, with both values. Used for a start on a new
 // stream (against the stored episode) and a repeated start on the same one.
-absl::Status SameStart(const v1::EpisodeStart& existing, const v1::EpisodeStart& request);
+// name_task: an id of another task names it (not to a caller bound to tasks).
+absl::Status SameStart(const v1::EpisodeStart& existing, const v1::EpisodeStart& request, bool name_task = true);
 
 class EpisodeRegistry {
  public:
@@ -86,7 +87,9 @@ class EpisodeRegistry {
   // ALREADY_EXISTS (the id is taken with other settings), UNAVAILABLE
   // (being deleted).
   using MakeDone = std::function<storage::Store::Done(std::shared_ptr<EpisodeState>)>;
-  absl::StatusOr<Opened> Open(const v1::EpisodeStart& start, const MakeDone& make_done)
+  // name_task: whether an ALREADY_EXISTS for an id of another task names
+  // that task (not to a caller bound to tasks).
+  absl::StatusOr<Opened> Open(const v1::EpisodeStart& start, const MakeDone& make_done, bool name_task = true)
       ABSL_LOCKS_EXCLUDED(mu_);
 
   // Deletes an episode unless a Record stream still writes to it.

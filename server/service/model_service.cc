@@ -8,7 +8,7 @@
 #include "server/jobs/state_cache.h"
 #include "server/jobs/weights_report.h"
 #include "server/jobs/world_model_store.h"
-#include "server/service/auth.h"
+#include "server/service/access.h"
 #include "server/service/reactors.h"
 
 namespace metaadapt::service {
@@ -16,11 +16,8 @@ namespace metaadapt::service {
 grpc::ServerUnaryReactor* ModelServiceImpl::GetPolicy(grpc::CallbackServerContext* context,
                                                       const v1::GetPolicyRequest* request,
                                                       v1::Policy* response) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_ROBOT, "GetPolicy");
+  absl::StatusOr<security::Caller> caller = access_->Check(context, "/metaadapt.v1.ModelService/GetPolicy", *request);
   if (!caller.ok()) return FinishNow(context, caller.status());
-  if (!request->task().empty()) {
-    if (absl::Status s = security::RequireTask(*caller, request->task(), "GetPolicy"); !s.ok()) return FinishNow(context, s);
-  }
   if (request->version() < 0) return FinishNow(context, absl::InvalidArgumentError("version: negative"));
   if (!request->task().empty() && !deps_.store->FindTask(request->task()).ok()) {
     return FinishNow(context, absl::NotFoundError(absl::StrCat("task '", request->task(), "' not found")));
@@ -34,15 +31,8 @@ grpc::ServerUnaryReactor* ModelServiceImpl::GetPolicy(grpc::CallbackServerContex
 grpc::ServerUnaryReactor* ModelServiceImpl::ListPolicies(grpc::CallbackServerContext* context,
                                                          const v1::ListPoliciesRequest* request,
                                                          v1::ListPoliciesResponse* response) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_ROBOT, "ListPolicies");
+  absl::StatusOr<security::Caller> caller = access_->Check(context, "/metaadapt.v1.ModelService/ListPolicies", *request);
   if (!caller.ok()) return FinishNow(context, caller.status());
-  if (!caller->tasks.empty() && request->all_tasks()) {
-    return FinishNow(context, absl::PermissionDeniedError(absl::StrCat(
-        "ListPolicies: token '", caller->token_id, "' is bound to tasks; all_tasks needs an unbound token")));
-  }
-  if (!request->task().empty()) {
-    if (absl::Status s = security::RequireTask(*caller, request->task(), "ListPolicies"); !s.ok()) return FinishNow(context, s);
-  }
   absl::StatusOr<std::vector<v1::Policy>> policies =
       deps_.policies->List(request->task(), request->all_tasks());
   if (policies.ok()) {
@@ -53,11 +43,8 @@ grpc::ServerUnaryReactor* ModelServiceImpl::ListPolicies(grpc::CallbackServerCon
 
 grpc::ServerWriteReactor<v1::Policy>* ModelServiceImpl::WatchPolicy(grpc::CallbackServerContext* context,
                                                                     const v1::WatchPolicyRequest* request) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_ROBOT, "WatchPolicy");
+  absl::StatusOr<security::Caller> caller = access_->Check(context, "/metaadapt.v1.ModelService/WatchPolicy", *request);
   if (!caller.ok()) return Refuse<v1::Policy>(caller.status());
-  if (!request->task().empty()) {
-    if (absl::Status s = security::RequireTask(*caller, request->task(), "WatchPolicy"); !s.ok()) return Refuse<v1::Policy>(s);
-  }
   if (!request->task().empty() && !deps_.store->FindTask(request->task()).ok()) {
     return Refuse<v1::Policy>(absl::NotFoundError(absl::StrCat("task '", request->task(), "' not found")));
   }
@@ -76,7 +63,7 @@ grpc::ServerWriteReactor<v1::Policy>* ModelServiceImpl::WatchPolicy(grpc::Callba
 
 grpc::ServerWriteReactor<v1::ImportanceWeightsChunk>* ModelServiceImpl::GetImportanceWeights(
     grpc::CallbackServerContext* context, const v1::GetImportanceWeightsRequest* request) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_OPERATOR, "GetImportanceWeights");
+  absl::StatusOr<security::Caller> caller = access_->Check(context, "/metaadapt.v1.ModelService/GetImportanceWeights", *request);
   if (!caller.ok()) return Refuse<v1::ImportanceWeightsChunk>(caller.status());
   if (request->limit() < 0) {
     return Refuse<v1::ImportanceWeightsChunk>(absl::InvalidArgumentError("limit: negative"));
@@ -93,6 +80,15 @@ grpc::ServerWriteReactor<v1::ImportanceWeightsChunk>* ModelServiceImpl::GetImpor
       jobs::BuildWeightsReport(*deps_.store, *deps_.policies, request->test_task(), request->limit(),
                                request->audit_size() > 0 ? request->audit_size() : 10);
   if (!report.ok()) return Refuse<v1::ImportanceWeightsChunk>(report.status());
+  // The weights are over the training samples of the Adapt that made them:
+  // a bound token sees them only if it reaches every one of those tasks.
+  for (const auto& [task, mass] : report->mass_per_task) {
+    if (!Access::Reaches(*caller, task)) {
+      return Refuse<v1::ImportanceWeightsChunk>(absl::PermissionDeniedError(absl::StrCat(
+          "GetImportanceWeights: the weights of test task '", request->test_task(),
+          "' cover training tasks token '", caller->token_id, "' is not bound to")));
+    }
+  }
   auto to_proto = [](const jobs::WeightsRow& row, v1::ImportanceWeight* w) {
     w->set_episode_id(row.episode_id);
     w->set_task(row.task);
@@ -125,7 +121,7 @@ constexpr int kStatesPerChunk = 256;
 
 grpc::ServerWriteReactor<v1::WorldModelChunk>* ModelServiceImpl::GetWorldModel(
     grpc::CallbackServerContext* context, const v1::GetWorldModelRequest* request) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_ROBOT, "GetWorldModel");
+  absl::StatusOr<security::Caller> caller = access_->Check(context, "/metaadapt.v1.ModelService/GetWorldModel", *request);
   if (!caller.ok()) return Refuse<v1::WorldModelChunk>(caller.status());
   if (request->version() < 0) {
     return Refuse<v1::WorldModelChunk>(absl::InvalidArgumentError("version: negative"));
@@ -158,7 +154,7 @@ grpc::ServerWriteReactor<v1::WorldModelChunk>* ModelServiceImpl::GetWorldModel(
 grpc::ServerUnaryReactor* ModelServiceImpl::ListWorldModels(grpc::CallbackServerContext* context,
                                                             const v1::ListWorldModelsRequest* request,
                                                             v1::ListWorldModelsResponse* response) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_ROBOT, "ListWorldModels");
+  absl::StatusOr<security::Caller> caller = access_->Check(context, "/metaadapt.v1.ModelService/ListWorldModels", *request);
   if (!caller.ok()) return FinishNow(context, caller.status());
   absl::StatusOr<std::vector<v1::WorldModel>> models = deps_.world_models->List();
   if (models.ok()) {
@@ -169,7 +165,7 @@ grpc::ServerUnaryReactor* ModelServiceImpl::ListWorldModels(grpc::CallbackServer
 
 grpc::ServerWriteReactor<v1::StatesChunk>* ModelServiceImpl::ReadStates(
     grpc::CallbackServerContext* context, const v1::ReadStatesRequest* request) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_OPERATOR, "ReadStates");
+  absl::StatusOr<security::Caller> caller = access_->Check(context, "/metaadapt.v1.ModelService/ReadStates", *request);
   if (!caller.ok()) return Refuse<v1::StatesChunk>(caller.status());
   if (request->world_model_version() < 0 || request->start_index() < 0 || request->limit() < 0) {
     return Refuse<v1::StatesChunk>(absl::InvalidArgumentError(

@@ -12,12 +12,14 @@
 
 #include "metaadapt/v1/model.grpc.pb.h"
 #include "server/jobs/training_jobs.h"
+#include "server/service/access.h"
 
 namespace metaadapt::service {
 
 class ModelServiceImpl final : public v1::ModelService::CallbackService {
  public:
-  explicit ModelServiceImpl(jobs::TrainingDeps deps) : deps_(deps) {}
+  // Not owned.
+  ModelServiceImpl(jobs::TrainingDeps deps, const Access* access) : deps_(deps), access_(access) {}
 
   grpc::ServerUnaryReactor* GetPolicy(grpc::CallbackServerContext* context,
                                       const v1::GetPolicyRequest* request, v1::Policy* response) override;
@@ -41,6 +43,7 @@ class ModelServiceImpl final : public v1::ModelService::CallbackService {
 
  private:
   const jobs::TrainingDeps deps_;
+  const Access* const access_;
 };
 
 }  // namespace metaadapt::service

@@ -9,7 +9,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/strings/str_format.h"
 #include "common/log.h"
-#include "server/service/auth.h"
+#include "server/service/access.h"
 #include "server/service/reactors.h"
 #include "server/storage/backup.h"
 
@@ -182,14 +182,14 @@ std::string RenderPrometheus(const v1::GetMetricsResponse& m) {
 }
 
 OpsServiceImpl::OpsServiceImpl(storage::Store* store, jobs::JobManager* jobs, const RpcMetrics* rpc,
-                               const security::TokenRegistry* tokens, std::string backup_dir)
-    : store_(store), jobs_(jobs), rpc_(rpc), tokens_(tokens), backup_dir_(std::move(backup_dir)) {}
+                               const Access* access, std::string backup_dir)
+    : store_(store), jobs_(jobs), rpc_(rpc), access_(access), backup_dir_(std::move(backup_dir)) {}
 
 OpsServiceImpl::~OpsServiceImpl() = default;  // backups_ joins its thread first
 
 grpc::ServerUnaryReactor* OpsServiceImpl::Backup(grpc::CallbackServerContext* context,
                                                  const v1::BackupRequest* request, v1::BackupResponse* response) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, tokens_, v1::ROLE_ADMIN, "Backup");
+  absl::StatusOr<security::Caller> caller = access_->Check(context, "/metaadapt.v1.OpsService/Backup", *request);
   if (!caller.ok()) return FinishNow(context, caller.status());
   if (backup_dir_.empty()) {
     return FinishNow(context, absl::FailedPreconditionError(
@@ -234,7 +234,7 @@ grpc::ServerUnaryReactor* OpsServiceImpl::Backup(grpc::CallbackServerContext* co
 grpc::ServerUnaryReactor* OpsServiceImpl::GetMetrics(grpc::CallbackServerContext* context,
                                                      const v1::GetMetricsRequest* request,
                                                      v1::GetMetricsResponse* response) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, tokens_, v1::ROLE_OPERATOR, "GetMetrics");
+  absl::StatusOr<security::Caller> caller = access_->Check(context, "/metaadapt.v1.OpsService/GetMetrics", *request);
   if (!caller.ok()) return FinishNow(context, caller.status());
   *response = BuildMetrics(*store_, *jobs_, *rpc_);
   response->set_prometheus_text(RenderPrometheus(*response));

@@ -13,7 +13,7 @@
 #include "metaadapt/v1/ops.grpc.pb.h"
 #include "common/thread_pool.h"
 #include "server/jobs/job_manager.h"
-#include "server/security/tokens.h"
+#include "server/service/access.h"
 #include "server/service/rpc_metrics.h"
 #include "server/storage/store.h"
 
@@ -30,7 +30,7 @@ class OpsServiceImpl final : public v1::OpsService::CallbackService {
   // None owned; all outlive the service. backup_dir: where Backup writes
   // (empty: Backup is refused).
   OpsServiceImpl(storage::Store* store, jobs::JobManager* jobs, const RpcMetrics* rpc,
-                 const security::TokenRegistry* tokens, std::string backup_dir);
+                 const Access* access, std::string backup_dir);
   ~OpsServiceImpl() override;  // waits for a running backup
 
   grpc::ServerUnaryReactor* GetMetrics(grpc::CallbackServerContext* context, const v1::GetMetricsRequest* request,
@@ -42,7 +42,7 @@ class OpsServiceImpl final : public v1::OpsService::CallbackService {
   storage::Store* const store_;
   jobs::JobManager* const jobs_;
   const RpcMetrics* const rpc_;
-  const security::TokenRegistry* const tokens_;
+  const Access* const access_;
   const std::string backup_dir_;
   std::atomic<bool> backing_up_{false};
   ThreadPool backups_{1, "metaadapt-backup"};  // the copy never runs on an RPC thread

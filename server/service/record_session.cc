@@ -1,5 +1,7 @@
 #include "server/service/record_session.h"
 
+#include <algorithm>
+
 #include "absl/strings/ascii.h"
 #include "absl/strings/str_cat.h"
 #include "common/hash.h"
@@ -390,7 +392,8 @@ absl::Status RecordSession::ApplyStart(const v1::EpisodeStart& start) {
         "); end one first"));
   }
   absl::StatusOr<EpisodeRegistry::Opened> opened = registry_->Open(
-      start, [this](std::shared_ptr<EpisodeState> state) { return AfterWrite(std::move(state), nullptr); });
+      start, [this](std::shared_ptr<EpisodeState> state) { return AfterWrite(std::move(state), nullptr); },
+      /*name_task=*/bound_tasks_.empty());
   if (!opened.ok()) {
     return Annotate(opened.status(), absl::StrCat("start of episode '", start.episode_id(), "'"));
   }
@@ -636,7 +639,10 @@ absl::Status RecordSession::ApplyEnd(const v1::EpisodeEnd& end) {
 absl::Status RecordSession::ApplyQuery(const v1::ResumeQuery& query) {
   RETURN_IF_ERROR(ValidateEpisodeId("query.episode_id", query.episode_id()));
   ASSIGN_OR_RETURN(std::shared_ptr<EpisodeState> state, registry_->Find(query.episode_id()));
-  if (state == nullptr) {
+  const bool foreign = state != nullptr && !bound_tasks_.empty() &&
+                       std::find(bound_tasks_.begin(), bound_tasks_.end(), state->task.task.name()) ==
+                           bound_tasks_.end();
+  if (state == nullptr || foreign) {
     QueueUnknownAck(query.episode_id());
   } else {
     store_->AfterQueuedWrites(AfterWrite(state, nullptr));

@@ -103,6 +103,12 @@ class RecordSession : public std::enable_shared_from_this<RecordSession> {
   // Called with episodes.id when an episode's end commits (writer thread).
   // Set before the first Submit.
   void set_on_episode_ended(std::function<void(int64_t)> f) { on_episode_ended_ = std::move(f); }
+  // The tasks the stream's token is bound to (empty: every task; the
+  // reactor refuses a start of another task). A ResumeQuery for another
+  // task's episode is answered as for an unknown one, and a start that
+  // reuses another task's episode id does not name that task: a bound
+  // client learns nothing of other tasks. Set before the first Submit.
+  void set_bound_tasks(std::vector<std::string> tasks) { bound_tasks_ = std::move(tasks); }
 
   // Sets or clears (nullptr) the sink. Clearing waits for a running
   // callback to return; after it, no callback reaches the old sink.
@@ -181,6 +187,7 @@ class RecordSession : public std::enable_shared_from_this<RecordSession> {
   ThreadPool* const pool_;
   const RecordLimits limits_;
   std::function<void(int64_t)> on_episode_ended_;
+  std::vector<std::string> bound_tasks_;
   std::atomic<int> pending_{0};
   std::atomic<int> in_flight_{0};
   int64_t next_seq_ = 0;  // the submitting thread only

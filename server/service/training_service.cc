@@ -9,7 +9,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/synchronization/mutex.h"
 #include "common/status.h"
-#include "server/service/auth.h"
+#include "server/service/access.h"
 #include "server/service/reactors.h"
 #include "server/jobs/dataset.h"
 #include "server/jobs/world_model_jobs.h"
@@ -49,7 +49,7 @@ grpc::ServerWriteReactor<v1::JobProgress>* TrainingServiceImpl::StartAndWatch(
 
 grpc::ServerWriteReactor<v1::JobProgress>* TrainingServiceImpl::TrainPolicy(
     grpc::CallbackServerContext* context, const v1::TrainPolicyRequest* request) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_OPERATOR, "TrainPolicy");
+  absl::StatusOr<security::Caller> caller = access_->Check(context, "/metaadapt.v1.TrainingService/TrainPolicy", *request);
   if (!caller.ok()) return Refuse<v1::JobProgress>(caller.status());
   v1::Job job;
   job.set_kind(v1::JOB_KIND_TRAIN_POLICY);
@@ -60,7 +60,7 @@ grpc::ServerWriteReactor<v1::JobProgress>* TrainingServiceImpl::TrainPolicy(
 
 grpc::ServerWriteReactor<v1::JobProgress>* TrainingServiceImpl::Adapt(grpc::CallbackServerContext* context,
                                                                       const v1::AdaptRequest* request) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_OPERATOR, "Adapt");
+  absl::StatusOr<security::Caller> caller = access_->Check(context, "/metaadapt.v1.TrainingService/Adapt", *request);
   if (!caller.ok()) return Refuse<v1::JobProgress>(caller.status());
   if (request->test_task().empty()) {
     return Refuse<v1::JobProgress>(absl::InvalidArgumentError("test_task: empty"));
@@ -74,7 +74,7 @@ grpc::ServerWriteReactor<v1::JobProgress>* TrainingServiceImpl::Adapt(grpc::Call
 
 grpc::ServerWriteReactor<v1::JobProgress>* TrainingServiceImpl::TrainWorldModel(
     grpc::CallbackServerContext* context, const v1::TrainWorldModelRequest* request) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_OPERATOR, "TrainWorldModel");
+  absl::StatusOr<security::Caller> caller = access_->Check(context, "/metaadapt.v1.TrainingService/TrainWorldModel", *request);
   if (!caller.ok()) return Refuse<v1::JobProgress>(caller.status());
   v1::Job job;
   job.set_kind(v1::JOB_KIND_TRAIN_WORLD_MODEL);
@@ -85,7 +85,7 @@ grpc::ServerWriteReactor<v1::JobProgress>* TrainingServiceImpl::TrainWorldModel(
 
 grpc::ServerUnaryReactor* TrainingServiceImpl::GetJob(grpc::CallbackServerContext* context,
                                                       const v1::GetJobRequest* request, v1::Job* response) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_OPERATOR, "GetJob");
+  absl::StatusOr<security::Caller> caller = access_->Check(context, "/metaadapt.v1.TrainingService/GetJob", *request);
   if (!caller.ok()) return FinishNow(context, caller.status());
   absl::StatusOr<v1::Job> job = jobs_->Get(request->job_id());
   if (job.ok()) *response = *std::move(job);
@@ -95,15 +95,17 @@ grpc::ServerUnaryReactor* TrainingServiceImpl::GetJob(grpc::CallbackServerContex
 grpc::ServerUnaryReactor* TrainingServiceImpl::ListJobs(grpc::CallbackServerContext* context,
                                                         const v1::ListJobsRequest* request,
                                                         v1::ListJobsResponse* response) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_OPERATOR, "ListJobs");
+  absl::StatusOr<security::Caller> caller = access_->Check(context, "/metaadapt.v1.TrainingService/ListJobs", *request);
   if (!caller.ok()) return FinishNow(context, caller.status());
-  for (v1::Job& job : jobs_->List(request->task())) *response->add_jobs() = std::move(job);
+  for (v1::Job& job : jobs_->List(request->task())) {
+    if (Access::ReachesJob(*caller, job)) *response->add_jobs() = std::move(job);
+  }
   return FinishNow(context, absl::OkStatus());
 }
 
 grpc::ServerWriteReactor<v1::JobProgress>* TrainingServiceImpl::WatchJob(
     grpc::CallbackServerContext* context, const v1::WatchJobRequest* request) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_OPERATOR, "WatchJob");
+  absl::StatusOr<security::Caller> caller = access_->Check(context, "/metaadapt.v1.TrainingService/WatchJob", *request);
   if (!caller.ok()) return Refuse<v1::JobProgress>(caller.status());
   return WatchUntilEnd(jobs_, request->job_id());
 }
@@ -111,7 +113,7 @@ grpc::ServerWriteReactor<v1::JobProgress>* TrainingServiceImpl::WatchJob(
 grpc::ServerUnaryReactor* TrainingServiceImpl::CancelJob(grpc::CallbackServerContext* context,
                                                          const v1::CancelJobRequest* request,
                                                          v1::Job* response) {
-  absl::StatusOr<security::Caller> caller = Authorize(context, deps_.tokens, v1::ROLE_OPERATOR, "CancelJob");
+  absl::StatusOr<security::Caller> caller = access_->Check(context, "/metaadapt.v1.TrainingService/CancelJob", *request);
   if (!caller.ok()) return FinishNow(context, caller.status());
   absl::StatusOr<v1::Job> job = jobs_->Cancel(request->job_id());
   if (job.ok()) *response = *std::move(job);

@@ -13,12 +13,15 @@
 #include "metaadapt/v1/training.grpc.pb.h"
 #include "server/jobs/job_manager.h"
 #include "server/jobs/training_jobs.h"
+#include "server/service/access.h"
 
 namespace metaadapt::service {
 
 class TrainingServiceImpl final : public v1::TrainingService::CallbackService {
  public:
-  TrainingServiceImpl(jobs::TrainingDeps deps, jobs::JobManager* jobs) : deps_(deps), jobs_(jobs) {}
+  // Not owned.
+  TrainingServiceImpl(jobs::TrainingDeps deps, jobs::JobManager* jobs, const Access* access)
+      : deps_(deps), jobs_(jobs), access_(access) {}
 
   grpc::ServerWriteReactor<v1::JobProgress>* TrainPolicy(grpc::CallbackServerContext* context,
                                                          const v1::TrainPolicyRequest* request) override;
@@ -40,6 +43,7 @@ class TrainingServiceImpl final : public v1::TrainingService::CallbackService {
   grpc::ServerWriteReactor<v1::JobProgress>* StartAndWatch(v1::Job job,
                                                            absl::StatusOr<jobs::JobManager::Run> run);
   const jobs::TrainingDeps deps_;
+  const Access* const access_;
   jobs::JobManager* const jobs_;
 };
 

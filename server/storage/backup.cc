@@ -39,6 +39,7 @@ absl::StatusOr<BackupResult> BackupDatabase(const std::string& source, const std
   OpenOptions read_only;
   read_only.read_only = true;
   ASSIGN_OR_RETURN(std::unique_ptr<Database> from, Database::Open(source, read_only));
+  CreatePrivateFile(tmp);  // a backup holds what the database holds
   sqlite3* to = nullptr;
   int rc = sqlite3_open_v2(tmp.c_str(), &to, SQLITE_OPEN_READWRITE | SQLITE_OPEN_CREATE, nullptr);
   if (rc != SQLITE_OK) {

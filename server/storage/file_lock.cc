@@ -32,7 +32,7 @@ absl::Status ErrnoStatus(int error, absl::string_view what) {
 }  // namespace
 
 absl::StatusOr<FileLock> FileLock::Acquire(const std::string& path) {
-  const int fd = ::open(path.c_str(), O_RDWR | O_CREAT | O_CLOEXEC, 0644);
+  const int fd = ::open(path.c_str(), O_RDWR | O_CREAT | O_CLOEXEC, 0600);
   if (fd < 0) {
     const int error = errno;
     return ErrnoStatus(error, absl::StrCat("db: cannot open the lock file '", path, "'"));

@@ -99,10 +99,20 @@ struct OpenOptions {
   int busy_timeout_ms = 10000;
 };
 
+// Creates `path` empty with mode 0600 (owner read and write; the umask
+// can only remove bits) unless it exists, whose mode is then left alone.
+// SQLite creates files 0644 & ~umask, so a database is made this way
+// first. A path SQLite does not take as a file (":memory:", "", a "file:"
+// URI) is left to it, and so is one that cannot be created: SQLite's open
+// then fails too, and says why.
+void CreatePrivateFile(const std::string& path);
+
 class Database {
  public:
   // Opens (creating unless read_only) the file, with WAL, foreign keys on and
-  // the requested synchronous level.
+  // the requested synchronous level. A file it creates is mode 0600 whatever
+  // the umask (CreatePrivateFile), and SQLite gives its -wal and -shm the
+  // database's mode: demonstrations and token hashes are the owner's alone.
   static absl::StatusOr<std::unique_ptr<Database>> Open(const std::string& path,
                                                         const OpenOptions& options);
   ~Database();

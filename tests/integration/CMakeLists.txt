@@ -46,6 +46,10 @@ metaadapt_test(auth_test SOURCES auth_test.cc
   LIBS metaadapt::client_lib metaadapt::proto metaadapt::health_proto)
 add_dependencies(auth_test metaadapt-server)
 
+# Tokens bound to a task: every RPC under every role, aimed at another task.
+metaadapt_test(task_binding_test SOURCES task_binding_test.cc LIBS metaadapt::client_lib metaadapt::proto)
+add_dependencies(task_binding_test metaadapt-server)
+
 # The robot client: time sync, log parsing, and a synthetic run replayed
 # through metaadapt-robot to a TLS server with a robot token.
 metaadapt_test(robot_test SOURCES robot_test.cc LIBS metaadapt::robot metaadapt::proto)
