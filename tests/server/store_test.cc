@@ -2,6 +2,7 @@
 // commit), reads on pooled reader connections.
 #include "server/storage/store.h"
 
+#include <sys/stat.h>
 #include <unistd.h>
 
 #include <atomic>
@@ -26,6 +27,7 @@
 #include "absl/synchronization/notification.h"
 #include "common/hash.h"
 #include "common/observation.h"
+#include "server/storage/backup.h"
 #include "server/storage/schema.h"
 #include "server/storage/sqlite.h"
 #include "tests/testing/server_process.h"
@@ -42,6 +44,30 @@ using ::testing::ElementsAre;
 using ::testing::HasSubstr;
 
 // ---- tasks ----
+
+// Demonstrations and token hashes are the owner's alone: the database, its
+// -wal and -shm, the lock file and a backup are created 0600 even under a
+// umask of 0 (SQLite alone makes them 0644 & ~umask).
+TEST_F(StoreTest, TheDatabaseItsWalShmLockAndBackupsAreOwnerOnlyWhateverTheUmask) {
+  store_.reset();
+  const mode_t old_umask = ::umask(0);
+  options_.path = dir_ + "/private.db";
+  const absl::Status opened = Reopen();
+  ASSERT_OK(CreateTask("night", v1::SPLIT_TEST).status());
+  absl::StatusOr<BackupResult> backup = BackupDatabase(options_.path, dir_ + "/backup.db");
+  ::umask(old_umask);
+  ASSERT_OK(opened);
+  ASSERT_OK(backup.status());
+  for (const std::string suffix : {"", "-wal", "-shm", ".lock"}) {
+    std::error_code ec;
+    const auto perms = std::filesystem::status(options_.path + suffix, ec).permissions();
+    ASSERT_FALSE(ec) << options_.path << suffix << ": " << ec.message();
+    EXPECT_EQ(perms, std::filesystem::perms::owner_read | std::filesystem::perms::owner_write)
+        << suffix << ": mode " << std::oct << static_cast<int>(perms);
+  }
+  EXPECT_EQ(std::filesystem::status(dir_ + "/backup.db").permissions(),
+            std::filesystem::perms::owner_read | std::filesystem::perms::owner_write);
+}
 
 TEST_F(StoreTest, CreatedTaskIsFoundWithItsFields) {
   ASSERT_OK_AND_ASSIGN(v1::Task created, CreateTask("night-track", v1::SPLIT_TRAIN, 7));
