@@ -551,7 +551,14 @@ absl::StatusOr<bool> StoredWhole(v1::DemonstrationService::Stub& demos, const Fo
   request.set_episode_id(episode.start.episode_id());
   v1::GetEpisodeResponse got;
   const grpc::Status status = demos.GetEpisode(&context, request, &got);
-  if (status.error_code() == grpc::StatusCode::NOT_FOUND) return false;
+  // A token bound to tasks is told PERMISSION_DENIED both for an id that is
+  // not stored and for one of another task (it cannot tell them apart): not
+  // stored by its tasks. If the id is another task's, the import's start is
+  // refused with ALREADY_EXISTS.
+  if (status.error_code() == grpc::StatusCode::NOT_FOUND ||
+      status.error_code() == grpc::StatusCode::PERMISSION_DENIED) {
+    return false;
+  }
   RETURN_IF_ERROR(FromGrpcStatus(status));
   const v1::Episode& e = got.episode();
   const v1::EpisodeStart& s = episode.start;

@@ -19,9 +19,13 @@ using ::testing::HasSubstr;
 
 TaskSpec Task(const std::string& name) {
   absl::StatusOr<std::vector<TaskSpec>> tasks = LoadTaskFile(DefaultTasksPath());
-  EXPECT_TRUE(tasks.ok()) << tasks.status();
-  absl::StatusOr<TaskSpec> task = FindTask(*tasks, name);
-  EXPECT_TRUE(task.ok()) << task.status();
+  absl::StatusOr<TaskSpec> task = tasks.ok() ? FindTask(*tasks, name) : tasks.status();
+  // A helper that returns a value cannot ASSERT: fail the test, do not
+  // dereference.
+  if (!task.ok()) {
+    ADD_FAILURE() << task.status();
+    return TaskSpec();
+  }
   return *task;
 }
 

@@ -70,7 +70,10 @@ v1::WorldModel TinyWorldModel(uint32_t seed, int frame_size = 64) {
                                             /*components=*/2};
   absl::StatusOr<world_model::WorldModel> model = world_model::WorldModel::Create(
       TinyVae(), mdn, world_model::DefaultPreprocessing(frame_size, frame_size));
-  EXPECT_TRUE(model.ok()) << model.status();
+  if (!model.ok()) {
+    ADD_FAILURE() << model.status();
+    return v1::WorldModel();
+  }
   std::mt19937 rng(seed);
   model->Initialize(rng);
   v1::WorldModel message;
@@ -96,9 +99,13 @@ v1::Policy RandomPolicy(int state_dim, uint32_t seed, int actions = 5) {
 
 TaskSpec LoadSimTask(const std::string& name) {
   absl::StatusOr<std::vector<TaskSpec>> tasks = LoadTaskFile(DefaultTasksPath());
-  EXPECT_TRUE(tasks.ok()) << tasks.status();
-  absl::StatusOr<TaskSpec> task = FindTask(*tasks, name);
-  EXPECT_TRUE(task.ok()) << task.status();
+  absl::StatusOr<TaskSpec> task = tasks.ok() ? FindTask(*tasks, name) : tasks.status();
+  // A helper that returns a value cannot ASSERT: fail the test, do not
+  // dereference.
+  if (!task.ok()) {
+    ADD_FAILURE() << task.status();
+    return TaskSpec();
+  }
   return *task;
 }
 

@@ -37,7 +37,12 @@ struct LayerRun {
 template <typename Layer, typename Options>
 LayerRun RunLayer(const Options& options, ThreadPool* pool, const MatrixRM& x, uint32_t seed) {
   auto layer = Layer::Create(options, pool);
-  EXPECT_TRUE(layer.ok());
+  // A helper that returns a value cannot ASSERT: fail the test, do not
+  // dereference.
+  if (!layer.ok()) {
+    ADD_FAILURE() << layer.status();
+    return {};
+  }
   std::mt19937 rng(seed);
   layer->Initialize(rng);
   LayerRun run;
@@ -88,7 +93,10 @@ TEST(DeterminismTest, LstmIsBitwiseEqualWithAnyThreadCount) {
   const MatrixRM dh = Random(kSteps * kBatch, kHidden, 10), dc = Random(kBatch, kHidden, 11);
   auto run = [&](ThreadPool* pool) {
     auto lstm = Lstm::Create({kInput, kHidden}, pool);
-    EXPECT_TRUE(lstm.ok());
+    if (!lstm.ok()) {
+      ADD_FAILURE() << lstm.status();
+      return LayerRun();
+    }
     std::mt19937 rng(12);
     lstm->Initialize(rng);
     LayerRun r;

@@ -11,7 +11,14 @@ import sys
 import pytest
 
 BENCH = pathlib.Path(__file__).resolve().parents[1] / "bench"
-REPO = pathlib.Path(__file__).resolve().parents[3]
+
+
+def build_dir() -> pathlib.Path:
+    """The C++ build tree: $METAADAPT_BUILD, else the one $METAADAPT_SERVER
+    (set by conftest.py) was built in: <build>/server/metaadapt-server."""
+    if os.environ.get("METAADAPT_BUILD"):
+        return pathlib.Path(os.environ["METAADAPT_BUILD"])
+    return pathlib.Path(os.environ["METAADAPT_SERVER"]).resolve().parents[1]
 
 
 def run(script: str, *args: str) -> str:
@@ -22,14 +29,16 @@ def run(script: str, *args: str) -> str:
 
 
 def test_recorder_bench():
-    if not os.access(REPO / "build/release/tests/bench/recorder_rate", os.X_OK):
-        pytest.fail("build/release/tests/bench/recorder_rate is missing (deploy/build.sh release)")
-    out = run("recorder_bench.py", "--reps", "1", "--frames", "50")
+    build = build_dir()
+    if not os.access(build / "tests/bench/recorder_rate", os.X_OK):
+        pytest.fail(f"{build}/tests/bench/recorder_rate is missing (deploy/build.sh release)")
+    out = run("recorder_bench.py", "--reps", "1", "--frames", "50", "--build", str(build))
     assert "ratio Python / C++:" in out
 
 
 def test_gym_bench():
-    if not os.access(REPO / "build/release/tests/bench/sim_bench", os.X_OK):
-        pytest.fail("build/release/tests/bench/sim_bench is missing (deploy/build.sh release)")
-    out = run("gym_bench.py", "--task", "classic", "--steps", "50", "--reps", "1")
+    sim_bench = build_dir() / "tests/bench/sim_bench"
+    if not os.access(sim_bench, os.X_OK):
+        pytest.fail(f"{sim_bench} is missing (deploy/build.sh release)")
+    out = run("gym_bench.py", "--task", "classic", "--steps", "50", "--reps", "1", "--sim_bench", str(sim_bench))
     assert "metaadapt-sim is" in out and "faster" in out
