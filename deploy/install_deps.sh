@@ -67,11 +67,11 @@ if [ "${METAADAPT_DEPS:-all}" != server ]; then
     read -r -a cmd <<< "$compile"
     if ! "${cmd[@]}" "$check_dir/$source" -o "$check_dir/a.out" > "$check_dir/log" 2>&1; then
       echo "install_deps: $what: '$compile' does not link (is $package installed?):" >&2
-      sed 's/^/  /' "$check_dir/log" | head -5 >&2
+      head -n 5 "$check_dir/log" | sed 's/^/  /' >&2
       failed=1
     elif ! "$check_dir/a.out" $run_args > "$check_dir/log" 2>&1; then
       echo "install_deps: $what: a program built with '$compile' does not run:" >&2
-      sed 's/^/  /' "$check_dir/log" | tail -5 >&2
+      tail -n 5 "$check_dir/log" | sed 's/^/  /' >&2
       failed=1
     fi
   done

@@ -86,7 +86,7 @@ constexpr absl::string_view kTokens = "tokens reach every task: a bound admin co
 
 // The table. Tests check that it has exactly one rule per method of the
 // services (access_test) and call every method under bound tokens of every
-// role (integration/auth_test).
+// role (integration/task_binding_test).
 const AccessRule kRules[] = {
     // DemonstrationService
     {"/metaadapt.v1.DemonstrationService/CreateTask", v1::ROLE_OPERATOR, TaskScope::kRequest,
@@ -188,6 +188,24 @@ bool Access::ReachesJob(const security::Caller& caller, const v1::Job& job) {
   std::optional<std::vector<std::string>> tasks = JobTasks(job);
   return tasks.has_value() &&
          std::all_of(tasks->begin(), tasks->end(), [&](const std::string& t) { return Reaches(caller, t); });
+}
+
+namespace {
+
+void KeepReached(const security::Caller& caller, google::protobuf::RepeatedPtrField<std::string>* tasks) {
+  tasks->erase(std::remove_if(tasks->begin(), tasks->end(),
+                              [&](const std::string& t) { return !Access::Reaches(caller, t); }),
+               tasks->end());
+}
+
+}  // namespace
+
+void Access::Redact(const security::Caller& caller, v1::Policy* policy) {
+  if (!caller.tasks.empty()) KeepReached(caller, policy->mutable_provenance()->mutable_train_tasks());
+}
+
+void Access::Redact(const security::Caller& caller, v1::WorldModel* model) {
+  if (!caller.tasks.empty()) KeepReached(caller, model->mutable_provenance()->mutable_tasks());
 }
 
 absl::StatusOr<security::Caller> Access::Authenticate(const grpc::CallbackServerContext* context,

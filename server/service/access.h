@@ -19,10 +19,12 @@
 //   kRecord      each EpisodeStart's task           per message (RecordReactor)
 //
 // Refusals are PERMISSION_DENIED naming the method, the field and the task.
-// An episode or job that does not exist is refused exactly like one of
-// another task, so that a bound token cannot tell which ids exist. Task
-// names are checked before any lookup: a bound token learns nothing of a
-// task it is not bound to, not even whether it exists.
+// A refusal does not tell a bound token whether a name exists: task names
+// are checked before any lookup, and an episode or job that does not exist
+// is refused exactly like one of another task. Replies do not name other
+// tasks either (Redact). One thing a bound client can learn: episode ids
+// are one namespace across tasks, so a Record start that reuses an id
+// another task holds is ALREADY_EXISTS (without naming that task).
 //
 // Thread safety: Access is immutable after construction; Check may run on
 // any number of threads.
@@ -39,7 +41,9 @@
 #include "absl/status/statusor.h"
 #include "absl/strings/string_view.h"
 #include "absl/types/span.h"
+#include "metaadapt/v1/model.pb.h"
 #include "metaadapt/v1/training.pb.h"
+#include "metaadapt/v1/world_model.pb.h"
 #include "server/security/tokens.h"
 
 namespace metaadapt::jobs {
@@ -109,6 +113,13 @@ class Access {
   // replies, Record's starts, the weights of a test task).
   static bool Reaches(const security::Caller& caller, absl::string_view task);
   static bool ReachesJob(const security::Caller& caller, const v1::Job& job);
+
+  // What the shared models (the global policy, the world models, a policy
+  // adapted over training tasks) say to a caller bound to tasks: their
+  // provenance names only tasks it is bound to (its counts still cover
+  // all). Unbound callers get them whole.
+  static void Redact(const security::Caller& caller, v1::Policy* policy);
+  static void Redact(const security::Caller& caller, v1::WorldModel* model);
 
  private:
   absl::StatusOr<security::Caller> Authenticate(const grpc::CallbackServerContext* context,

@@ -24,7 +24,10 @@ grpc::ServerUnaryReactor* ModelServiceImpl::GetPolicy(grpc::CallbackServerContex
   }
   absl::StatusOr<v1::Policy> policy =
       deps_.policies->Get(request->task(), request->version(), !request->metadata_only());
-  if (policy.ok()) *response = *std::move(policy);
+  if (policy.ok()) {
+    *response = *std::move(policy);
+    Access::Redact(*caller, response);
+  }
   return FinishNow(context, policy.status());
 }
 
@@ -36,7 +39,10 @@ grpc::ServerUnaryReactor* ModelServiceImpl::ListPolicies(grpc::CallbackServerCon
   absl::StatusOr<std::vector<v1::Policy>> policies =
       deps_.policies->List(request->task(), request->all_tasks());
   if (policies.ok()) {
-    for (v1::Policy& p : *policies) *response->add_policies() = std::move(p);
+    for (v1::Policy& p : *policies) {
+      Access::Redact(*caller, &p);
+      *response->add_policies() = std::move(p);
+    }
   }
   return FinishNow(context, policies.status());
 }
@@ -50,13 +56,20 @@ grpc::ServerWriteReactor<v1::Policy>* ModelServiceImpl::WatchPolicy(grpc::Callba
   }
   auto* writer = new PushWriter<v1::Policy>();
   jobs::PolicyStore* policies = deps_.policies;
-  const int64_t token = policies->Watch(request->task(), [writer](const v1::Policy& policy) {
-    writer->Push(policy, /*final=*/false);
+  const security::Caller watcher = *caller;
+  const int64_t token = policies->Watch(request->task(), [writer, watcher](const v1::Policy& policy) {
+    if (watcher.tasks.empty()) return writer->Push(policy, /*final=*/false);
+    v1::Policy redacted = policy;
+    Access::Redact(watcher, &redacted);
+    writer->Push(redacted, /*final=*/false);
   });
   writer->set_on_done([policies, token] { policies->Unwatch(token); });
   if (request->include_current()) {
     absl::StatusOr<v1::Policy> current = policies->Get(request->task(), 0, true);
-    if (current.ok()) writer->Push(*current, false);
+    if (current.ok()) {
+      Access::Redact(watcher, &*current);
+      writer->Push(*current, false);
+    }
   }
   return writer;
 }
@@ -130,13 +143,26 @@ grpc::ServerWriteReactor<v1::WorldModelChunk>* ModelServiceImpl::GetWorldModel(
   if (request->metadata_only()) {
     absl::StatusOr<v1::WorldModel> header = deps_.world_models->GetHeader(request->version());
     if (!header.ok()) return Refuse<v1::WorldModelChunk>(header.status());
+    Access::Redact(*caller, &*header);
     *chunks.emplace_back().mutable_header() = *std::move(header);
     return new QueueWriter<v1::WorldModelChunk>(std::move(chunks));
   }
   absl::StatusOr<jobs::SerializedWorldModel> model = deps_.world_models->GetSerialized(request->version());
   if (!model.ok()) return Refuse<v1::WorldModelChunk>(model.status());
+  // The sheet shows frames of the training episodes: of every task the
+  // model was trained on.
+  if (request->include_reconstruction_sheet()) {
+    for (const std::string& task : model->header.provenance().tasks()) {
+      if (!Access::Reaches(*caller, task)) {
+        return Refuse<v1::WorldModelChunk>(absl::PermissionDeniedError(absl::StrCat(
+            "GetWorldModel: include_reconstruction_sheet: the sheet shows frames of training tasks token '",
+            caller->token_id, "' is not bound to")));
+      }
+    }
+  }
   v1::WorldModelChunk& first = chunks.emplace_back();
   *first.mutable_header() = model->header;
+  Access::Redact(*caller, first.mutable_header());
   first.set_serialized_bytes(static_cast<int64_t>(model->bytes.size()));
   first.set_serialized_xxh64(model->xxh64);
   for (size_t at = 0; at < model->bytes.size(); at += kWorldModelChunkBytes) {
@@ -158,7 +184,10 @@ grpc::ServerUnaryReactor* ModelServiceImpl::ListWorldModels(grpc::CallbackServer
   if (!caller.ok()) return FinishNow(context, caller.status());
   absl::StatusOr<std::vector<v1::WorldModel>> models = deps_.world_models->List();
   if (models.ok()) {
-    for (v1::WorldModel& m : *models) *response->add_world_models() = std::move(m);
+    for (v1::WorldModel& m : *models) {
+      Access::Redact(*caller, &m);
+      *response->add_world_models() = std::move(m);
+    }
   }
   return FinishNow(context, models.status());
 }

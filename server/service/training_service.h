@@ -21,7 +21,7 @@ class TrainingServiceImpl final : public v1::TrainingService::CallbackService {
  public:
   // Not owned.
   TrainingServiceImpl(jobs::TrainingDeps deps, jobs::JobManager* jobs, const Access* access)
-      : deps_(deps), jobs_(jobs), access_(access) {}
+      : deps_(deps), access_(access), jobs_(jobs) {}
 
   grpc::ServerWriteReactor<v1::JobProgress>* TrainPolicy(grpc::CallbackServerContext* context,
                                                          const v1::TrainPolicyRequest* request) override;

@@ -20,6 +20,7 @@
 #include "absl/strings/str_replace.h"
 #include "absl/strings/strip.h"
 #include "client/lib/channel.h"
+#include "client/lib/synthetic.h"
 #include "metaadapt/v1/auth.grpc.pb.h"
 #include "metaadapt/v1/demonstration.grpc.pb.h"
 #include "metaadapt/v1/model.grpc.pb.h"
@@ -445,7 +446,9 @@ TEST_F(TaskBindingTest, EveryRoleBoundToATaskIsDeniedAnotherTaskAndNamesThatDoNo
 }
 
 TEST_F(TaskBindingTest, ABoundTokenSeesOnlyItsOwnInWhatItMayCall) {
-  const Channel channel = ChannelFor(bound_[v1::ROLE_OPERATOR]);
+ for (const auto& [role, token] : bound_) {
+  SCOPED_TRACE(v1::Role_Name(role));
+  const Channel channel = ChannelFor(token);
   auto demos = v1::DemonstrationService::NewStub(channel);
   v1::ListTasksResponse tasks;
   ASSERT_OK(Unary(v1::DemonstrationService::NewStub(channel), &v1::DemonstrationService::Stub::ListTasks,
@@ -468,11 +471,13 @@ TEST_F(TaskBindingTest, ABoundTokenSeesOnlyItsOwnInWhatItMayCall) {
   v1::Policy global;
   EXPECT_OK(Unary(v1::ModelService::NewStub(channel), &v1::ModelService::Stub::GetPolicy, v1::GetPolicyRequest(),
                   &global));
-  // ListJobs lists no job beta's or every task's.
-  v1::ListJobsResponse jobs;
-  ASSERT_OK(Unary(v1::TrainingService::NewStub(channel), &v1::TrainingService::Stub::ListJobs, v1::ListJobsRequest(),
-                  &jobs));
-  EXPECT_EQ(jobs.jobs_size(), 0);
+  // ListJobs (an operator's) lists no job of beta's or of every task.
+  if (role != v1::ROLE_ROBOT) {
+    v1::ListJobsResponse jobs;
+    ASSERT_OK(Unary(v1::TrainingService::NewStub(channel), &v1::TrainingService::Stub::ListJobs,
+                    v1::ListJobsRequest(), &jobs));
+    EXPECT_EQ(jobs.jobs_size(), 0);
+  }
   // A ResumeQuery for beta's episode is answered as for an unknown one.
   v1::RecordRequest query;
   query.mutable_query()->set_episode_id("beta-1");
@@ -486,6 +491,66 @@ TEST_F(TaskBindingTest, ABoundTokenSeesOnlyItsOwnInWhatItMayCall) {
   EXPECT_EQ(reused.status.error_code(), grpc::StatusCode::ALREADY_EXISTS);
   EXPECT_THAT(reused.status.error_message(), ::testing::AllOf(HasSubstr("another task"),
                                                               ::testing::Not(HasSubstr("beta'"))));
+ }
+}
+
+// The shared models are every robot's, but their provenance names only the
+// caller's tasks, and the world model's reconstruction sheet (frames of its
+// training episodes) only goes to a token bound to all of them.
+TEST_F(TaskBindingTest, TheSharedModelsNameOnlyItsTasksAndTheSheetNeedsAllOfThem) {
+  std::vector<v1::RecordRequest> frames = {StartRequest("gamma-frames", "gamma")};
+  for (int i = 0; i < 24; ++i) frames.push_back(AsRequest(client::SyntheticPngStep("gamma-frames", 5, i)));
+  frames.push_back(EndRequest("gamma-frames", 24));
+  ASSERT_OK(RunStream(*v1::DemonstrationService::NewStub(ChannelFor(admin_)), frames).status);
+  v1::TrainWorldModelRequest train;
+  train.add_tasks("gamma");
+  *train.mutable_parameters() = TinyWorldModelParameters();
+  grpc::ClientContext train_context;
+  train_context.set_deadline(In(300));
+  v1::JobProgress progress;
+  ASSERT_OK(Drain(v1::TrainingService::NewStub(ChannelFor(admin_))->TrainWorldModel(&train_context, train),
+                  &progress));
+  const std::string both = CreateToken("alpha-gamma", v1::ROLE_ROBOT, {"alpha", "gamma"});
+  auto sheet = [&](const std::string& token, v1::WorldModel* header) {
+    v1::GetWorldModelRequest request;
+    request.set_include_reconstruction_sheet(true);
+    grpc::ClientContext context;
+    context.set_deadline(In(60));
+    auto reader = v1::ModelService::NewStub(ChannelFor(token))->GetWorldModel(&context, request);
+    v1::WorldModelChunk chunk;
+    bool got_sheet = false;
+    while (reader->Read(&chunk)) {
+      if (chunk.has_header()) *header = chunk.header();
+      got_sheet |= !chunk.reconstruction_sheet_png().empty();
+    }
+    const grpc::Status status = reader->Finish();
+    EXPECT_EQ(got_sheet, status.ok());
+    return status;
+  };
+  v1::WorldModel header;
+  ASSERT_OK(sheet(both, &header));
+  EXPECT_THAT(header.provenance().tasks(), ::testing::ElementsAre("gamma"));
+  for (const auto& [role, token] : bound_) {
+    SCOPED_TRACE(v1::Role_Name(role));
+    const grpc::Status refused = sheet(token, &header);
+    EXPECT_EQ(refused.error_code(), grpc::StatusCode::PERMISSION_DENIED);
+    EXPECT_THAT(refused.error_message(), HasSubstr("include_reconstruction_sheet"));
+    v1::ListWorldModelsResponse models;
+    ASSERT_OK(Unary(v1::ModelService::NewStub(ChannelFor(token)), &v1::ModelService::Stub::ListWorldModels,
+                    v1::ListWorldModelsRequest(), &models));
+    ASSERT_EQ(models.world_models_size(), 1);
+    EXPECT_THAT(models.world_models(0).provenance().tasks(), ::testing::IsEmpty());
+    EXPECT_EQ(models.world_models(0).provenance().frames(), 24);
+    v1::Policy global;
+    ASSERT_OK(Unary(v1::ModelService::NewStub(ChannelFor(token)), &v1::ModelService::Stub::GetPolicy,
+                    v1::GetPolicyRequest(), &global));
+    EXPECT_THAT(global.provenance().train_tasks(), ::testing::IsEmpty());
+    EXPECT_GT(global.provenance().train_samples(), 0);
+  }
+  v1::Policy global;
+  ASSERT_OK(Unary(v1::ModelService::NewStub(ChannelFor(admin_)), &v1::ModelService::Stub::GetPolicy,
+                  v1::GetPolicyRequest(), &global));
+  EXPECT_THAT(global.provenance().train_tasks(), ::testing::ElementsAre("gamma"));
 }
 
 TEST_F(TaskBindingTest, ATokenBoundToItsTasksDoesItsOwnWork) {

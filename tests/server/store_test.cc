@@ -53,10 +53,10 @@ TEST_F(StoreTest, TheDatabaseItsWalShmLockAndBackupsAreOwnerOnlyWhateverTheUmask
   const mode_t old_umask = ::umask(0);
   options_.path = dir_ + "/private.db";
   const absl::Status opened = Reopen();
-  ASSERT_OK(CreateTask("night", v1::SPLIT_TEST).status());
+  const absl::Status created = opened.ok() ? CreateTask("night", v1::SPLIT_TEST).status() : opened;
   absl::StatusOr<BackupResult> backup = BackupDatabase(options_.path, dir_ + "/backup.db");
-  ::umask(old_umask);
-  ASSERT_OK(opened);
+  ::umask(old_umask);  // before any ASSERT can return
+  ASSERT_OK(created);
   ASSERT_OK(backup.status());
   for (const std::string suffix : {"", "-wal", "-shm", ".lock"}) {
     std::error_code ec;

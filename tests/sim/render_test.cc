@@ -1,6 +1,7 @@
 #include "client/sim/render.h"
 
 #include <cmath>
+#include <optional>
 #include <vector>
 
 #include <opencv2/core.hpp>
@@ -15,7 +16,7 @@ namespace {
 
 // A circle of 500 m radius: within the view, a straight road. The car at
 // (500, 0) heading +y drives along it, counter-clockwise.
-Track StraightTrack() {
+absl::StatusOr<Track> StraightTrack() {
   std::vector<Vec2> pts;
   for (int i = 0; i < 1000; ++i) {
     const double a = 2.0 * M_PI * i / 1000;
@@ -23,9 +24,7 @@ Track StraightTrack() {
   }
   TrackParams params;
   params.radius_m = 300.0;  // playfield 660 m
-  absl::StatusOr<Track> track = Track::FromCentreline(pts, params);
-  EXPECT_TRUE(track.ok()) << track.status();
-  return *std::move(track);
+  return Track::FromCentreline(pts, params);
 }
 
 cv::Vec3b Px(const cv::Mat& img, int row, int col) { return img.at<cv::Vec3b>(row, col); }
@@ -40,14 +39,21 @@ bool IsGrass(const cv::Vec3b& px, const Theme& t) {
 
 class RenderTest : public ::testing::Test {
  protected:
-  Track track_ = StraightTrack();
+  // A track that cannot be made fails SetUp, and no test body runs.
+  void SetUp() override {
+    absl::StatusOr<Track> track = StraightTrack();
+    ASSERT_OK(track.status());
+    track_.emplace(*std::move(track));
+  }
+
+  std::optional<Track> track_;
   Theme theme_;  // gym colours, no texture jitter
   CarParams car_;
   cv::Mat frame_;
 
   void Draw(const Theme& theme, double heading) {
     Renderer renderer(theme);
-    renderer.SetTrack(&track_, 1);
+    renderer.SetTrack(&*track_, 1);
     CarState s;
     s.x_m = 500.0;
     s.heading_rad = heading;

@@ -58,17 +58,19 @@ TEST(PreprocessTest, RefusesFramesOfAnotherSize) {
                        HasSubstr("frame is 64x64, the world model takes 96x96")));
 }
 
-WorldModel MakeModel(uint32_t seed) {
+// Callers ASSERT_OK_AND_ASSIGN it: a model that cannot be made fails the
+// test instead of being dereferenced.
+absl::StatusOr<WorldModel> MakeModel(uint32_t seed) {
   const MdnRnnArchitecture mdn{MicroVae().latent, 5, 7, 2};
   absl::StatusOr<WorldModel> model = WorldModel::Create(MicroVae(), mdn, DefaultPreprocessing(16, 16));
-  EXPECT_TRUE(model.ok()) << model.status();
+  if (!model.ok()) return model.status();
   std::mt19937 rng(seed);
   model->Initialize(rng);
-  return std::move(*model);
+  return model;
 }
 
 TEST(WorldModelTest, EpisodeStatesMatchAPlainReference) {
-  WorldModel model = MakeModel(2);
+  ASSERT_OK_AND_ASSIGN(WorldModel model, MakeModel(2));
   const FrameSet frames = RandomDiscFrames(9, 16, 3);
   const std::vector<int32_t> actions = {0, 4, 1, 1, 3, 2, 0, 4, 2};
   MatrixRM states;
@@ -99,7 +101,7 @@ TEST(WorldModelTest, EpisodeStatesMatchAPlainReference) {
 }
 
 TEST(WorldModelTest, ProtoRoundTripGivesTheSameStates) {
-  WorldModel model = MakeModel(4);
+  ASSERT_OK_AND_ASSIGN(WorldModel model, MakeModel(4));
   v1::WorldModel message;
   model.ToProto(&message);
   EXPECT_EQ(message.state_kind(), v1::STATE_KIND_Z_AND_H);
@@ -128,7 +130,7 @@ TEST(WorldModelTest, ModelFreeStatesAreTheLatentMeans) {
 }
 
 TEST(WorldModelTest, RefusesParametersThatDoNotMatch) {
-  WorldModel model = MakeModel(6);
+  ASSERT_OK_AND_ASSIGN(WorldModel model, MakeModel(6));
   v1::WorldModel message;
   model.ToProto(&message);
   v1::WorldModel short_block = message;
