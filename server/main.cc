@@ -38,6 +38,8 @@ ABSL_FLAG(int, job_nice, 10,
           "scheduling niceness of the job threads (0 to 19): batch work yields to ingest and acks");
 ABSL_FLAG(int, max_jobs, 16, "training, adaptation and world-model jobs queued or running at once");
 ABSL_FLAG(int, max_record_streams_per_peer, 32, "Record streams open at once from one client address");
+ABSL_FLAG(bool, release_memory_after_streams, true,
+          "once the last Record stream closes, return the allocator's free memory to the system");
 ABSL_FLAG(int, max_open_episodes_per_stream, 64,
           "episodes one Record stream may have started and not yet ended at once");
 ABSL_FLAG(int, keepalive_s, 60, "ping every connection this often (HTTP/2 keepalive)");
@@ -183,6 +185,7 @@ int main(int argc, char** argv) {
   options.keepalive_timeout = absl::Seconds(absl::GetFlag(FLAGS_keepalive_timeout_s));
   options.keepalive_min_client_interval = absl::Seconds(absl::GetFlag(FLAGS_keepalive_min_client_interval_s));
   options.demonstrations.max_record_streams_per_peer = absl::GetFlag(FLAGS_max_record_streams_per_peer);
+  options.demonstrations.release_memory_after_streams = absl::GetFlag(FLAGS_release_memory_after_streams);
   options.demonstrations.read_ahead_bytes_per_stream = absl::GetFlag(FLAGS_read_ahead_bytes);
   options.demonstrations.max_read_duration = absl::Seconds(absl::GetFlag(FLAGS_max_read_seconds));
   options.demonstrations.limits.max_open_episodes_per_stream = absl::GetFlag(FLAGS_max_open_episodes_per_stream);

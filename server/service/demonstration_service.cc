@@ -5,6 +5,8 @@
 #include <thread>
 #include <vector>
 
+#include <malloc.h>
+
 #include <grpcpp/alarm.h>
 
 #include "absl/strings/str_cat.h"
@@ -456,8 +458,15 @@ grpc::ServerBidiReactor<grpc::ByteBuffer, grpc::ByteBuffer>* DemonstrationServic
 }
 
 void DemonstrationServiceImpl::Unregister(RecordReactor* reactor) {
-  absl::MutexLock lock(&mu_);
-  streams_.erase(reactor);
+  bool last = false;
+  {
+    absl::MutexLock lock(&mu_);
+    streams_.erase(reactor);
+    last = streams_.empty() && !shutting_down_;
+  }
+  // malloc_trim walks every arena: off the gRPC thread, and only when no
+  // stream is left to slow down.
+  if (last && options_.release_memory_after_streams) ingest_pool_->Schedule([] { malloc_trim(0); });
 }
 
 void DemonstrationServiceImpl::BeginShutdown(absl::Duration timeout) {

@@ -53,6 +53,12 @@ struct DemonstrationServiceOptions {
   int max_record_streams_per_peer = 32;
   // Threads that decode and check incoming frames (0: one per core).
   int ingest_threads = 0;
+  // Once the last open Record stream has closed, hand the allocator's free
+  // memory back to the system (malloc_trim, on the ingest pool). Large
+  // frames are freed once stored, but glibc keeps freed heap memory for
+  // reuse, so without this the resident set stays near its peak
+  // (tests/bench/memory_bench.cc measures both).
+  bool release_memory_after_streams = true;
   // Called with episodes.id once an episode's end is durable, on the
   // store's writer thread: must be quick (the server queues the episode's
   // world-model states, server/jobs/state_cache.h).

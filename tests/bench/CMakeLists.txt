@@ -8,6 +8,13 @@ target_link_libraries(ingest_bench PRIVATE metaadapt::client_lib metaadapt::serv
 add_dependencies(ingest_bench metaadapt-server)
 add_test(NAME ingest_bench_smoke COMMAND ingest_bench --reps=1 --frames=400)
 
+# The server's resident memory around a burst of large frames, with and
+# without handing free memory back after the streams close.
+add_executable(memory_bench memory_bench.cc)
+target_link_libraries(memory_bench PRIVATE metaadapt::client_lib metaadapt::testing metaadapt::warnings)
+add_dependencies(memory_bench metaadapt-server)
+add_test(NAME memory_bench_smoke COMMAND memory_bench --writers=2 --frames=2 --frame_mib=1)
+
 # The C++ Recorder's committed frames per second on a given server: the
 # baseline of the Python Recorder's (client/python/bench/recorder_bench.py
 # runs both against one server).
