@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The README's first command: on a fresh Debian 12 machine, installs what is
+# The front page's first command (README.md): on a fresh Debian 12 machine, installs what is
 # missing, builds Release, and runs the main job against an embedded SQLite
 # database under ./var/.
 #

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The README's test command: installs what is missing, builds, runs every test.
+# The front page's test command (README.md): installs what is missing, builds, runs every test.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 deploy/install_deps.sh

@@ -8,6 +8,11 @@ function(metaadapt_test name)
   gtest_discover_tests(${name} DISCOVERY_TIMEOUT 60 PROPERTIES TIMEOUT 300)
 endfunction()
 
+# The docs' generated blocks (results tables, the front page's status line)
+# match docs/experiment/*.csv; and the check finds a changed number.
+add_test(NAME docs_render_test COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/docs/render.py --check)
+add_test(NAME docs_render_self_test COMMAND /usr/bin/python3 ${PROJECT_SOURCE_DIR}/docs/render.py --self_test)
+
 add_subdirectory(testing)
 add_subdirectory(common)
 add_subdirectory(server)

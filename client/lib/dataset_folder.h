@@ -1,4 +1,4 @@
-// A task's demonstrations as a portable folder, and back (README
+// A task's demonstrations as a portable folder, and back (docs/datasets.md
 // "Export and import"). The format, version 1:
 //
 //   DIR/manifest.json              written last: a folder without it is an

@@ -1,4 +1,4 @@
-# The car-racing simulator (issue 5): tracks, car physics, rendering, the
+# The car-racing simulator: tracks, car physics, rendering, the
 # privileged expert, the override supervisor and the rollout loop, plus the
 # metaadapt-sim command-line client.
 
@@ -51,7 +51,7 @@ target_link_libraries(metaadapt_sim_cli
   PUBLIC metaadapt::sim metaadapt::client_lib absl::strings absl::str_format absl::time
   PRIVATE metaadapt::warnings)
 
-# The experiment runner (issue 11): the paper's protocol against a running
+# The experiment runner: the paper's protocol against a running
 # server, the simulator behind the Simulator interface.
 add_library(metaadapt_experiment STATIC
   experiment.proto

@@ -18,7 +18,7 @@
 //        --normalize_sample_gradients]
 //        Adapt theta* to T (on the states theta* was trained on)
 //   metaadapt-ctl export --server=... --task=T --out=DIR   a task's demonstrations
-//        as a portable folder (README "Export and import")
+//        as a portable folder (docs/datasets.md)
 //   metaadapt-ctl import --server=... --in=DIR [--as_task=NAME --episode_prefix=P]
 //        records an exported folder; a rerun resumes and skips what is stored
 #include <cstdio>

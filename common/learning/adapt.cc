@@ -465,7 +465,7 @@ absl::StatusOr<AdaptResult> AdaptBySgd(const SoftmaxPolicy& base, const Demonstr
 }
 
 // WEIGHTED: PAPER.md section 4, adaptation steps 1 to 3.
-// cos(G^T P, g_test) and ||g_test|| (issue 11): whether the weighted
+// cos(G^T P, g_test) and ||g_test||: whether the weighted
 // training gradient can point where the test gradient does at all.
 void SetGradientAgreement(const VectorF& GtP, const VectorF& g_test, Progress* progress) {
   const double a = GtP.cast<double>().norm(), b = g_test.cast<double>().norm();

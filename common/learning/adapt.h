@@ -109,7 +109,7 @@ struct TrainPolicyOptions {
   float alpha = 0.01f;     // SGD step size (Adam's learning rate)
   PolicyOptimizer optimizer = PolicyOptimizer::kSgd;
   // Stop before `steps` once ||grad L|| of a step's rows is below this: a
-  // stopping rule for training to convergence (issue 11). 0: run all steps.
+  // stopping rule for training to convergence. 0: run all steps.
   float gradient_tolerance = 0.0f;
   int64_t batch_size = 0;  // rows per step, sampled without replacement; 0 = all of D_train
   // Initial W(a, j) ~ N(0, init_stddev^2) (b = 0) when no initial policy

@@ -17,7 +17,7 @@
 // both passes run over A - 1 actions (the last row of U_W enters as
 // U_W[a] - U_W[A-1]).
 //
-// Beyond the paper (defaults off; issue 3):
+// Beyond the paper (defaults off):
 //  - Weight sharing. One logit per group (training episode or task) instead
 //    of per sample: q = softmax_g(p_g) over the non-empty groups, and
 //    P_n = q_{g(n)} / |g(n)|: a group's mass is spread evenly over its
@@ -60,7 +60,7 @@ absl::string_view WeightSharingName(WeightSharing sharing);
 
 // What P is fitted to match.
 //  - kMagnitude: J = 1/2 || G^T P - g_test ||^2, the paper's (Eq. 5).
-//  - kDirection (beyond the paper; issue 11): J = ||g_test||^2 (1 - cos(G^T P,
+//  - kDirection (beyond the paper): J = ||g_test||^2 (1 - cos(G^T P,
 //    g_test)), the minimum over a free scale c >= 0 of 1/2 || c G^T P -
 //    g_test ||^2 made smooth where c would hit 0. A convex combination of
 //    training gradients is bounded by the largest ||g_n|| while g_test is
@@ -85,7 +85,7 @@ double MatchResidual(MatchObjective objective, const VectorF& m, const ConstVect
 // The phi step's multiple of G^T P: 1 for kMagnitude, c* for kDirection.
 double MatchScale(MatchObjective objective, const VectorF& m, const ConstVectorRef& g);
 
-// Normalised per-sample gradients (beyond the paper; issue 11): each
+// Normalised per-sample gradients (beyond the paper): each
 // g_n = [r_n s_n^T, r_n] is replaced by g_n / ||g_n||, so that P weighs
 // the directions of the training gradients and not their sizes (a sample
 // the policy fits badly no longer outweighs the rest by its residual).
@@ -199,7 +199,7 @@ class GradientMatcher {
   std::vector<double> partials_;  // per-block partial sums
 };
 
-// Per-sample weights with one pass over S per p-step (issue 10): the
+// Per-sample weights with one pass over S per p-step: the
 // updates of GradientMatcher followed by p <- p - gamma grad_p, rearranged
 // (not approximated) by three identities, so that the pass that moves p
 // also yields the next step's G^T P:

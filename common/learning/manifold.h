@@ -1,4 +1,4 @@
-// How far a test task's states lie from the training states (issue 11):
+// How far a test task's states lie from the training states:
 // the paper's reweighting can only draw on training gradients, so a test
 // task whose states sit far from every training state (a world model that
 // never saw its frames) is one no choice of P can serve. The service

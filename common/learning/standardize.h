@@ -1,4 +1,4 @@
-// States standardised with D_train's statistics (issue 11): the controller
+// States standardised with D_train's statistics: the controller
 // C sees s_z = (s - mean) ./ scale instead of s. The world model's states
 // [mu, h] mix dimensions whose spreads differ by two to three orders of
 // magnitude (condition number ~1e9 on the quickstart's data), which stalls

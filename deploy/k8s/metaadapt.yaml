@@ -5,7 +5,7 @@
 # One replica holds one database: replicas do not share or replicate data.
 # To serve more robots or tasks than one server takes, shard by task: give
 # each replica its own set of tasks and route by task in an L7 gRPC proxy
-# (README: "Sharding by task"). The TLS certificate comes from the secret
+# (docs/operations.md: "Sharding by task"). The TLS certificate comes from the secret
 # metaadapt-tls (server.pem, server.key).
 apiVersion: v1
 kind: Service

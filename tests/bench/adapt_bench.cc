@@ -1,4 +1,4 @@
-// Importance-weight benchmark (issues 3 and 10, PAPER.md section 3).
+// Importance-weight benchmark (PAPER.md section 3).
 //
 // N = 24,000 training rows, d = 288, A = 5 (Car Racing's sizes), random
 // states, labels and policy. At 1 and 2 threads, in one run, interleaved:

@@ -1,4 +1,4 @@
-// Checkpoints off the writer (issue 14): what a client waits for a step's
+// Checkpoints off the writer: what a client waits for a step's
 // commit, with the Store's checkpointer thread against SQLite's automatic
 // checkpoint (inside the commit that crosses the threshold: the baseline),
 // in the same run.

@@ -1,4 +1,4 @@
-// Load (issue 14): simulator-like clients streaming for a while against one
+// Load: simulator-like clients streaming for a while against one
 // real server while readers read and an Adapt job runs.
 //
 // Each client is a Recorder sending 64x64 PNG steps at a car-racing

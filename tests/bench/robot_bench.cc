@@ -1,4 +1,4 @@
-// Robot client benchmark (issue 13).
+// Robot client benchmark.
 //
 // 1. Frame-to-action latency in drive mode, one core (the process pinned to
 //    CPU 0): a 640 x 480 camera frame through robot::ActOnFrame (crop and

@@ -1,6 +1,6 @@
 // sim_bench: car-racing simulator steps per second on one core, with the
 // 96 x 96 render and the 64 x 64 observation (and, on test tasks, its noise)
-// made every step, as in a real rollout. The target (issue 5) is 5,000
+// made every step, as in a real rollout. The target is 5,000
 // steps/s, so that simulation never dominates an experiment.
 //
 // For each task: `kReps` repetitions of `kStepsPerRep` steps of the expert

@@ -56,9 +56,9 @@ metaadapt_test(robot_test SOURCES robot_test.cc LIBS metaadapt::robot metaadapt:
 add_dependencies(robot_test metaadapt-server metaadapt-robot)
 target_compile_definitions(robot_test PRIVATE METAADAPT_ROBOT_BINARY="$<TARGET_FILE:metaadapt-robot>")
 
-# The README's operator runbook, run with the real grpcurl (installed by
-# deploy/install_deps.sh into build/tools/bin) against a real server; each
-# command's output is compared with the README's (runbook_test.py).
+# The operator runbook (docs/operations.md), run with the real grpcurl
+# (installed by deploy/install_deps.sh into build/tools/bin) against a real
+# server; each command's output is compared with the page's (runbook_test.py).
 if(METAADAPT_BUILD_SIM)  # the runbook records with the simulator
   find_program(METAADAPT_GRPCURL grpcurl HINTS ${PROJECT_SOURCE_DIR}/build/tools/bin)
   if(NOT METAADAPT_GRPCURL)
@@ -67,7 +67,7 @@ if(METAADAPT_BUILD_SIM)  # the runbook records with the simulator
   add_test(NAME runbook_test
     COMMAND /usr/bin/python3 ${CMAKE_CURRENT_SOURCE_DIR}/runbook_test.py --grpcurl=${METAADAPT_GRPCURL}
             --server=$<TARGET_FILE:metaadapt-server> --bin_dir=$<TARGET_FILE_DIR:metaadapt-sim>
-            --bin_dir=$<TARGET_FILE_DIR:metaadapt-ctl> --readme=${PROJECT_SOURCE_DIR}/README.md)
+            --bin_dir=$<TARGET_FILE_DIR:metaadapt-ctl> --runbook=${PROJECT_SOURCE_DIR}/docs/operations.md)
   set_tests_properties(runbook_test PROPERTIES TIMEOUT 300)
 endif()
 

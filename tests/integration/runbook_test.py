@@ -1,17 +1,17 @@
-"""The README's operator runbook, run with the real grpcurl against a real server.
+"""The operator runbook (docs/operations.md), run with the real grpcurl against a real server.
 
-The runbook is the README section between `<!-- runbook:begin -->` and
+The runbook is the section of docs/operations.md between `<!-- runbook:begin -->` and
 `<!-- runbook:end -->`. Each ```console block holds commands (`$ ...`, continued by a
 trailing backslash or inside a '...' string) and, after each, the output it
 gives.
 This test starts metaadapt-server on 127.0.0.1 (port 0, a fresh SQLite
 file, plaintext on loopback), runs every command in order with bash (stdout
 and stderr together, as a terminal shows them), and compares what each
-printed with what the README shows. Both sides are masked first: the
+printed with what the page shows. Both sides are masked first: the
 server's address becomes $SERVER, and times, durations, rates, sizes, ids,
 versions, secrets and fractional numbers become placeholders. A line `...`
-in the README stands for any number of lines (a stream's middle). So a
-runbook that drifts from the code fails the suite, and the README's
+on the page stands for any number of lines (a stream's middle). So a
+runbook that drifts from the code fails the suite, and the page's
 commands are the ones tested: there is no second copy.
 
 Commands see $SERVER, $DATA, and $JOB and $TOKEN_ID: the last jobId and tokenId an
@@ -19,8 +19,8 @@ earlier command printed. The server's data folder (its database and
 --backup_dir=$DATA/backups) prints as $DATA.
 
 usage: /usr/bin/python3 runbook_test.py --grpcurl=PATH --bin_dir=DIR [--bin_dir=DIR ...]
-           --server=PATH --readme=README.md [--update]
-  --update rewrites the README's outputs with what the commands print now
+           --server=PATH --runbook=docs/operations.md [--update]
+  --update rewrites the page's outputs with what the commands print now
   (keeping each block's `...` where it was).
 """
 import argparse
@@ -65,39 +65,39 @@ def mask(line):
 class Command:
     def __init__(self, text, line, expected):
         self.text = text          # the command, continuation lines joined with "\n"
-        self.line = line          # README line of its "$ "
-        self.expected = expected  # README lines of its output
+        self.line = line          # page line of its "$ "
+        self.expected = expected  # page lines of its output
         self.output = None        # what it printed
 
 
-def parse(readme_lines):
+def parse(page_lines):
     """The runbook's commands, and where the section starts and ends."""
     try:
-        begin = readme_lines.index(BEGIN)
-        end = readme_lines.index(END)
+        begin = page_lines.index(BEGIN)
+        end = page_lines.index(END)
     except ValueError:
-        sys.exit(f"runbook: the README has no {BEGIN} ... {END} section")
+        sys.exit(f"runbook: the page has no {BEGIN} ... {END} section")
     commands, i = [], begin + 1
     while i < end:
-        if readme_lines[i].strip() != "```console":
+        if page_lines[i].strip() != "```console":
             i += 1
             continue
         i += 1
         current = None
-        while i < end and readme_lines[i].strip() != "```":
-            text = readme_lines[i]
+        while i < end and page_lines[i].strip() != "```":
+            text = page_lines[i]
             if text.startswith("$ "):
                 first, parts = i, [text[2:]]
                 # Continued by a trailing backslash, or inside a '...' string.
                 while (parts[-1].endswith("\\") or "\n".join(parts).count("'") % 2 == 1) and i + 1 < end:
                     i += 1
-                    parts.append(readme_lines[i])
+                    parts.append(page_lines[i])
                 current = Command("\n".join(parts), first + 1, [])
                 commands.append(current)
             elif current is not None:
                 current.expected.append(text)
             else:
-                sys.exit(f"README line {i + 1}: output before any command in a console block")
+                sys.exit(f"runbook line {i + 1}: output before any command in a console block")
             i += 1
         i += 1
     return commands, begin, end
@@ -128,7 +128,7 @@ def messages(lines):
 
 
 def abbreviate(expected, actual):
-    """actual, with the README's '...' kept at the same place (for --update).
+    """actual, with the page's '...' kept at the same place (for --update).
     A block that starts with '...' keeps a stream's last message and what
     follows it (an error): the earlier messages are progress, and how many
     there are (and whether the first finds the job queued or running)
@@ -169,15 +169,15 @@ def main():
     parser.add_argument("--grpcurl", required=True)
     parser.add_argument("--server", required=True)
     parser.add_argument("--bin_dir", action="append", default=[])
-    parser.add_argument("--readme", required=True)
+    parser.add_argument("--runbook", required=True, help="the page with the runbook (docs/operations.md)")
     parser.add_argument("--update", action="store_true")
     args = parser.parse_args()
     if not os.access(args.grpcurl, os.X_OK):
         sys.exit(f"runbook: no grpcurl at '{args.grpcurl}' (deploy/install_deps.sh installs it)")
 
-    with open(args.readme) as f:
-        readme = f.read().split("\n")
-    commands, begin, end = parse(readme)
+    with open(args.runbook) as f:
+        page = f.read().split("\n")
+    commands, begin, end = parse(page)
     if not commands:
         sys.exit("runbook: the section has no commands")
 
@@ -200,12 +200,12 @@ def main():
                 found = re.findall(rf'"{key}": "([^"]+)"', run.stdout)
                 if found:
                     env[var] = found[-1]
-            print(f"README:{command.line}: {time.monotonic() - started:5.2f} s  {command.text.splitlines()[0][:90]}")
+            print(f"runbook:{command.line}: {time.monotonic() - started:5.2f} s  {command.text.splitlines()[0][:90]}")
             if not args.update and not matches([mask(l) for l in command.expected], [mask(l) for l in command.output]):
                 diff = "\n".join(difflib.unified_diff([mask(l) for l in command.expected],
-                                                      [mask(l) for l in command.output], "README (masked)",
+                                                      [mask(l) for l in command.output], "runbook (masked)",
                                                       "printed (masked)", lineterm=""))
-                failures.append(f"README line {command.line}: `{command.text}` printed what the README does not "
+                failures.append(f"runbook line {command.line}: `{command.text}` printed what the runbook does not "
                                 f"show:\n{diff}")
     finally:
         server.send_signal(signal.SIGTERM)
@@ -215,26 +215,26 @@ def main():
             server.kill()
 
     if args.update:
-        out, i = readme[:begin + 1], begin + 1
+        out, i = page[:begin + 1], begin + 1
         by_line = {c.line: c for c in commands}
         while i < end:
             command = by_line.get(i + 1)
             if command is None:
-                out.append(readme[i])
+                out.append(page[i])
                 i += 1
                 continue
             parts = command.text.split("\n")
             out.extend(["$ " + parts[0]] + parts[1:])
             out.extend(abbreviate(command.expected, command.output))
             i += len(parts) + len(command.expected)
-        out.extend(readme[end:])
-        with open(args.readme, "w") as f:
+        out.extend(page[end:])
+        with open(args.runbook, "w") as f:
             f.write("\n".join(out))
-        print(f"runbook: {len(commands)} outputs written to {args.readme}")
+        print(f"runbook: {len(commands)} outputs written to {args.runbook}")
         return 0
     for failure in failures:
         print(failure, file=sys.stderr)
-    print(f"runbook: {len(commands) - len(failures)} of {len(commands)} commands print what the README shows")
+    print(f"runbook: {len(commands) - len(failures)} of {len(commands)} commands print what the runbook shows")
     return 1 if failures else 0
 
 

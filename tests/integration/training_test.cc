@@ -304,7 +304,7 @@ TEST_F(TrainingTest, TheAuditBreaksTiesTowardsTheEarlierRowAndDeletedEpisodesKee
               summary.mass_per_task().at(gone_task) - gone_mass, 1e-5);
 }
 
-// Standardised states (issue 11): D_train's statistics are published with
+// Standardised states: D_train's statistics are published with
 // theta*, survive a restart, carry over to adaptations and to continued
 // training, and a raw-state policy cannot be continued as a standardised one.
 TEST_F(TrainingTest, StandardizedStatesTravelWithThePolicyAndItsAdaptations) {

@@ -445,7 +445,7 @@ TEST(AdaptTest, Bfloat16StatesStayCloseToFloat32AndNeedPerSampleWeights) {
 
 TEST(AdaptTest, ReportsHowWellTheWeightedGradientPointsAtTheTestGradient) {
   // cos(G^T P, g_test) and ||g_test|| at the returned policy, against the
-  // reference's explicit G (issue 11: a cosine near 0 says no reweighting
+  // reference's explicit G (a cosine near 0 says no reweighting
   // of D_train reaches the test gradient).
   const int A = 4, d = 6;
   const Data train = RandomData(300, d, A, 21), test = RandomData(60, d, A, 22);

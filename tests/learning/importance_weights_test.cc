@@ -272,7 +272,7 @@ TEST(GradientMatcherTest, FastGradientMatchesFastFiniteDifferences) {
 }
 
 // ---------------------------------------------------------------------------
-// MatchObjective::kDirection (issue 11): J = |g|^2 (1 - cos(m, g)).
+// MatchObjective::kDirection: J = |g|^2 (1 - cos(m, g)).
 
 TEST(MatchResidualTest, DirectionIsTheCosineCriterionWithItsGradient) {
   std::mt19937_64 rng(5);

@@ -1,4 +1,4 @@
-// Training theta* on badly conditioned states (issue 11): states
+// Training theta* on badly conditioned states: states
 // standardised with D_train's statistics, and training to convergence with
 // Adam and a stopping rule on the gradient norm.
 #include "common/learning/standardize.h"

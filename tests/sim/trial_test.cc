@@ -196,7 +196,7 @@ TEST_F(PolicyDriverTest, ActsAsAnIndependentAgentOnTheSameFramesAndAppliedAction
 }
 
 TEST_F(PolicyDriverTest, TheAgentAppliesThePolicysStateStandardization) {
-  // A policy trained on standardised states (issue 11): the Agent must
+  // A policy trained on standardised states: the Agent must
   // feed it (s - mean) ./ scale, while its state() stays the raw s_t that
   // the server's states are compared with.
   v1::Policy standardized = policy_;
