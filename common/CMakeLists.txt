@@ -26,6 +26,10 @@ if(METAADAPT_MODEL_ONLY)
   return()
 endif()
 
+# The SQLite layer (sqlite.h, file_lock.h, backup.h): the server's store and
+# the robot client's spool both stand on it.
+add_subdirectory(sqlite)
+
 # absl::Status <-> grpc::Status.
 add_library(metaadapt_grpc_status STATIC grpc_status.cc)
 add_library(metaadapt::grpc_status ALIAS metaadapt_grpc_status)

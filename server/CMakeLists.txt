@@ -1,11 +1,3 @@
-# The SQLite layer alone (sqlite.h, file_lock.h, backup.h): the server's store and the robot
-# client's spool both stand on it.
-add_library(metaadapt_sqlite STATIC storage/backup.cc storage/file_lock.cc storage/sqlite.cc)
-add_library(metaadapt::sqlite ALIAS metaadapt_sqlite)
-target_include_directories(metaadapt_sqlite PUBLIC ${PROJECT_SOURCE_DIR})
-target_link_libraries(metaadapt_sqlite PUBLIC metaadapt::base SQLite::SQLite3 absl::flat_hash_map
-                      PRIVATE metaadapt::warnings)
-
 add_library(metaadapt_server_lib STATIC
   server.cc
   jobs/dataset.cc

@@ -15,38 +15,50 @@
 #include "common/log.h"
 #include "server/security/tokens.h"
 #include "server/server.h"
-#include "server/storage/backup.h"
+#include "common/sqlite/backup.h"
 
-ABSL_FLAG(std::string, listen, "127.0.0.1:50051", "host:port to serve on (port 0: any free port)");
-ABSL_FLAG(std::string, db, metaadapt::storage::kDefaultDatabasePath, "SQLite database file");
+namespace {
+
+// Every flag's default is the options' own (server.h and the structs it
+// holds), so that a default is written once.
+const metaadapt::ServerOptions& Defaults() {
+  static const auto* defaults = new metaadapt::ServerOptions();
+  return *defaults;
+}
+int Seconds(absl::Duration d) { return static_cast<int>(absl::ToInt64Seconds(d)); }
+
+}  // namespace
+
+ABSL_FLAG(std::string, listen, Defaults().listen, "host:port to serve on (port 0: any free port)");
+ABSL_FLAG(std::string, db, Defaults().db_path, "SQLite database file");
 ABSL_FLAG(std::string, sync, "normal",
           "SQLite synchronous level: normal (survives crashes) or full (also power loss)");
-ABSL_FLAG(int, max_message_bytes, 16 << 20, "largest accepted request, bytes");
-ABSL_FLAG(int64_t, read_ahead_bytes, 8 << 20,
+ABSL_FLAG(int, max_message_bytes, Defaults().max_message_bytes, "largest accepted request, bytes");
+ABSL_FLAG(int64_t, read_ahead_bytes, Defaults().demonstrations.read_ahead_bytes_per_stream,
           "observation bytes one ReadSteps stream reads ahead of its client (at least one step)");
 ABSL_FLAG(std::string, log_level, "info", "debug, info, warning or error");
-ABSL_FLAG(int, job_workers, 1, "training/adaptation jobs running at once");
-ABSL_FLAG(int, job_threads, 1, "helper threads per job for the learning kernels (plus the job's own)");
+ABSL_FLAG(int, job_workers, Defaults().jobs.workers, "training/adaptation jobs running at once");
+ABSL_FLAG(int, job_threads, Defaults().jobs.compute_threads, "helper threads per job for the learning kernels (plus the job's own)");
 ABSL_FLAG(std::string, port_file, "", "write the bound port to this file once serving");
 ABSL_FLAG(std::string, metrics_listen, "",
           "host:port for Prometheus (GET /metrics, no authentication: bind loopback or a private network); "
           "empty: off");
-ABSL_FLAG(int64_t, max_episode_steps, int64_t{1} << 24, "steps one episode may hold (at most 16777216)");
-ABSL_FLAG(int, max_frame_side, 4096, "largest frame width or height accepted, checked from the header before decoding");
-ABSL_FLAG(int, max_record_streams, 256, "Record streams open at once");
-ABSL_FLAG(int, job_nice, 10,
+ABSL_FLAG(int64_t, max_episode_steps, Defaults().demonstrations.limits.max_episode_steps, "steps one episode may hold (at most 16777216)");
+ABSL_FLAG(int, max_frame_side, Defaults().demonstrations.limits.image.max_side, "largest frame width or height accepted, checked from the header before decoding");
+ABSL_FLAG(int, max_record_streams, Defaults().demonstrations.max_record_streams, "Record streams open at once");
+ABSL_FLAG(int, job_nice, Defaults().jobs.nice,
           "scheduling niceness of the job threads (0 to 19): batch work yields to ingest and acks");
-ABSL_FLAG(int, max_jobs, 16, "training, adaptation and world-model jobs queued or running at once");
-ABSL_FLAG(int, max_record_streams_per_peer, 32, "Record streams open at once from one client address");
-ABSL_FLAG(bool, release_memory_after_streams, true,
+ABSL_FLAG(int, max_jobs, Defaults().jobs.max_jobs, "training, adaptation and world-model jobs queued or running at once");
+ABSL_FLAG(int, max_record_streams_per_peer, Defaults().demonstrations.max_record_streams_per_peer, "Record streams open at once from one client address");
+ABSL_FLAG(bool, release_memory_after_streams, Defaults().demonstrations.release_memory_after_streams,
           "once the last Record stream closes, return the allocator's free memory to the system");
-ABSL_FLAG(int, max_open_episodes_per_stream, 64,
+ABSL_FLAG(int, max_open_episodes_per_stream, Defaults().demonstrations.limits.max_open_episodes_per_stream,
           "episodes one Record stream may have started and not yet ended at once");
-ABSL_FLAG(int, keepalive_s, 60, "ping every connection this often (HTTP/2 keepalive)");
-ABSL_FLAG(int, keepalive_timeout_s, 20, "close a connection whose ping is unanswered this long, with its streams");
-ABSL_FLAG(int, keepalive_min_client_interval_s, 10,
+ABSL_FLAG(int, keepalive_s, Seconds(Defaults().keepalive), "ping every connection this often (HTTP/2 keepalive)");
+ABSL_FLAG(int, keepalive_timeout_s, Seconds(Defaults().keepalive_timeout), "close a connection whose ping is unanswered this long, with its streams");
+ABSL_FLAG(int, keepalive_min_client_interval_s, Seconds(Defaults().keepalive_min_client_interval),
           "the shortest interval between a client's pings the server accepts (more often: too_many_pings)");
-ABSL_FLAG(int, max_read_seconds, 3600,
+ABSL_FLAG(int, max_read_seconds, Seconds(Defaults().demonstrations.max_read_duration),
           "how long one ReadSteps stream may last; past it, DEADLINE_EXCEEDED with the start_index to read on from");
 ABSL_FLAG(std::string, backup_dir, "", "where OpsService.Backup writes its copies (empty: Backup is refused)");
 ABSL_FLAG(std::string, out, "", "backup: the copy's path (never overwritten)");
@@ -55,7 +67,7 @@ ABSL_FLAG(std::string, tls_cert, "", "PEM certificate chain to serve TLS with (r
 ABSL_FLAG(std::string, tls_key, "", "PEM private key of --tls_cert (reloaded on SIGHUP)");
 ABSL_FLAG(std::string, tls_client_ca, "",
           "PEM CA bundle: require client certificates it signed (mutual TLS)");
-ABSL_FLAG(bool, require_tokens, false,
+ABSL_FLAG(bool, require_tokens, Defaults().require_tokens,
           "require bearer tokens in plaintext too (always required with TLS)");
 ABSL_FLAG(std::string, role, "", "token create: robot, operator or admin");
 ABSL_FLAG(std::string, name, "", "token create: the token's label");

@@ -3,8 +3,8 @@
 #include "absl/strings/str_cat.h"
 #include "common/log.h"
 #include "common/status.h"
-#include "server/storage/file_lock.h"
-#include "server/storage/sqlite.h"
+#include "common/sqlite/file_lock.h"
+#include "common/sqlite/sqlite.h"
 
 namespace metaadapt::client {
 namespace {

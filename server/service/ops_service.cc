@@ -11,7 +11,7 @@
 #include "common/log.h"
 #include "server/service/access.h"
 #include "server/service/reactors.h"
-#include "server/storage/backup.h"
+#include "common/sqlite/backup.h"
 
 namespace metaadapt::service {
 namespace {

@@ -8,7 +8,7 @@
 
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
-#include "server/storage/sqlite.h"
+#include "common/sqlite/sqlite.h"
 #include "server/storage/types.h"
 
 namespace metaadapt::storage {

@@ -13,7 +13,7 @@
 #include "common/status.h"
 #include "common/time.h"
 #include "server/storage/schema.h"
-#include "server/storage/sqlite.h"
+#include "common/sqlite/sqlite.h"
 
 namespace metaadapt::storage {
 namespace {

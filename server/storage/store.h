@@ -52,7 +52,7 @@
 #include "absl/synchronization/mutex.h"
 #include "common/histogram.h"
 #include "metaadapt/v1/demonstration.pb.h"
-#include "server/storage/file_lock.h"
+#include "common/sqlite/file_lock.h"
 #include "server/storage/types.h"
 
 struct sqlite3;

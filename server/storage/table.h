@@ -20,7 +20,7 @@
 #include "absl/status/statusor.h"
 #include "absl/strings/str_cat.h"
 #include "absl/strings/string_view.h"
-#include "server/storage/sqlite.h"
+#include "common/sqlite/sqlite.h"
 #include "server/storage/store.h"
 
 namespace metaadapt::storage {

@@ -1,11 +1,14 @@
 // Values of the schema that code outside storage/ names: the observation
-// kinds of steps.obs_kind and the durability level of the connections.
+// kinds of steps.obs_kind, and (from common/sqlite) the durability level of
+// the connections.
 // Nothing here needs SQLite, so that jobs/ and service/ can include it
 // without the SQL layer.
 #ifndef METAADAPT_SERVER_STORAGE_TYPES_H_
 #define METAADAPT_SERVER_STORAGE_TYPES_H_
 
 #include <cstdint>
+
+#include "common/sqlite/synchronous.h"  // Synchronous, the connections' durability
 
 namespace metaadapt::storage {
 
@@ -25,9 +28,6 @@ enum class ObsKind : int {
   kRawRgb8 = 3,
   kFeatures = 4,
 };
-
-// NORMAL in WAL mode survives process crashes; FULL also power loss.
-enum class Synchronous { kNormal, kFull };
 
 }  // namespace metaadapt::storage
 

@@ -33,7 +33,7 @@
 #include "common/observation.h"
 #include "metaadapt/v1/demonstration.grpc.pb.h"
 #include "server/storage/schema.h"
-#include "server/storage/sqlite.h"
+#include "common/sqlite/sqlite.h"
 #include "tests/bench/bench_util.h"
 #include "tests/testing/server_process.h"
 

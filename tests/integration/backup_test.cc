@@ -13,7 +13,7 @@
 #include "client/lib/recorder.h"
 #include "client/lib/synthetic.h"
 #include "metaadapt/v1/ops.grpc.pb.h"
-#include "server/storage/sqlite.h"
+#include "common/sqlite/sqlite.h"
 #include "tests/integration/integration_util.h"
 #include "tests/testing/server_process.h"
 #include "tests/testing/status_matchers.h"

@@ -20,7 +20,7 @@
 #include <opencv2/imgcodecs.hpp>
 
 #include "grpc/health/v1/health.grpc.pb.h"
-#include "server/storage/sqlite.h"
+#include "common/sqlite/sqlite.h"
 #include "tests/integration/integration_util.h"
 #include "tests/testing/server_process.h"
 #include "tests/testing/status_matchers.h"

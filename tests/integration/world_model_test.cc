@@ -21,7 +21,7 @@
 #include "metaadapt/v1/model.grpc.pb.h"
 #include "metaadapt/v1/training.grpc.pb.h"
 #include "tests/integration/integration_util.h"
-#include "server/storage/sqlite.h"
+#include "common/sqlite/sqlite.h"
 #include "tests/testing/server_process.h"
 #include "tests/testing/status_matchers.h"
 

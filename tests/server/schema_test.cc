@@ -12,7 +12,7 @@
 #include <gtest/gtest.h>
 
 #include "absl/strings/str_cat.h"
-#include "server/storage/sqlite.h"
+#include "common/sqlite/sqlite.h"
 #include "tests/testing/server_process.h"
 #include "tests/testing/status_matchers.h"
 

@@ -1,6 +1,6 @@
 // The SQLite wrapper: statements, the statement cache, transactions and the
 // mapping of result codes.
-#include "server/storage/sqlite.h"
+#include "common/sqlite/sqlite.h"
 
 #include <filesystem>
 #include <fstream>

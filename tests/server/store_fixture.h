@@ -24,7 +24,7 @@
 #include "absl/synchronization/notification.h"
 #include "common/hash.h"
 #include "common/observation.h"
-#include "server/storage/sqlite.h"
+#include "common/sqlite/sqlite.h"
 #include "server/storage/store.h"
 #include "tests/testing/server_process.h"
 #include "tests/testing/status_matchers.h"

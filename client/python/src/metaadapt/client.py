@@ -30,50 +30,17 @@ import grpc
 import numpy as np
 
 from metaadapt import errors
+from metaadapt._transport import TlsOptions, Transport
+from metaadapt.recorder import Recorder
 from metaadapt.v1 import demonstration_pb2 as dpb
-from metaadapt.v1 import demonstration_pb2_grpc as dgrpc
 from metaadapt.v1 import model_pb2 as mpb
-from metaadapt.v1 import model_pb2_grpc as mgrpc
 from metaadapt.v1 import training_pb2 as tpb
-from metaadapt.v1 import training_pb2_grpc as tgrpc
 from metaadapt.v1 import world_model_pb2 as wpb
 
 if TYPE_CHECKING:
-    from metaadapt.agent import Agent
-    from metaadapt.recorder import Recorder
+    from metaadapt.agent import Agent  # imported when used: it loads the native extension
 
 __all__ = ["Client", "JobResult", "ImportanceWeights", "TlsOptions"]
-
-# gRPC's own framing on top of a message (channel.h: ServerChannelArguments).
-_FRAMING_BYTES = 64 * 1024
-
-
-@dataclasses.dataclass(frozen=True)
-class TlsOptions:
-    """TLS to the server: the CA bundle that signed its certificate and, for
-    mutual TLS, the client's certificate chain and key (PEM bytes)."""
-
-    root_certificates: bytes | None = None
-    certificate_chain: bytes | None = None
-    private_key: bytes | None = None
-
-    @classmethod
-    def from_files(cls, ca_path: str | None = None, cert_path: str | None = None,
-                   key_path: str | None = None) -> "TlsOptions":
-        """From PEM files (the C++ tools' --tls_ca, --tls_cert, --tls_key)."""
-        if (cert_path is None) != (key_path is None):
-            raise errors.InvalidArgument("tls: a certificate needs its key (cert_path and key_path)")
-
-        def read(path: str | None, name: str) -> bytes | None:
-            if path is None:
-                return None
-            try:
-                with open(path, "rb") as f:
-                    return f.read()
-            except OSError as e:
-                raise errors.InvalidArgument(f"{name}: cannot read {path}: {e.strerror}") from e
-
-        return cls(read(ca_path, "ca_path"), read(cert_path, "cert_path"), read(key_path, "key_path"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -172,53 +139,26 @@ class Client:
     def __init__(self, target: str, *, tls: TlsOptions | None = None, token: str | None = None,
                  timeout: float = 10.0, max_message_bytes: int | None = None,
                  keepalive_seconds: float = 20.0, keepalive_timeout_seconds: float = 10.0) -> None:
-        if not target:
-            raise errors.InvalidArgument("target: empty")
+        self.transport = Transport(target, tls=tls, token=token, timeout=timeout,
+                                   max_message_bytes=max_message_bytes, keepalive_seconds=keepalive_seconds,
+                                   keepalive_timeout_seconds=keepalive_timeout_seconds)
         self.target = target
         self.tls = tls
         self.timeout = timeout
-        self._metadata: tuple[tuple[str, str], ...] = (
-            (("authorization", f"Bearer {token}"),) if token else ())
-        self._keepalive = (keepalive_seconds, keepalive_timeout_seconds)
-        if max_message_bytes is None:
-            probe = self._make_channel(4 * 1024 * 1024)
-            try:
-                info = self._call(dgrpc.DemonstrationServiceStub(probe).GetServerInfo,
-                                  dpb.GetServerInfoRequest(), timeout=timeout)
-            finally:
-                probe.close()
-            max_message_bytes = info.max_message_bytes or 16 * 1024 * 1024
-        self.max_message_bytes = max_message_bytes
-        self.channel = self._make_channel(max_message_bytes + _FRAMING_BYTES)
-        self.demonstrations = dgrpc.DemonstrationServiceStub(self.channel)
-        self.training = tgrpc.TrainingServiceStub(self.channel)
-        self.models = mgrpc.ModelServiceStub(self.channel)
-
-    def _make_channel(self, limit: int) -> grpc.Channel:
-        keepalive, keepalive_timeout = self._keepalive
-        options: list[tuple[str, Any]] = [
-            ("grpc.max_receive_message_length", limit),
-            ("grpc.max_send_message_length", limit),
-        ]
-        if keepalive > 0:
-            options += [("grpc.keepalive_time_ms", int(keepalive * 1000)),
-                        ("grpc.keepalive_timeout_ms", int(keepalive_timeout * 1000)),
-                        ("grpc.keepalive_permit_without_calls", 0),
-                        ("grpc.http2.max_pings_without_data", 0)]
-        if self.tls is None:
-            return grpc.insecure_channel(self.target, options=options)
-        credentials = grpc.ssl_channel_credentials(self.tls.root_certificates, self.tls.private_key,
-                                                   self.tls.certificate_chain)
-        return grpc.secure_channel(self.target, credentials, options=options)
+        self.max_message_bytes = self.transport.max_message_bytes
+        self.channel = self.transport.channel
+        self.demonstrations = self.transport.demonstrations
+        self.training = self.transport.training
+        self.models = self.transport.models
 
     @property
     def metadata(self) -> tuple[tuple[str, str], ...]:
         """The metadata sent with every call (the token, if any)."""
-        return self._metadata
+        return self.transport.metadata
 
     def close(self) -> None:
         """Closes the channel; calls in flight are cancelled."""
-        self.channel.close()
+        self.transport.close()
 
     def __enter__(self) -> "Client":
         return self
@@ -229,21 +169,11 @@ class Client:
     # ------------------------------------------------------------ helpers --
 
     def _call(self, method: Callable[..., Any], request: Any, timeout: float | None = None) -> Any:
-        try:
-            return method(request, timeout=self.timeout if timeout is None else timeout,
-                          metadata=self._metadata)
-        except grpc.RpcError as e:
-            raise errors.from_rpc_error(e) from None
+        return self.transport.call(method, request, timeout)
 
     def _stream(self, method: Callable[..., Any], request: Any,
                 timeout: float | None = None) -> Iterator[Any]:
-        call = method(request, timeout=timeout, metadata=self._metadata)
-        try:
-            yield from call
-        except grpc.RpcError as e:
-            raise errors.from_rpc_error(e) from None
-        finally:
-            call.cancel()  # an iterator dropped early ends its call
+        return self.transport.stream(method, request, timeout)
 
     # -------------------------------------------------------------- tasks --
 
@@ -268,9 +198,7 @@ class Client:
 
     def recorder(self, **options: Any) -> "Recorder":
         """A Recorder on this client's channel (options: Recorder's)."""
-        from metaadapt.recorder import Recorder
-
-        return Recorder(self, **options)
+        return Recorder(self.transport, **options)
 
     def list_episodes(self, task: str = "") -> list[dpb.Episode]:
         return list(self._call(self.demonstrations.ListEpisodes,

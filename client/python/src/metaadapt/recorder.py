@@ -38,6 +38,7 @@ import grpc
 import numpy as np
 
 from metaadapt import errors
+from metaadapt._transport import Transport
 from metaadapt.v1 import demonstration_pb2 as dpb
 
 __all__ = ["Recorder", "EpisodeProgress"]
@@ -120,8 +121,10 @@ class Recorder:
     """Streams episodes to a server and keeps them until they are committed.
 
     Args:
-        client: a metaadapt.Client (its channel and token are used), or a
-            "host:port" target, for which the Recorder makes its own Client.
+        client: a metaadapt.Client or its Transport (their channel and token
+            are used), or a "host:port" target, for which the Recorder makes
+            its own connection (client_options: Transport's: tls, token,
+            timeout, ...).
         max_unacked: messages held until acked; add_step blocks beyond this.
         max_batch_steps, max_batch_bytes: consecutive queued steps go out as
             one StepBatch of at most this many steps or (about) bytes.
@@ -142,14 +145,15 @@ class Recorder:
                  max_backoff: float = 2.0, reconnect_deadline: float = 60.0,
                  on_ack: Callable[[str, EpisodeProgress], None] | None = None,
                  **client_options: Any) -> None:
-        from metaadapt.client import Client
-
         if max_unacked < 1:
             raise errors.InvalidArgument("max_unacked: must be positive")
         if max_batch_steps < 1:
             raise errors.InvalidArgument("max_batch_steps: must be positive")
+        # A target makes a connection of its own; a Client (or anything with
+        # a transport) lends its own.
         self._owns_client = isinstance(client, str)
-        self._client = Client(client, **client_options) if self._owns_client else client
+        self._client: Transport = (Transport(client, **client_options) if self._owns_client
+                                   else getattr(client, "transport", client))
         self._stub = self._client.demonstrations
         self._max_unacked = max_unacked
         self._max_batch_steps = max_batch_steps

@@ -6,8 +6,8 @@
 // Thread safety: a Database and its statements belong to one thread at a
 // time (the store opens one connection per thread: one writer, a pool of
 // readers). Nothing here locks.
-#ifndef METAADAPT_SERVER_STORAGE_SQLITE_H_
-#define METAADAPT_SERVER_STORAGE_SQLITE_H_
+#ifndef METAADAPT_COMMON_SQLITE_SQLITE_H_
+#define METAADAPT_COMMON_SQLITE_SQLITE_H_
 
 #include <cstdint>
 #include <memory>
@@ -18,7 +18,7 @@
 #include "absl/status/status.h"
 #include "absl/status/statusor.h"
 #include "absl/types/span.h"
-#include "server/storage/types.h"
+#include "common/sqlite/synchronous.h"
 
 struct sqlite3;
 struct sqlite3_stmt;
@@ -176,4 +176,4 @@ class ReadTransaction {
 
 }  // namespace metaadapt::storage
 
-#endif  // METAADAPT_SERVER_STORAGE_SQLITE_H_
+#endif  // METAADAPT_COMMON_SQLITE_SQLITE_H_

@@ -9,8 +9,8 @@
 // written into the file only names the holder in the refusal.
 //
 // Thread safety: a FileLock is owned by one object; it is move-only.
-#ifndef METAADAPT_SERVER_STORAGE_FILE_LOCK_H_
-#define METAADAPT_SERVER_STORAGE_FILE_LOCK_H_
+#ifndef METAADAPT_COMMON_SQLITE_FILE_LOCK_H_
+#define METAADAPT_COMMON_SQLITE_FILE_LOCK_H_
 
 #include <string>
 
@@ -41,4 +41,4 @@ class FileLock {
 
 }  // namespace metaadapt::storage
 
-#endif  // METAADAPT_SERVER_STORAGE_FILE_LOCK_H_
+#endif  // METAADAPT_COMMON_SQLITE_FILE_LOCK_H_

@@ -1,4 +1,4 @@
-#include "server/storage/file_lock.h"
+#include "common/sqlite/file_lock.h"
 
 #include <fcntl.h>
 #include <sys/file.h>

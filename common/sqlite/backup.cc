@@ -1,4 +1,4 @@
-#include "server/storage/backup.h"
+#include "common/sqlite/backup.h"
 
 #include <fcntl.h>
 #include <sqlite3.h>
@@ -10,7 +10,7 @@
 
 #include "absl/strings/str_cat.h"
 #include "common/status.h"
-#include "server/storage/sqlite.h"
+#include "common/sqlite/sqlite.h"
 
 namespace metaadapt::storage {
 namespace {

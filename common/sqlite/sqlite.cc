@@ -1,4 +1,4 @@
-#include "server/storage/sqlite.h"
+#include "common/sqlite/sqlite.h"
 
 #include <fcntl.h>
 #include <sqlite3.h>

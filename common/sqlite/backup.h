@@ -7,8 +7,8 @@
 //
 // Thread safety: plain functions; run them off RPC threads (a large
 // database takes seconds).
-#ifndef METAADAPT_SERVER_STORAGE_BACKUP_H_
-#define METAADAPT_SERVER_STORAGE_BACKUP_H_
+#ifndef METAADAPT_COMMON_SQLITE_BACKUP_H_
+#define METAADAPT_COMMON_SQLITE_BACKUP_H_
 
 #include <cstdint>
 #include <string>
@@ -30,4 +30,4 @@ absl::StatusOr<BackupResult> BackupDatabase(const std::string& source, const std
 
 }  // namespace metaadapt::storage
 
-#endif  // METAADAPT_SERVER_STORAGE_BACKUP_H_
+#endif  // METAADAPT_COMMON_SQLITE_BACKUP_H_
