@@ -14,6 +14,7 @@ endif()
 # spooled on disk), the model fetchers, synthetic scenes; and the agent.
 add_library(metaadapt_client_lib STATIC
   channel.cc
+  client.cc
   dataset_folder.cc
   models.cc
   recorder.cc
@@ -26,3 +27,8 @@ target_link_libraries(metaadapt_client_lib
   PUBLIC metaadapt::agent metaadapt::common metaadapt::proto metaadapt::world_model metaadapt::learning metaadapt::sqlite gRPC::grpc++ absl::synchronization absl::time
          absl::flat_hash_map Threads::Threads
   PRIVATE nlohmann_json::nlohmann_json metaadapt::warnings)
+
+# The TLS and token flags of every client binary (channel_flags.h).
+add_library(metaadapt_channel_flags STATIC channel_flags.cc)
+add_library(metaadapt::channel_flags ALIAS metaadapt_channel_flags)
+target_link_libraries(metaadapt_channel_flags PUBLIC metaadapt::client_lib absl::flags PRIVATE metaadapt::warnings)

@@ -9,6 +9,6 @@ target_link_libraries(metaadapt_robot
   PRIVATE metaadapt::warnings)
 
 add_executable(metaadapt-robot main.cc)
-target_link_libraries(metaadapt-robot PRIVATE metaadapt::robot absl::flags absl::flags_parse absl::flags_usage
+target_link_libraries(metaadapt-robot PRIVATE metaadapt::robot metaadapt::channel_flags absl::flags absl::flags_parse absl::flags_usage
                       absl::flags_config metaadapt::warnings)
 install(TARGETS metaadapt-robot RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})

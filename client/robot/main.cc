@@ -34,6 +34,7 @@
 #include "absl/strings/str_cat.h"
 #include "absl/time/clock.h"
 #include "client/lib/channel.h"
+#include "client/lib/channel_flags.h"
 #include "client/lib/recorder.h"
 #include "client/robot/drive.h"
 #include "client/robot/live.h"
@@ -60,11 +61,6 @@ ABSL_FLAG(std::string, source, "agent", "agent (the policy drove; takeovers labe
 ABSL_FLAG(int64_t, policy_version, 0, "the policy version that drove (agent runs)");
 ABSL_FLAG(int, trial, 0, "the trial index");
 ABSL_FLAG(double, tolerance_ms, 50, "a frame pairs with a command at most this much older");
-ABSL_FLAG(std::string, tls_ca, "", "PEM CA bundle that signed the server's certificate (TLS)");
-ABSL_FLAG(std::string, tls_cert, "", "PEM client certificate chain (mutual TLS)");
-ABSL_FLAG(std::string, tls_key, "", "PEM private key of --tls_cert (mutual TLS)");
-ABSL_FLAG(std::string, token, "", "bearer token (mta_...); never logged. Default: --token_file, then $METAADAPT_TOKEN");
-ABSL_FLAG(std::string, token_file, "", "a file holding the bearer token");
 ABSL_FLAG(int, episodes, 1, "drive: episodes (trials) to drive, the run replayed for each");
 ABSL_FLAG(std::string, episode_prefix, "drive", "drive: episode ids are <prefix>-<n>");
 ABSL_FLAG(bool, await_new_policy, false,
@@ -83,21 +79,10 @@ ABSL_FLAG(int, reconnect_deadline_s, 60,
 namespace metaadapt::robot {
 namespace {
 
-absl::StatusOr<client::ChannelOptions> ChannelFromFlags() {
-  client::ChannelOptions channel;
-  client::TlsClientFiles tls;
-  tls.ca_path = absl::GetFlag(FLAGS_tls_ca);
-  tls.cert_path = absl::GetFlag(FLAGS_tls_cert);
-  tls.key_path = absl::GetFlag(FLAGS_tls_key);
-  ASSIGN_OR_RETURN(channel.credentials, client::ClientCredentials(tls));
-  ASSIGN_OR_RETURN(channel.token, client::TokenFromFlags(absl::GetFlag(FLAGS_token), absl::GetFlag(FLAGS_token_file)));
-  return channel;
-}
-
 absl::StatusOr<client::RecorderOptions> RecorderFromFlags() {
   client::RecorderOptions recorder;
   recorder.target = absl::GetFlag(FLAGS_server);
-  ASSIGN_OR_RETURN(const client::ChannelOptions channel, ChannelFromFlags());
+  ASSIGN_OR_RETURN(const client::ChannelOptions channel, client::ChannelOptionsFromFlags());
   recorder.credentials = channel.credentials;
   recorder.token = channel.token;
   if (absl::GetFlag(FLAGS_reconnect_deadline_s) <= 0) {
@@ -142,7 +127,7 @@ absl::StatusOr<std::unique_ptr<FrameSource>> FramesFromFlags() {
 absl::Status DriveCommand() {
   DriveOptions options;
   options.server = absl::GetFlag(FLAGS_server);
-  ASSIGN_OR_RETURN(options.channel, ChannelFromFlags());
+  ASSIGN_OR_RETURN(options.channel, client::ChannelOptionsFromFlags());
   options.task = absl::GetFlag(FLAGS_task);
   options.episodes = absl::GetFlag(FLAGS_episodes);
   options.episode_prefix = absl::GetFlag(FLAGS_episode_prefix);

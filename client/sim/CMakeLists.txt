@@ -73,7 +73,7 @@ target_compile_definitions(metaadapt_experiment PRIVATE
 
 add_executable(metaadapt-sim main.cc)
 target_link_libraries(metaadapt-sim PRIVATE
-  metaadapt::experiment metaadapt::sim_cli absl::flags absl::flags_parse absl::flags_usage absl::flags_config
+  metaadapt::experiment metaadapt::sim_cli metaadapt::channel_flags absl::flags absl::flags_parse absl::flags_usage absl::flags_config
   metaadapt::warnings)
 
 install(TARGETS metaadapt-sim RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})

@@ -14,6 +14,7 @@
 
 #include <opencv2/core.hpp>
 
+#include "client/lib/channel_flags.h"
 #include "client/lib/channel.h"
 #include "absl/flags/flag.h"
 #include "common/flags.h"
@@ -35,11 +36,6 @@ ABSL_FLAG(std::string, driver, "expert",
 ABSL_FLAG(bool, supervise, true, "rollout: let the expert take over in vulnerable states");
 ABSL_FLAG(std::string, out, "contact_sheet.png", "render: output PNG");
 ABSL_FLAG(int, frames, 4, "render: sample frames per task");
-ABSL_FLAG(std::string, tls_ca, "", "record, trial, experiment: PEM CA bundle that signed the server's certificate (TLS)");
-ABSL_FLAG(std::string, tls_cert, "", "record, trial, experiment: PEM client certificate chain (mutual TLS)");
-ABSL_FLAG(std::string, token, "", "bearer token (mta_...); never logged. Default: --token_file, then $METAADAPT_TOKEN");
-ABSL_FLAG(std::string, token_file, "", "a file holding the bearer token");
-ABSL_FLAG(std::string, tls_key, "", "record, trial, experiment: PEM private key of --tls_cert (mutual TLS)");
 ABSL_FLAG(std::string, server, "", "record, record-expert, trial: metaadapt-server host:port");
 ABSL_FLAG(std::string, split, "", "record-expert: record every task of this split (train, test)");
 ABSL_FLAG(int, trial, 0, "record, trial: trial index of agent-driven episodes");
@@ -122,20 +118,12 @@ int main(int argc, char** argv) {
   options.frames_per_task = absl::GetFlag(FLAGS_frames);
   options.progress_seconds = absl::GetFlag(FLAGS_progress_seconds);
   options.server = absl::GetFlag(FLAGS_server);
-  absl::StatusOr<std::shared_ptr<grpc::ChannelCredentials>> credentials = metaadapt::client::ClientCredentials(
-      {absl::GetFlag(FLAGS_tls_ca), absl::GetFlag(FLAGS_tls_cert), absl::GetFlag(FLAGS_tls_key)});
-  if (!credentials.ok()) {
-    std::cerr << "metaadapt-sim: " << credentials.status().message() << "\n";
+  absl::StatusOr<metaadapt::client::ChannelOptions> channel = metaadapt::client::ChannelOptionsFromFlags();
+  if (!channel.ok()) {
+    std::cerr << "metaadapt-sim: " << channel.status().message() << "\n";
     return 2;
   }
-  options.channel.credentials = *credentials;
-  absl::StatusOr<std::string> token =
-      metaadapt::client::TokenFromFlags(absl::GetFlag(FLAGS_token), absl::GetFlag(FLAGS_token_file));
-  if (!token.ok()) {
-    std::cerr << "metaadapt-sim: " << token.status().message() << "\n";
-    return 2;
-  }
-  options.channel.token = *token;
+  options.channel = *std::move(channel);
   options.split = absl::GetFlag(FLAGS_split);
   options.episode_prefix = absl::GetFlag(FLAGS_episode_prefix);
   options.trial = absl::GetFlag(FLAGS_trial);

@@ -14,6 +14,7 @@
 #include "client/lib/agent.h"
 #include "client/lib/models.h"
 #include "client/lib/channel.h"
+#include "client/lib/client.h"
 #include "client/lib/dataset_folder.h"
 #include "client/lib/recorder.h"
 #include "client/lib/synthetic.h"
@@ -33,41 +34,28 @@ std::string ToJson(const google::protobuf::Message& message) {
   return json;
 }
 
-absl::Status EnsureTask(v1::DemonstrationService::Stub& stub, const std::string& name, v1::Split split) {
-  grpc::ClientContext context;
-  v1::CreateTaskRequest request;
-  request.mutable_task()->set_name(name);
-  request.mutable_task()->set_split(split);
-  request.mutable_task()->set_action_count(5);
-  (*request.mutable_task()->mutable_labels())["source"] = "metaadapt-ctl demo";
+absl::Status EnsureTask(client::Client& server, const std::string& name, v1::Split split) {
   v1::Task task;
-  grpc::Status status = stub.CreateTask(&context, request, &task);
-  if (status.error_code() == grpc::StatusCode::ALREADY_EXISTS) return absl::OkStatus();
-  return FromGrpcStatus(status);
+  task.set_name(name);
+  task.set_split(split);
+  task.set_action_count(5);
+  (*task.mutable_labels())["source"] = "metaadapt-ctl demo";
+  const absl::Status created = server.CreateTask(task).status();
+  return absl::IsAlreadyExists(created) ? absl::OkStatus() : created;
 }
 
 // The summary of a test task's importance weights: ESS and the P mass on
 // each training task, against the uniform share.
-absl::Status PrintWeights(v1::ModelService::Stub& models, const std::string& test) {
-  grpc::ClientContext context;
-  v1::GetImportanceWeightsRequest request;
-  request.set_test_task(test);
-  request.set_limit(1);
-  auto reader = models.GetImportanceWeights(&context, request);
-  v1::ImportanceWeightsChunk chunk;
-  while (reader->Read(&chunk)) {
-    if (!chunk.has_summary()) continue;
-    const v1::WeightsSummary& summary = chunk.summary();
-    std::printf("importance weights of the last run over %lld training steps, ESS %.1f:\n",
-                static_cast<long long>(summary.samples()), summary.effective_sample_size());
-    std::vector<std::pair<std::string, double>> mass(summary.mass_per_task().begin(),
-                                                     summary.mass_per_task().end());
-    std::sort(mass.begin(), mass.end());
-    for (const auto& [name, m] : mass) {
-      std::printf("  P mass on %-24s %.3f (uniform share %.3f)\n", name.c_str(), m, 1.0 / mass.size());
-    }
+absl::Status PrintWeights(client::Client& server, const std::string& test) {
+  ASSIGN_OR_RETURN(const v1::WeightsSummary summary, server.GetImportanceWeights(test, /*limit=*/1));
+  std::printf("importance weights of the last run over %lld training steps, ESS %.1f:\n",
+              static_cast<long long>(summary.samples()), summary.effective_sample_size());
+  std::vector<std::pair<std::string, double>> mass(summary.mass_per_task().begin(), summary.mass_per_task().end());
+  std::sort(mass.begin(), mass.end());
+  for (const auto& [name, m] : mass) {
+    std::printf("  P mass on %-24s %.3f (uniform share %.3f)\n", name.c_str(), m, 1.0 / mass.size());
   }
-  return FromGrpcStatus(reader->Finish());
+  return absl::OkStatus();
 }
 
 std::string MethodName(v1::AdaptMethod method) {
@@ -147,11 +135,10 @@ absl::Status Wait(const Target& target, absl::Duration timeout) {
 }
 
 absl::Status Demo(const Target& target, int episodes, int steps) {
-  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> stub_channel, client::ConnectToServer(target.address, target.channel));
-  auto stub = v1::DemonstrationService::NewStub(stub_channel);
+  ASSIGN_OR_RETURN(std::unique_ptr<client::Client> server, client::Client::Connect(target.address, target.channel));
   const std::vector<std::pair<std::string, v1::Split>> tasks = {
       {"demo-train-a", v1::SPLIT_TRAIN}, {"demo-train-b", v1::SPLIT_TRAIN}, {"demo-test", v1::SPLIT_TEST}};
-  for (const auto& [name, split] : tasks) RETURN_IF_ERROR(EnsureTask(*stub, name, split));
+  for (const auto& [name, split] : tasks) RETURN_IF_ERROR(EnsureTask(*server, name, split));
 
   client::RecorderOptions options;
   options.target = target.address;
@@ -198,11 +185,8 @@ absl::Status Demo(const Target& target, int episodes, int steps) {
 }
 
 absl::Status Stats(const Target& target) {
-  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> stub_channel, client::ConnectToServer(target.address, target.channel));
-  auto stub = v1::DemonstrationService::NewStub(stub_channel);
-  grpc::ClientContext context;
-  v1::GetStatsResponse stats;
-  RETURN_IF_ERROR(FromGrpcStatus(stub->GetStats(&context, v1::GetStatsRequest(), &stats)));
+  ASSIGN_OR_RETURN(std::unique_ptr<client::Client> server, client::Client::Connect(target.address, target.channel));
+  ASSIGN_OR_RETURN(const v1::GetStatsResponse stats, server->GetStats());
   std::printf("%s\n", ToJson(stats).c_str());
   return absl::OkStatus();
 }
@@ -211,15 +195,12 @@ absl::Status Stats(const Target& target) {
 // and a TEST task that follows the first rule (PAPER.md section 6, claim 1's
 // setting without the noise): the weights should find the first task.
 absl::Status AdaptDemo(const Target& target) {
-  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> channel, client::ConnectToServer(target.address, target.channel));
-  auto demos = v1::DemonstrationService::NewStub(channel);
-  auto training = v1::TrainingService::NewStub(channel);
-  auto models = v1::ModelService::NewStub(channel);
+  ASSIGN_OR_RETURN(std::unique_ptr<client::Client> server, client::Client::Connect(target.address, target.channel));
   const std::string run = absl::StrCat(absl::ToUnixMillis(absl::Now()));
   const std::vector<std::string> train = {"rule-0-" + run, "rule-1-" + run, "rule-2-" + run};
   const std::string test = "follows-rule-0-" + run;
-  for (const std::string& name : train) RETURN_IF_ERROR(EnsureTask(*demos, name, v1::SPLIT_TRAIN));
-  RETURN_IF_ERROR(EnsureTask(*demos, test, v1::SPLIT_TEST));
+  for (const std::string& name : train) RETURN_IF_ERROR(EnsureTask(*server, name, v1::SPLIT_TRAIN));
+  RETURN_IF_ERROR(EnsureTask(*server, test, v1::SPLIT_TEST));
   client::RecorderOptions options;
   options.target = target.address;
   options.credentials = target.channel.credentials;
@@ -242,29 +223,25 @@ absl::Status AdaptDemo(const Target& target) {
   RETURN_IF_ERROR(recorder->Close(absl::Seconds(60)));
   std::printf("recorded 3 x 400 training steps (three labelling rules) and 150 test steps (rule 0)\n");
 
-  auto follow = [](auto& reader, const char* what) -> absl::StatusOr<v1::JobProgress> {
-    v1::JobProgress p, last;
-    while (reader->Read(&p)) {
-      const bool fresh = p.iteration() != last.iteration();
-      last = p;
+  // Every 100th iteration of a job, once.
+  auto every_100 = [](const char* what) {
+    return client::FollowOptions{[what, last = int64_t{-1}](const v1::JobProgress& p) mutable {
+      const bool fresh = p.iteration() != last;
+      last = p.iteration();
       if (fresh && p.iteration() > 0 && p.iteration() % 100 == 0) {
         std::printf("  %s %s: iteration %lld/%lld, train loss %.3f, test loss %.3f, ESS %.1f\n", what,
                     p.job_id().c_str(), static_cast<long long>(p.iteration()),
                     static_cast<long long>(p.iterations()), p.weighted_train_loss(), p.test_loss(),
                     p.effective_sample_size());
       }
-    }
-    RETURN_IF_ERROR(FromGrpcStatus(reader->Finish()));
-    return last;
+    }};
   };
   {
-    grpc::ClientContext context;
     v1::TrainPolicyRequest request;
     for (const std::string& name : train) request.add_train_tasks(name);
     request.mutable_parameters()->set_steps(500);
     request.mutable_parameters()->set_alpha(0.5f);
-    auto reader = training->TrainPolicy(&context, request);
-    ASSIGN_OR_RETURN(v1::JobProgress done, follow(reader, "TrainPolicy"));
+    ASSIGN_OR_RETURN(v1::JobProgress done, server->TrainPolicy(request, every_100("TrainPolicy")));
     std::printf("theta*: global policy version %lld\n", static_cast<long long>(done.policy_version()));
   }
   // The paper's method as published, then with a KL penalty that keeps P
@@ -280,7 +257,6 @@ absl::Status AdaptDemo(const Target& target) {
                        Run{v1::ADAPT_METHOD_WEIGHTED, "WEIGHTED+KL", 0.05f}}) {
     const v1::AdaptMethod method = r.method;
     const char* name = r.name;
-    grpc::ClientContext context;
     v1::AdaptRequest request;
     request.set_test_task(test);
     request.set_method(method);
@@ -291,33 +267,29 @@ absl::Status AdaptDemo(const Target& target) {
     request.mutable_parameters()->set_scale_free_gamma(true);
     request.mutable_parameters()->set_kl_weight(r.kl_weight);
     request.mutable_parameters()->set_reset_weights(true);
-    auto reader = training->Adapt(&context, request);
-    ASSIGN_OR_RETURN(v1::JobProgress done, follow(reader, name));
+    ASSIGN_OR_RETURN(v1::JobProgress done, server->Adapt(request, every_100(name)));
     std::printf("%-11s -> policy version %lld of '%s': D_test accuracy %.3f, ESS %.1f\n", name,
                 static_cast<long long>(done.policy_version()), test.c_str(), done.test_accuracy(),
                 done.effective_sample_size());
   }
-  return PrintWeights(*models, test);
+  return PrintWeights(*server, test);
 }
 
 absl::Status Tasks(const Target& target) {
-  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> stub_channel, client::ConnectToServer(target.address, target.channel));
-  auto stub = v1::DemonstrationService::NewStub(stub_channel);
-  grpc::ClientContext context;
+  ASSIGN_OR_RETURN(std::unique_ptr<client::Client> server, client::Client::Connect(target.address, target.channel));
+  ASSIGN_OR_RETURN(const std::vector<v1::Task> listed, server->ListTasks());
   v1::ListTasksResponse tasks;
-  RETURN_IF_ERROR(FromGrpcStatus(stub->ListTasks(&context, v1::ListTasksRequest(), &tasks)));
+  for (const v1::Task& t : listed) *tasks.add_tasks() = t;
   std::printf("%s\n", ToJson(tasks).c_str());
   return absl::OkStatus();
 }
 
 absl::Status TrainWorldModel(const Target& target, const v1::TrainWorldModelRequest& request) {
-  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> training_channel, client::ConnectToServer(target.address, target.channel));
-  auto training = v1::TrainingService::NewStub(training_channel);
-  grpc::ClientContext context;
-  auto reader = training->TrainWorldModel(&context, request);
-  v1::JobProgress progress, last;
+  ASSIGN_OR_RETURN(std::unique_ptr<client::Client> server, client::Client::Connect(target.address, target.channel));
+  v1::JobProgress last;
   std::string last_key;
-  while (reader->Read(&progress)) {
+  client::FollowOptions follow;
+  follow.on_progress = [&](const v1::JobProgress& progress) {
     const v1::WorldModelProgress& wm = progress.world_model();
     const std::string key = absl::StrCat(wm.phase(), "/", wm.epoch());
     if (key != last_key && !last_key.empty() && last.world_model().phase() != "frames") {
@@ -336,19 +308,17 @@ absl::Status TrainWorldModel(const Target& target, const v1::TrainWorldModelRequ
     }
     last_key = key;
     last = progress;
-  }
-  RETURN_IF_ERROR(FromGrpcStatus(reader->Finish()));
+  };
+  ASSIGN_OR_RETURN(last, server->TrainWorldModel(request, follow));
   std::printf("world model version %lld (%.0f s)\n", static_cast<long long>(last.world_model_version()),
               last.elapsed_seconds());
   return absl::OkStatus();
 }
 
 absl::Status WorldModel(const Target& target, int64_t version, const std::string& sheet_path) {
-  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> models_channel, client::ConnectToServer(target.address, target.channel));
-  auto models = v1::ModelService::NewStub(models_channel);
+  ASSIGN_OR_RETURN(std::unique_ptr<client::Client> server, client::Client::Connect(target.address, target.channel));
   std::string sheet;
-  ASSIGN_OR_RETURN(v1::WorldModel model, client::FetchWorldModel(*models, version,
-                                                                 sheet_path.empty() ? nullptr : &sheet));
+  ASSIGN_OR_RETURN(v1::WorldModel model, server->GetWorldModel(version, sheet_path.empty() ? nullptr : &sheet));
   int64_t parameters = 0;
   for (const v1::ParameterTensor& t : model.parameters()) parameters += t.values_size();
   model.clear_parameters();
@@ -363,15 +333,9 @@ absl::Status WorldModel(const Target& target, int64_t version, const std::string
 }
 
 absl::Status TrainPolicy(const Target& target, const v1::TrainPolicyRequest& request) {
-  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> channel, client::ConnectToServer(target.address, target.channel));
-  auto training = v1::TrainingService::NewStub(channel);
-  grpc::ClientContext context;
-  auto reader = training->TrainPolicy(&context, request);
-  v1::JobProgress progress, last;
-  while (reader->Read(&progress)) last = progress;
-  RETURN_IF_ERROR(FromGrpcStatus(reader->Finish()));
-  auto models = v1::ModelService::NewStub(channel);
-  ASSIGN_OR_RETURN(v1::Policy policy, client::FetchPolicy(*models, "", last.policy_version()));
+  ASSIGN_OR_RETURN(std::unique_ptr<client::Client> server, client::Client::Connect(target.address, target.channel));
+  ASSIGN_OR_RETURN(const v1::JobProgress last, server->TrainPolicy(request));
+  ASSIGN_OR_RETURN(v1::Policy policy, server->GetPolicy("", last.policy_version()));
   std::printf("theta*: global policy version %lld on %lld samples, states of %s (%d values%s), train loss %.3f\n",
               static_cast<long long>(policy.version()),
               static_cast<long long>(policy.provenance().train_samples()),
@@ -388,17 +352,11 @@ absl::Status TrainPolicy(const Target& target, const v1::TrainPolicyRequest& req
 }
 
 absl::Status Adapt(const Target& target, const v1::AdaptRequest& request) {
-  ASSIGN_OR_RETURN(std::shared_ptr<grpc::Channel> channel, client::ConnectToServer(target.address, target.channel));
-  auto training = v1::TrainingService::NewStub(channel);
-  auto models = v1::ModelService::NewStub(channel);
+  ASSIGN_OR_RETURN(std::unique_ptr<client::Client> server, client::Client::Connect(target.address, target.channel));
   const std::string& test = request.test_task();
   const std::string method = MethodName(request.method());
-  grpc::ClientContext context;
-  auto reader = training->Adapt(&context, request);
-  v1::JobProgress progress, last;
-  while (reader->Read(&progress)) last = progress;
-  RETURN_IF_ERROR(FromGrpcStatus(reader->Finish()));
-  ASSIGN_OR_RETURN(v1::Policy policy, client::FetchPolicy(*models, test, last.policy_version()));
+  ASSIGN_OR_RETURN(const v1::JobProgress last, server->Adapt(request));
+  ASSIGN_OR_RETURN(v1::Policy policy, server->GetPolicy(test, last.policy_version()));
   std::printf("%s -> policy version %lld of '%s' (%lld D_test, %lld D_train samples): D_test accuracy %.3f, "
               "ESS %.1f, %.1f s\n",
               method.c_str(), static_cast<long long>(policy.version()), test.c_str(),
@@ -414,7 +372,7 @@ absl::Status Adapt(const Target& target, const v1::AdaptRequest& request) {
   if (request.method() == v1::ADAPT_METHOD_WEIGHTED) {
     std::printf("  cos(G^T P, g_test) %.3f, ||g_test|| %.3g\n", last.gradient_cosine(),
                 last.test_gradient_norm());
-    return PrintWeights(*models, test);
+    return PrintWeights(*server, test);
   }
   return absl::OkStatus();
 }

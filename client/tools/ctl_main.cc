@@ -26,6 +26,7 @@
 #include <string>
 #include <vector>
 
+#include "client/lib/channel_flags.h"
 #include "absl/flags/flag.h"
 #include "absl/flags/parse.h"
 #include "absl/strings/str_split.h"
@@ -35,11 +36,6 @@
 #include "common/status.h"
 
 ABSL_FLAG(std::string, server, "127.0.0.1:50051", "metaadapt-server address");
-ABSL_FLAG(std::string, tls_ca, "", "PEM CA bundle that signed the server's certificate (TLS)");
-ABSL_FLAG(std::string, tls_cert, "", "PEM client certificate chain (mutual TLS)");
-ABSL_FLAG(std::string, token, "", "bearer token (mta_...); never logged. Default: --token_file, then $METAADAPT_TOKEN");
-ABSL_FLAG(std::string, token_file, "", "a file holding the bearer token");
-ABSL_FLAG(std::string, tls_key, "", "PEM private key of --tls_cert (mutual TLS)");
 ABSL_FLAG(std::string, task, "", "export: the task to export");
 ABSL_FLAG(std::string, out, "", "export: the folder to write (new or empty)");
 ABSL_FLAG(std::string, in, "", "import: the exported folder to read");
@@ -178,20 +174,12 @@ int main(int argc, char** argv) {
   const std::string command = args[1];
   metaadapt::ctl::Target server;
   server.address = absl::GetFlag(FLAGS_server);
-  absl::StatusOr<std::shared_ptr<grpc::ChannelCredentials>> credentials = metaadapt::client::ClientCredentials(
-      {absl::GetFlag(FLAGS_tls_ca), absl::GetFlag(FLAGS_tls_cert), absl::GetFlag(FLAGS_tls_key)});
-  if (!credentials.ok()) {
-    std::fprintf(stderr, "metaadapt-ctl: %s\n", std::string(credentials.status().message()).c_str());
+  absl::StatusOr<metaadapt::client::ChannelOptions> channel = metaadapt::client::ChannelOptionsFromFlags();
+  if (!channel.ok()) {
+    std::fprintf(stderr, "metaadapt-ctl: %s\n", std::string(channel.status().message()).c_str());
     return 2;
   }
-  server.channel.credentials = *credentials;
-  absl::StatusOr<std::string> token =
-      metaadapt::client::TokenFromFlags(absl::GetFlag(FLAGS_token), absl::GetFlag(FLAGS_token_file));
-  if (!token.ok()) {
-    std::fprintf(stderr, "metaadapt-ctl: %s\n", std::string(token.status().message()).c_str());
-    return 2;
-  }
-  server.channel.token = *token;
+  server.channel = *std::move(channel);
   const std::optional<absl::Status> ran = metaadapt::Run(command, server);
   if (!ran.has_value()) {
     std::fprintf(stderr, "metaadapt-ctl: unknown command '%s'\n", command.c_str());
