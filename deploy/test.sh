@@ -13,6 +13,12 @@ if [ "${METAADAPT_SKIP_PYTHON:-0}" != 1 ]; then
   METAADAPT_SERVER="$PWD/build/release/server/metaadapt-server" \
     timeout 1200 build/venv/bin/python -m pytest -q -p no:cacheprovider client/python/tests
 fi
+# Clang's thread-safety analysis over the libraries with locking
+# annotations (build/thread-safety; compiled, not linked).
+# METAADAPT_SKIP_THREAD_SAFETY=1 skips.
+if [ "${METAADAPT_SKIP_THREAD_SAFETY:-0}" != 1 ]; then
+  deploy/thread_safety.sh
+fi
 # The fuzz targets under libFuzzer with ASan and UBSan (clang-14, build/fuzz):
 # the kept inputs, then a fixed-seed run of each. METAADAPT_SKIP_FUZZ=1 skips.
 if [ "${METAADAPT_SKIP_FUZZ:-0}" != 1 ]; then

@@ -418,6 +418,7 @@ absl::Status RecordSession::ApplySteps(const std::vector<const v1::Step*>& steps
     if (rows.empty()) return;
     const int64_t last = rows.back().index;
     store_->InsertSteps(std::move(rows), AfterWrite(group_state, [last](EpisodeState& s) {
+                          s.mu.AssertHeld();  // Completed runs commit callbacks under s.mu
                           s.committed_steps = std::max(s.committed_steps, last + 1);
                         }));
     rows.clear();
@@ -602,6 +603,7 @@ absl::Status RecordSession::ApplyOverride(const v1::OverrideEvent& event) {
     return absl::OkStatus();
   }
   store_->InsertOverride(state->id, event, AfterWrite(state, [](EpisodeState& s) {
+                           s.mu.AssertHeld();
                            ++s.committed_overrides;
                          }));
   return absl::OkStatus();
@@ -630,6 +632,7 @@ absl::Status RecordSession::ApplyEnd(const v1::EpisodeEnd& end) {
   }
   store_->EndEpisode(state->id, end.step_count(),
                      AfterWrite(state, [ended = on_episode_ended_](EpisodeState& s) {
+                       s.mu.AssertHeld();
                        s.ended = true;
                        if (ended) ended(s.id);
                      }));

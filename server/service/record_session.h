@@ -173,7 +173,8 @@ class RecordSession : public std::enable_shared_from_this<RecordSession> {
                                                             const std::string& episode_id)
       ABSL_EXCLUSIVE_LOCKS_REQUIRED(apply_mu_);
   // A callback for a queued write that, once it completes, updates the
-  // state with `commit` and sends the episode's ack.
+  // state with `commit` (called with state->mu held: it may write the
+  // fields that mu guards) and sends the episode's ack.
   storage::Store::Done AfterWrite(std::shared_ptr<EpisodeState> state,
                                   std::function<void(EpisodeState&)> commit);
   void Completed(const std::shared_ptr<EpisodeState>& state, const absl::Status& status,

@@ -1,7 +1,8 @@
 # Benchmarks: executables that print their figures, their baselines measured
 # in the same run, and the ratios. Not ctest tests (timing is not a pass or
 # fail condition on shared machines); each is smoke-run once by ctest with a
-# tiny workload so that it keeps building and running.
+# tiny workload so that it keeps building and running (label bench).
+set_property(DIRECTORY PROPERTY LABELS bench)
 add_executable(ingest_bench ingest_bench.cc)
 target_link_libraries(ingest_bench PRIVATE metaadapt::client_lib metaadapt::server_lib
                       metaadapt::testing metaadapt::warnings)

@@ -7,6 +7,7 @@
 # time-bounded run). In every other build they link
 # regression_main.cc, and ctest replays corpus/<target>/ through them, so
 # that what fuzzing once found stays fixed.
+set_property(DIRECTORY PROPERTY LABELS fuzz)
 option(METAADAPT_FUZZ "link the fuzz targets with libFuzzer (clang)" OFF)
 set(METAADAPT_FUZZ_RUNS 20000 CACHE STRING "inputs each fuzz target runs in ctest's fuzz build")
 

@@ -1,3 +1,6 @@
+# Tests against a real server on loopback (see tests/CMakeLists.txt: labels).
+set(METAADAPT_TEST_LABEL integration)
+
 # Integration tests: the real metaadapt-server binary on 127.0.0.1 (port 0)
 # with a temporary SQLite file, real clients.
 metaadapt_test(bad_input_test SOURCES bad_input_test.cc
@@ -33,7 +36,7 @@ add_test(NAME python_stubs_test
   COMMAND /usr/bin/python3 ${CMAKE_CURRENT_SOURCE_DIR}/python_stubs_test.py
           ${Protobuf_PROTOC_EXECUTABLE} ${METAADAPT_GRPC_PYTHON_PLUGIN}
           ${PROJECT_SOURCE_DIR}/proto $<TARGET_FILE:metaadapt-server>)
-set_tests_properties(python_stubs_test PROPERTIES TIMEOUT 120)
+set_tests_properties(python_stubs_test PROPERTIES TIMEOUT 120 LABELS integration)
 
 # TLS and mutual TLS on the real server, with certificates made by openssl
 # at test time, and the certificate swapped on SIGHUP.
@@ -68,7 +71,7 @@ if(METAADAPT_BUILD_SIM)  # the runbook records with the simulator
     COMMAND /usr/bin/python3 ${CMAKE_CURRENT_SOURCE_DIR}/runbook_test.py --grpcurl=${METAADAPT_GRPCURL}
             --server=$<TARGET_FILE:metaadapt-server> --bin_dir=$<TARGET_FILE_DIR:metaadapt-sim>
             --bin_dir=$<TARGET_FILE_DIR:metaadapt-ctl> --runbook=${PROJECT_SOURCE_DIR}/docs/operations.md)
-  set_tests_properties(runbook_test PROPERTIES TIMEOUT 300)
+  set_tests_properties(runbook_test PROPERTIES TIMEOUT 300 LABELS integration)
 endif()
 
 metaadapt_test(metrics_test SOURCES metrics_test.cc LIBS metaadapt::client_lib metaadapt::proto PkgConfig::HTTPLIB)
@@ -84,7 +87,7 @@ add_dependencies(crash_test metaadapt-server)
 # Kubernetes manifests and the container file, against the built server.
 add_test(NAME deploy_test
   COMMAND /usr/bin/python3 ${CMAKE_CURRENT_SOURCE_DIR}/deploy_test.py ${PROJECT_SOURCE_DIR} $<TARGET_FILE:metaadapt-server>)
-set_tests_properties(deploy_test PROPERTIES TIMEOUT 120)
+set_tests_properties(deploy_test PROPERTIES TIMEOUT 120 LABELS unit)
 metaadapt_test(limits_test SOURCES limits_test.cc LIBS metaadapt::client_lib metaadapt::proto)
 add_dependencies(limits_test metaadapt-server)
 

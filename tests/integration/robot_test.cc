@@ -1,5 +1,4 @@
-// The robot client: time sync of frames and commands (against a plain
-// search written here), the logs' parsing, and a synthetic robot log made
+// The robot client against a real server: a synthetic robot log made
 // at test time (an MJPEG video written with OpenCV, a CSV of jittered
 // commands with a gap, a takeover) replayed through the real
 // metaadapt-robot binary to a real TLS server with a robot token. The
@@ -48,6 +47,7 @@
 #include "metaadapt/v1/world_model.pb.h"
 #include "tests/integration/integration_util.h"
 #include "tests/integration/test_certs.h"
+#include "tests/robot/command_reference.h"
 #include "tests/testing/server_process.h"
 #include "tests/testing/status_matchers.h"
 #include "tests/testing/tcp_proxy.h"
@@ -57,68 +57,6 @@ namespace {
 
 using ::metaadapt::robot::Command;
 using ::testing::HasSubstr;
-
-constexpr int64_t kMs = 1'000'000;
-
-// The command in force at t: the latest at or before t within tolerance,
-// by a linear search (the reference for PairFrames).
-int Expected(const std::vector<Command>& commands, int64_t t, int64_t tolerance) {
-  int best = -1;
-  for (size_t i = 0; i < commands.size(); ++i) {
-    if (commands[i].timestamp_ns <= t) best = static_cast<int>(i);
-  }
-  return best >= 0 && t - commands[best].timestamp_ns <= tolerance ? best : -1;
-}
-
-TEST(PairFramesTest, EachFrameTakesTheCommandInForceWithinTheTolerance) {
-  std::mt19937 rng(5);
-  std::uniform_int_distribution<int64_t> jitter(-8 * kMs, 8 * kMs);
-  std::vector<Command> commands;
-  for (int i = 0; i < 200; ++i) {
-    if (i >= 80 && i < 95) continue;  // a gap: the link dropped commands
-    commands.push_back({1000 * kMs + i * 33 * kMs + jitter(rng), i % 5});
-  }
-  std::sort(commands.begin(), commands.end(),
-            [](const Command& a, const Command& b) { return a.timestamp_ns < b.timestamp_ns; });
-  std::vector<int64_t> frames;
-  for (int i = 0; i < 220; ++i) frames.push_back(990 * kMs + i * 30 * kMs);  // 33 fps, from before the first command
-  const int64_t tolerance = 40 * kMs;
-  const robot::Pairing pairing = robot::PairFrames(frames, commands, tolerance);
-  size_t k = 0;
-  int64_t dropped = 0;
-  for (size_t f = 0; f < frames.size(); ++f) {
-    const int expected = Expected(commands, frames[f], tolerance);
-    if (expected < 0) {
-      ++dropped;
-      continue;
-    }
-    ASSERT_LT(k, pairing.frame.size());
-    EXPECT_EQ(pairing.frame[k], f);
-    EXPECT_EQ(pairing.command[k], static_cast<size_t>(expected)) << "frame " << f;
-    ++k;
-  }
-  EXPECT_EQ(k, pairing.frame.size());
-  EXPECT_EQ(pairing.dropped, dropped);
-  EXPECT_GT(dropped, 10) << "the first frame, the gap and the tail";
-  EXPECT_GT(pairing.offset_p99_ms, pairing.offset_p50_ms);
-  EXPECT_LE(pairing.offset_p99_ms, 40.0);
-  EXPECT_THAT(robot::Describe(pairing, tolerance), HasSubstr(absl::StrCat("dropped ", dropped, " (no command within 40 ms)")));
-}
-
-TEST(RobotLogTest, MalformedRowsAreRefusedNamingTheFileAndLine) {
-  const std::string dir = MakeTempDir("metaadapt-robot-log");
-  std::ofstream(dir + "/commands.csv") << "timestamp_ns,action\n100,1\n200,x\n";
-  EXPECT_THAT(robot::ReadCommands(dir + "/commands.csv").status(),
-              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("line 3: expected timestamp_ns,action")));
-  std::ofstream(dir + "/takeovers.csv") << "100,START,bumper\n200,STOP\n";
-  EXPECT_THAT(robot::ReadTakeovers(dir + "/takeovers.csv").status(),
-              StatusIs(absl::StatusCode::kInvalidArgument, HasSubstr("line 2")));
-  std::ofstream(dir + "/ok.csv") << "300,2\n100,1\n";
-  ASSERT_OK_AND_ASSIGN(std::vector<Command> sorted, robot::ReadCommands(dir + "/ok.csv"));
-  ASSERT_EQ(sorted.size(), 2u);
-  EXPECT_EQ(sorted[0].timestamp_ns, 100);
-  std::filesystem::remove_all(dir);
-}
 
 // A synthetic run: `frames` frames at 30 fps of a moving scene, 160 x 120,
 // as MJPEG AVI in dir/run.avi.
@@ -712,7 +650,11 @@ TEST(TeleopTest, KeyPressesOnATerminalTakeOverCommandAndHandBack) {
 // labelled with it, stamped with the wall clock when it was grabbed.
 TEST(RobotLiveTest, ALiveCameraAndStdinCommandsRecordAPersonsDrive) {
   const std::string dir = MakeTempDir("metaadapt-live");
-  ASSERT_TRUE(WriteRun(dir, 60));
+  // A file read as a camera is not paced: frames grabbed before the teleop
+  // thread has read the command are dropped, so the run is long enough that
+  // a loaded machine (the suite runs two tests at once) still pairs some.
+  constexpr int kFrames = 300;
+  ASSERT_TRUE(WriteRun(dir, kFrames));
   ServerProcess server(METAADAPT_SERVER_BINARY, dir + "/db.sqlite");
   ASSERT_OK(server.Start());
   auto demos = MakeStub(server.address());
@@ -729,14 +671,16 @@ TEST(RobotLiveTest, ALiveCameraAndStdinCommandsRecordAPersonsDrive) {
   // Frames grabbed before the line was read have no command and are
   // dropped; the rest are recorded.
   ASSERT_GE(steps.size(), 1u) << out;
-  EXPECT_THAT(out, HasSubstr(absl::StrCat("pairs ", steps.size(), ", dropped ", 60 - steps.size()))) << out;
+  EXPECT_THAT(out, HasSubstr(absl::StrCat("pairs ", steps.size(), ", dropped ", kFrames - steps.size()))) << out;
   const int64_t after = robot::WallNowNs();
   for (size_t k = 0; k < steps.size(); ++k) {
     EXPECT_EQ(steps[k].expert_action(), 3);
     EXPECT_TRUE(steps[k].expert_in_control());
     EXPECT_GE(steps[k].timestamp_ns(), before);
     EXPECT_LE(steps[k].timestamp_ns(), after);
-    if (k > 0) EXPECT_GT(steps[k].timestamp_ns(), steps[k - 1].timestamp_ns());
+    if (k > 0) {
+      EXPECT_GT(steps[k].timestamp_ns(), steps[k - 1].timestamp_ns());
+    }
   }
   grpc::ClientContext context;
   v1::GetEpisodeRequest get;

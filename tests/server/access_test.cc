@@ -48,7 +48,9 @@ TEST(AccessTest, EveryMethodHasExactlyOneRuleAndEveryRuleAMethod) {
     EXPECT_TRUE(methods.count(std::string(rule.method))) << rule.method << " is no method of the API";
     EXPECT_EQ(FindAccessRule(rule.method), &rule);
     EXPECT_NE(rule.role, v1::ROLE_UNSPECIFIED) << rule.method;
-    if (rule.scope == TaskScope::kRequest) EXPECT_NE(rule.tasks, nullptr) << rule.method << " names no field";
+    if (rule.scope == TaskScope::kRequest) {
+      EXPECT_NE(rule.tasks, nullptr) << rule.method << " names no field";
+    }
     if (rule.scope == TaskScope::kNone || rule.scope == TaskScope::kEveryTask) {
       EXPECT_FALSE(rule.why.empty()) << rule.method << " says not why";
     }
