@@ -164,10 +164,13 @@ def status(spec):
         headline, verdict = "Importance weighting beats the baselines here.", "the interval excludes 0"
     elif len(d) > 1 and high < 0:
         headline, verdict = "The baselines beat importance weighting here.", "the interval excludes 0"
-    else:
+    elif len(d) > 1:
         headline, verdict = ("No importance weighting is shown to beat the baselines.",
                              "the interval includes 0, so this run cannot tell them apart")
-    return [f"**Status.** {headline} After {trials} trials on {task} ({spec['scale']}, {len(d)} seeds, "
+    else:
+        headline, verdict = ("No importance weighting is shown to beat the baselines.",
+                             "one seed cannot tell them apart")
+    return [f"**Status.** {headline} After {trials} trials on {task} ({spec['scale']}, {len(d)} seed{'' if len(d) == 1 else 's'}, "
             f"paired), the best weighted arm ({best_w}) minus the best baseline ({method(best_b).lower()}) is "
             f"{m:+.1f} accuracy points, {interval}: {verdict}. The paper reports {paper_gap(trials)} "
             f"(its Table I). Details: [docs/experiment.md](docs/experiment.md#results)."]
@@ -187,7 +190,10 @@ def render(text):
             continue
         spec = json.loads(m.group(1))
         out.extend(KINDS[spec["kind"]](spec))
+        start = i
         while i < len(lines) and lines[i] != END:
+            if SPEC.match(lines[i]):
+                sys.exit(f"render: the block at line {start} has no {END} before the next block")
             i += 1
         if i == len(lines):
             sys.exit(f"render: a block has no {END}")

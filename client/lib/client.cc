@@ -19,8 +19,10 @@ absl::Status CallStatus(const grpc::Status& status, absl::string_view /*method*/
   return FromGrpcStatus(status);
 }
 
-// How often a follower looks at its cancel flag.
+// How often a follower looks at its cancel flag, and how long it waits for
+// the stream to name its job once the flag is set.
 constexpr absl::Duration kCancelPoll = absl::Milliseconds(50);
+constexpr absl::Duration kCancelGrace = absl::Seconds(5);
 
 }  // namespace
 
@@ -93,8 +95,11 @@ absl::StatusOr<v1::JobProgress> Client::FollowJob(
   }
   std::unique_ptr<grpc::ClientReader<v1::JobProgress>> reader = start(&context);
   // Cancellation: a thread watches the flag while the stream is read, and
-  // cancels the job on the server once its id is known; the stream then
-  // ends with the job's CANCELLED report.
+  // cancels the job on the server once its id is known (the first report
+  // carries it); the stream then ends with the job's CANCELLED report. An
+  // unreachable server is asked again at the next poll; a stream that has
+  // not named its job kCancelGrace after the flag is set is given up
+  // (TryCancel: the call ends CANCELLED, the job may run on).
   absl::Mutex mu;
   std::string job_id;  // guarded by mu
   absl::Notification done;
@@ -102,16 +107,25 @@ absl::StatusOr<v1::JobProgress> Client::FollowJob(
   if (follow.cancel != nullptr) {
     canceller = std::thread([&] {
       bool sent = false;
+      absl::Time asked = absl::InfiniteFuture();
       while (!done.WaitForNotificationWithTimeout(kCancelPoll)) {
         if (sent || !follow.cancel->load()) continue;
+        if (asked == absl::InfiniteFuture()) asked = absl::Now();
         std::string id;
         {
           absl::MutexLock lock(&mu);
           id = job_id;
         }
-        if (id.empty()) continue;
-        sent = true;
-        (void)CancelJob(id);  // a job that ended meanwhile is not an error here
+        if (id.empty()) {
+          if (absl::Now() - asked > kCancelGrace) {
+            context.TryCancel();
+            sent = true;
+          }
+          continue;
+        }
+        // A job that ended meanwhile answers FAILED_PRECONDITION: nothing
+        // left to cancel.
+        sent = !absl::IsUnavailable(CancelJob(id).status());
       }
     });
   }

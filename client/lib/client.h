@@ -68,7 +68,7 @@ class Client {
   v1::AuthService::Stub& auth() { return *auth_; }
   v1::OpsService::Stub& ops() { return *ops_; }
 
-  // Unary calls' deadline.
+  // Unary calls' deadline. Not thread safe: set it before sharing the Client.
   void set_timeout(absl::Duration timeout) { timeout_ = timeout; }
 
   // --- Tasks and episodes ---

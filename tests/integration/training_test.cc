@@ -6,6 +6,7 @@
 #include <gmock/gmock.h>
 #include <gtest/gtest.h>
 
+#include <atomic>
 #include <functional>
 #include <google/protobuf/util/message_differencer.h>
 
@@ -14,6 +15,7 @@
 #include <set>
 #include <thread>
 
+#include "client/lib/client.h"
 #include "client/lib/recorder.h"
 #include "client/lib/synthetic.h"
 #include "metaadapt/v1/model.grpc.pb.h"
@@ -446,6 +448,47 @@ TEST_F(TrainingTest, CorruptedDemonstrationsGetLessWeightAndThePenaltySpreadsIt)
   std::printf("effective sample size: %.1f plain, %.1f with a KL penalty of 0.05\n", ess_plain,
               ess_penalised);
   EXPECT_GT(ess_penalised, 2.0 * ess_plain);
+}
+
+// client::Client follows a job to its end: every report reaches
+// on_progress in order, and the cancel flag, set from the progress
+// callback here, cancels the job on the server, whose CANCELLED report
+// ends the follow.
+TEST_F(TrainingTest, TheClientFollowsAJobToItsEndAndItsCancelFlagCancelsIt) {
+  SetUpTaskShift();
+  ASSERT_OK_AND_ASSIGN(std::unique_ptr<client::Client> server, client::Client::Connect(server_->address()));
+  v1::TrainPolicyRequest train;
+  train.mutable_parameters()->set_steps(100);
+  train.mutable_parameters()->set_alpha(0.5f);
+  std::vector<v1::JobProgress> reports;
+  client::FollowOptions follow;
+  follow.on_progress = [&](const v1::JobProgress& p) { reports.push_back(p); };
+  ASSERT_OK_AND_ASSIGN(const v1::JobProgress trained, server->TrainPolicy(train, follow));
+  EXPECT_EQ(trained.state(), v1::JOB_STATE_SUCCEEDED);
+  ASSERT_FALSE(reports.empty());
+  EXPECT_EQ(reports.back().job_id(), trained.job_id());
+  for (size_t i = 1; i < reports.size(); ++i) EXPECT_EQ(reports[i].job_id(), reports[0].job_id());
+  ASSERT_OK_AND_ASSIGN(const v1::Policy theta, server->GetPolicy("", trained.policy_version()));
+  EXPECT_EQ(theta.version(), trained.policy_version());
+
+  std::atomic<bool> cancel{false};
+  client::FollowOptions cancelling;
+  cancelling.cancel = &cancel;
+  cancelling.on_progress = [&](const v1::JobProgress&) { cancel = true; };
+  const absl::StatusOr<v1::JobProgress> adapted =
+      server->Adapt(AdaptRequest(v1::ADAPT_METHOD_WEIGHTED, 5'000'000), cancelling);
+  EXPECT_EQ(adapted.status().code(), absl::StatusCode::kCancelled) << adapted.status();
+  ASSERT_OK_AND_ASSIGN(const std::vector<v1::Job> jobs, [&]() -> absl::StatusOr<std::vector<v1::Job>> {
+    grpc::ClientContext context;
+    v1::ListJobsRequest request;
+    request.set_task("test-a");
+    v1::ListJobsResponse response;
+    const grpc::Status status = server->training().ListJobs(&context, request, &response);
+    if (!status.ok()) return absl::UnknownError(status.error_message());
+    return std::vector<v1::Job>(response.jobs().begin(), response.jobs().end());
+  }());
+  ASSERT_EQ(jobs.size(), 1u);
+  EXPECT_EQ(jobs[0].state(), v1::JOB_STATE_CANCELLED);
 }
 
 TEST_F(TrainingTest, CancelledJobPublishesNothingAndSecondJobForATargetIsAborted) {

@@ -144,12 +144,20 @@ class Client:
                                    keepalive_timeout_seconds=keepalive_timeout_seconds)
         self.target = target
         self.tls = tls
-        self.timeout = timeout
         self.max_message_bytes = self.transport.max_message_bytes
         self.channel = self.transport.channel
         self.demonstrations = self.transport.demonstrations
         self.training = self.transport.training
         self.models = self.transport.models
+
+    @property
+    def timeout(self) -> float:
+        """The default deadline of unary calls, in seconds (settable)."""
+        return self.transport.timeout
+
+    @timeout.setter
+    def timeout(self, seconds: float) -> None:
+        self.transport.timeout = seconds
 
     @property
     def metadata(self) -> tuple[tuple[str, str], ...]:
