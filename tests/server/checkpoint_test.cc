@@ -163,9 +163,11 @@ TEST_F(CheckpointTest, TheWalStaysBoundedUnderContinuousWrites) {
   const int64_t written = kSteps * 64 * 64 * 3;
   // The WAL file keeps its largest size: its high-water mark. It passes
   // the cap (0.5 MB) by what the writer commits while the checkpointer is
-  // busy with a checkpoint beside it (some MB here, at the writer's full
-  // speed); without the restarts it would be more than everything written.
-  EXPECT_LT(WalBytes(), written / 4) << "written " << written;
+  // busy with a checkpoint beside it: some MB here, at the writer's full
+  // speed, and more when both run under ThreadSanitizer (9.7 MB of 36.9 MB
+  // written was seen there). Without the restarts it would be more than
+  // everything written, so half of it tells bounded from unbounded.
+  EXPECT_LT(WalBytes(), written / 2) << "written " << written;
   // Each transaction takes the WAL past this small cap, so most
   // checkpoints here are restarts.
   EXPECT_GE(store_->writer_stats().restart_checkpoint_ms.count(), 1);
