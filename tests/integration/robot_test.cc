@@ -279,8 +279,12 @@ TEST_F(RobotRunTest, ALongRunSurvivesRepeatedConnectionCutsWithoutLossOrDuplicat
                         " 2>&1; echo exit=$?; }");
     done = true;
   });
+  // Cuts every 100 ms for at most 30 s: well inside the robot's 60 s
+  // reconnect deadline, so that on a slow machine, where a TLS handshake
+  // may not fit between two cuts, the run still ends on the link that
+  // stays up, instead of giving up while the test is still cutting.
   int cuts = 0;
-  for (int i = 0; i < 600 && !done; ++i) {  // bounded: 60 s
+  for (int i = 0; i < 300 && !done; ++i) {
     std::this_thread::sleep_for(std::chrono::milliseconds(100));
     cuts += proxy->CutAll() > 0 ? 1 : 0;
   }
