@@ -121,20 +121,10 @@ def _message(cls: Any, value: Any, name: str) -> Any:
 
 
 class Client:
-    """A connection to one metaadapt server.
-
-    Args:
-        target: "host:port".
-        tls: TLS options (None: plaintext, as on loopback).
-        token: a bearer token ("mta_..."), sent on every call as
-            "authorization: Bearer <token>".
-        timeout: seconds the first call (GetServerInfo, which sizes the
-            channel's message limits) may take, connecting included; also
-            the default deadline of unary calls.
-        max_message_bytes: the channel's send and receive limit; None asks
-            the server (its --max_message_bytes), so that every frame it took
-            can be read back.
-    """
+    """A connection to one metaadapt server: the calls of its services over
+    a metaadapt._transport.Transport, whose arguments it takes (target, tls,
+    token, timeout, max_message_bytes, keepalive_seconds,
+    keepalive_timeout_seconds; their meaning is documented there)."""
 
     def __init__(self, target: str, *, tls: TlsOptions | None = None, token: str | None = None,
                  timeout: float = 10.0, max_message_bytes: int | None = None,
